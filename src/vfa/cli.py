@@ -1,0 +1,60 @@
+"""The ``vfa`` command line: ``vfa <command> [options]``; ``vfa <command> --help`` for each.
+
+Subcommands live in :mod:`vfa.commands` (one module each). Any :class:`vfa.errors.InputError`
+becomes a one-line ``vfa: error: ...`` message and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from vfa import __version__
+from vfa.errors import InputError
+
+
+def _command_modules() -> dict[str, object]:
+    import vfa.commands as pkg
+
+    mods = {}
+    for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda i: i.name):
+        if info.name.startswith("_"):
+            continue
+        mods[info.name] = importlib.import_module(f"vfa.commands.{info.name}")
+    return mods
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vfa",
+        description="Versatile Face Animator: drive any 3D face mesh from an RGBD video.",
+    )
+    parser.add_argument("--version", action="version", version=f"vfa {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, mod in _command_modules().items():
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except InputError as err:
+        print(f"vfa: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vfa: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
