@@ -1,0 +1,92 @@
+"""``vfa render MESH --out DIR``: an RGBD render of a mesh, framed like a face crop."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "render a mesh to color.png, depth.png (uint16 mm) and camera.json"
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if not 16 <= value <= 8192:
+        raise argparse.ArgumentTypeError(f"must be between 16 and 8192, got {value}")
+    return value
+
+
+def _fov(text: str) -> float:
+    value = float(text)
+    if not 1.0 <= value <= 120.0:
+        raise argparse.ArgumentTypeError(f"must be between 1 and 120 degrees, got {value}")
+    return value
+
+
+def _vec3(text: str) -> tuple[float, float, float]:
+    parts = [p for p in text.replace(",", " ").split() if p]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected three numbers like '0,0,1', got {text!r}")
+    vec = tuple(float(p) for p in parts)
+    if sum(v * v for v in vec) == 0:
+        raise argparse.ArgumentTypeError("must be a non-zero vector")
+    return vec
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("mesh", help="mesh file: .obj .ply .glb .gltf .stl .off")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--size", type=_positive_int, default=256, help="image width and height in pixels (default 256)")
+    p.add_argument("--fov-deg", type=_fov, default=20.0, help="vertical field of view in degrees (default 20)")
+    p.add_argument("--fill", type=float, default=0.85, help="fraction of the image the mesh spans (default 0.85)")
+    p.add_argument("--front", type=_vec3, default=None,
+                   help="direction the face looks towards, e.g. '0,0,1' (default: estimated)")
+    p.add_argument("--up", type=_vec3, default=(0.0, 1.0, 0.0), help="world up direction (default '0,1,0')")
+    p.add_argument("--light", type=_vec3, default=None,
+                   help="camera-space direction towards the light (default '-0.3,-0.45,-1')")
+    p.add_argument("--shading", choices=["smooth", "flat", "none"], default="smooth")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    import numpy as np
+    from PIL import Image
+
+    from vfa.errors import InputError, atomic_path
+    from vfa.geometry.camera import frame_mesh
+    from vfa.geometry.mesh import load_mesh
+    from vfa.geometry.render import Light, Renderer
+
+    if not 0.05 <= args.fill <= 1.5:
+        raise InputError(f"--fill must be between 0.05 and 1.5, got {args.fill}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a directory", out)
+    mesh = load_mesh(args.mesh)
+    camera = frame_mesh(mesh.vertices, args.size, args.size, front=args.front, up=args.up,
+                        fov_deg=args.fov_deg, fill=args.fill, faces=mesh.faces)
+    light = Light() if args.light is None else Light(direction=args.light)
+    result = Renderer(mesh).render(camera, light=light, shading=args.shading)
+
+    depth_mm = np.round(result.depth.astype(np.float64) * 1000.0)
+    if depth_mm.max() > 65535:
+        raise InputError(
+            f"depth reaches {depth_mm.max() / 1000:.1f} m, beyond the 65.535 m a uint16 mm PNG holds "
+            "(is the mesh in millimetres? scale it to metres)", args.mesh)
+    meta = {
+        "mesh": str(args.mesh),
+        "image_size": [camera.width, camera.height],
+        "depth_scale": 0.001,
+        "depth_units": "depth.png value * depth_scale = camera z in metres (0 = background)",
+        **camera.to_dict(),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out / "color.png") as tmp:
+        Image.fromarray(result.color).save(tmp, format="PNG")
+    with atomic_path(out / "depth.png") as tmp:
+        Image.fromarray(depth_mm.astype(np.uint16)).save(tmp, format="PNG")
+    with atomic_path(out / "camera.json") as tmp:
+        tmp.write_text(json.dumps(meta, indent=2))
+    print(f"wrote {out / 'color.png'}, {out / 'depth.png'}, {out / 'camera.json'} "
+          f"({mesh.n_vertices} vertices, {len(mesh.faces)} faces, {int(result.mask.sum())} pixels on the mesh)")
+    return 0
