@@ -234,6 +234,11 @@ def _clean(V, F, uv, texture, vc, path, merge_tol):
     # first source vertex of each group gives its position (merges are within tol anyway)
     first = np.full(n_groups, n_src, dtype=np.int64)
     np.minimum.at(first, group, np.arange(n_src))
+    # number groups by first appearance, so cleaning keeps the user's order where it can
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(n_groups)
+    group, first = rank[group], first[order]
     Vm = V[first]
     vcm = None
     if vc is not None:
@@ -331,10 +336,14 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
             f"{', '.join(SUPPORTED_SUFFIXES)})",
             path,
         )
+    if path.stat().st_size == 0:
+        raise InputError("the file is empty", path)
     try:
         loaded = trimesh.load(str(path), process=False, maintain_order=True)
     except Exception as err:  # trimesh raises many kinds on garbage input
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        if isinstance(err, IndexError) or "index" in msg.lower() and "range" in msg.lower():
+            raise InputError(f"face indices out of range ({msg})", path) from None
         raise InputError(f"not a readable {suffix[1:].upper()} mesh ({msg})", path) from None
 
     parts: list = []
