@@ -88,5 +88,6 @@ def run(args: argparse.Namespace) -> int:
     with atomic_path(out / "camera.json") as tmp:
         tmp.write_text(json.dumps(meta, indent=2))
     print(f"wrote {out / 'color.png'}, {out / 'depth.png'}, {out / 'camera.json'} "
-          f"({mesh.n_vertices} vertices, {len(mesh.faces)} faces, {int(result.mask.sum())} pixels on the mesh)")
+          f"({mesh.n_vertices} vertices, {len(mesh.faces)} faces, {mesh.n_components} connected "
+          f"component(s), {int(result.mask.sum())} pixels on the mesh)")
     return 0
