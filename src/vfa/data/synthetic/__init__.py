@@ -1,0 +1,37 @@
+"""The synthetic RGBD face world with ground truth (issue 3).
+
+- :mod:`~vfa.data.synthetic.template`: MediaPipe's FACEMESH_TESSELATION (852 triangles) on
+  MediaPipe's 3D landmarks of two packaged photos; vertex i = landmark i; metric head frame.
+- :mod:`~vfa.data.synthetic.refine`: interpolating subdivision + bi-Laplacian smoothing
+  (~2k / 10k / 50k vertices).
+- :mod:`~vfa.data.synthetic.interior`: mouth cavity, teeth, eyeballs in sockets.
+- :mod:`~vfa.data.synthetic.identity`: seeded shape and appearance variation, split by identity.
+- :mod:`~vfa.data.synthetic.expressions`: blend fields, head pose, talking trajectories.
+- :mod:`~vfa.data.synthetic.world`: :class:`SyntheticHead` (mesh, rig, render).
+- :mod:`~vfa.data.synthetic.avatars`: remeshed / dense / stylised avatars with GT animation.
+- :mod:`~vfa.data.synthetic.clips`: clips on disk (``vfa synth``).
+
+Typical use::
+
+    from vfa.data.synthetic import template_head, make_avatar, talking_trajectory
+    head = template_head("astronaut", n_vertices=10000)
+    mesh = head.mesh()                       # vfa.geometry.mesh.Mesh (face + interior)
+    expr, pose = talking_trajectory(90, seed=0)
+    av = make_avatar("remeshed")
+    gt = av.animate(expr, pose)              # (T, V, 3) ground truth in the avatar's order
+"""
+
+from vfa.data.synthetic.avatars import AVATAR_KINDS, Avatar, make_avatar
+from vfa.data.synthetic.clips import plan_clips, synthesize, write_clip
+from vfa.data.synthetic.expressions import (EXPRESSION_RANGE, EXPRESSIONS, POSE_NAMES,
+                                            ExpressionRig, TrajectoryConfig, talking_trajectory)
+from vfa.data.synthetic.identity import Identity, sample_identity
+from vfa.data.synthetic.template import FaceTemplate, face_template
+from vfa.data.synthetic.world import SyntheticHead, build_head, template_head
+
+__all__ = [
+    "AVATAR_KINDS", "Avatar", "make_avatar", "plan_clips", "synthesize", "write_clip",
+    "EXPRESSION_RANGE", "EXPRESSIONS", "POSE_NAMES", "ExpressionRig", "TrajectoryConfig",
+    "talking_trajectory", "Identity", "sample_identity", "FaceTemplate", "face_template",
+    "SyntheticHead", "build_head", "template_head",
+]
