@@ -339,7 +339,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     if path.stat().st_size == 0:
         raise InputError("the file is empty", path)
     try:
-        loaded = trimesh.load(str(path), process=False, maintain_order=True)
+        # OBJ: let trimesh split vertices per (v, vt) pair so per-corner UVs survive; the file's
+        # own `v` order is recovered below (_obj_source_vertices)
+        loaded = trimesh.load(str(path), process=False, maintain_order=suffix != ".obj")
     except Exception as err:  # trimesh raises many kinds on garbage input
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         if isinstance(err, IndexError) or "index" in msg.lower() and "range" in msg.lower():
