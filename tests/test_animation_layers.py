@@ -1,0 +1,141 @@
+"""Layers of the animation network against slow, obviously-right references."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vfa.animation.layers import (
+    Blur,
+    ConvLayer,
+    ModulatedConv2d,
+    Upsample,
+    identity_grid,
+    make_kernel,
+    upfirdn2d,
+    warp,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _single_thread():
+    """One intra-op thread: on a shared 2-core machine, 2 OpenMP threads run these small convs >10x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _upfirdn_naive(x, k, up, down, pad):
+    """Zero insertion by explicit index loop, padding, then a Python loop over the filter taps."""
+    b, c, h, w = x.shape
+    z = torch.zeros(b, c, h * up, w * up, dtype=x.dtype)
+    for i in range(h):
+        for j in range(w):
+            z[:, :, i * up, j * up] = x[:, :, i, j]
+    p0, p1 = pad
+    z = F.pad(z, [p0, p1, p0, p1])
+    kh, kw = k.shape
+    oh, ow = z.shape[2] - kh + 1, z.shape[3] - kw + 1
+    out = torch.zeros(b, c, oh, ow, dtype=x.dtype)
+    for a in range(kh):
+        for bb in range(kw):
+            # true convolution: flipped kernel
+            out += k[kh - 1 - a, kw - 1 - bb] * z[:, :, a:a + oh, bb:bb + ow]
+    return out[:, :, ::down, ::down]
+
+
+@pytest.mark.parametrize("up,down,pad", [(1, 1, (1, 2)), (2, 1, (2, 1)), (1, 2, (1, 1)), (2, 2, (1, 1))])
+def test_upfirdn2d_matches_naive(up, down, pad):
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, 5, 6, generator=g, dtype=torch.float64)
+    k = torch.rand(4, 4, generator=g, dtype=torch.float64)  # asymmetric: catches a missing flip
+    ref = _upfirdn_naive(x, k, up, down, pad)
+    got = upfirdn2d(x, k, up=up, down=down, pad=pad)
+    assert got.shape == ref.shape
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_upsample_and_blur_keep_constants_in_the_interior():
+    x = torch.full((1, 2, 8, 8), 3.0)
+    up = Upsample()(x)
+    assert up.shape == (1, 2, 16, 16)
+    torch.testing.assert_close(up[:, :, 2:-2, 2:-2], torch.full((1, 2, 12, 12), 3.0))
+    bl = Blur((1, 3, 3, 1), pad=(2, 1))(x)
+    assert bl.shape == (1, 2, 8, 8)
+    torch.testing.assert_close(bl[:, :, 2:-2, 2:-2], torch.full((1, 2, 4, 4), 3.0))
+    assert make_kernel((1, 3, 3, 1)).sum().item() == pytest.approx(1.0)
+
+
+def test_downsampling_convlayer_halves_resolution():
+    layer = ConvLayer(3, 5, 3, downsample=True)
+    assert layer(torch.randn(2, 3, 16, 16)).shape == (2, 5, 8, 8)
+
+
+def _modconv_fused_reference(conv: ModulatedConv2d, x, style):
+    """LIA/StyleGAN2's fused form: per-sample modulated weights, grouped (transposed) convolution."""
+    b, cin, h, w = x.shape
+    k = conv.kernel_size
+    s = F.linear(style, conv.modulation.weight * conv.modulation.scale, conv.modulation.bias)
+    weight = conv.scale * conv.weight * s.view(b, 1, cin, 1, 1)  # (B,O,I,k,k)
+    if conv.demodulate:
+        weight = weight * torch.rsqrt(weight.pow(2).sum([2, 3, 4]) + 1e-8).view(b, -1, 1, 1, 1)
+    o = weight.shape[1]
+    if conv.upsample:
+        wt = weight.transpose(1, 2).reshape(b * cin, o, k, k)
+        out = F.conv_transpose2d(x.reshape(1, b * cin, h, w), wt, stride=2, groups=b)
+        out = out.view(b, o, out.shape[2], out.shape[3])
+        return conv.blur(out)
+    out = F.conv2d(x.reshape(1, b * cin, h, w), weight.view(b * o, cin, k, k), padding=k // 2, groups=b)
+    return out.view(b, o, h, w)
+
+
+@pytest.mark.parametrize("upsample,demodulate,k", [(False, True, 3), (True, True, 3), (False, False, 1)])
+def test_modulated_conv_equals_fused_grouped_form(upsample, demodulate, k):
+    torch.manual_seed(0)
+    conv = ModulatedConv2d(6, 5, k, style_dim=7, demodulate=demodulate, upsample=upsample).double()
+    with torch.no_grad():
+        conv.modulation.bias.normal_()  # per-sample styles that differ clearly
+    x = torch.randn(3, 6, 8, 8, dtype=torch.float64)
+    style = torch.randn(3, 7, dtype=torch.float64)
+    got = conv(x, style)
+    ref = _modconv_fused_reference(conv, x, style)
+    assert got.shape == ((3, 5, 16, 16) if upsample else (3, 5, 8, 8))
+    torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
+
+
+def test_demodulation_normalises_output_channels():
+    """With demodulation, unit-variance i.i.d. input gives unit-variance output channels."""
+    torch.manual_seed(1)
+    conv = ModulatedConv2d(64, 8, 3, style_dim=4)
+    style = torch.randn(2, 4) * 3
+    out = conv(torch.randn(2, 64, 48, 48), style)
+    std = out[:, :, 2:-2, 2:-2].std(dim=(2, 3))
+    assert torch.all((std - 1).abs() < 0.1), std
+
+
+def test_identity_grid_and_warp_conventions():
+    h, w = 5, 7
+    g = identity_grid(h, w, dtype=torch.float64)
+    assert g.shape == (1, h, w, 2)
+    # pixel centres, align_corners=False: x = (2j+1)/W - 1 (x first)
+    assert g[0, 0, 0, 0].item() == pytest.approx(1 / w - 1)
+    assert g[0, 0, 0, 1].item() == pytest.approx(1 / h - 1)
+    assert g[0, h - 1, w - 1, 0].item() == pytest.approx(1 - 1 / w)
+    x = torch.randn(2, 3, h, w, dtype=torch.float64)
+    torch.testing.assert_close(warp(x, g.expand(2, -1, -1, -1)), x)
+    # a flow pointing one pixel to the right samples the right neighbour
+    shift = g.clone()
+    shift[..., 0] += 2 / w
+    out = warp(x, shift.expand(2, -1, -1, -1))
+    torch.testing.assert_close(out[..., :-1], x[..., 1:])
+    assert torch.all(out[..., -1] == 0)
+
+
+def test_layers_follow_input_dtype():
+    conv = ModulatedConv2d(4, 4, 3, style_dim=3, upsample=True).double()
+    out = conv(torch.randn(1, 4, 4, 4, dtype=torch.float64), torch.randn(1, 3, dtype=torch.float64))
+    assert out.dtype == torch.float64
+    assert identity_grid(2, 2, dtype=torch.float16).dtype == torch.float16
+    assert math.isfinite(out.abs().sum().item())
