@@ -225,7 +225,10 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
     if opts.motion == "landmarks":
         from vfa.retarget.landmarks import LandmarkDriver
 
-        baseline = LandmarkDriver(retargeter)
+        try:
+            baseline = LandmarkDriver(retargeter)
+        except ValueError as err:
+            raise InputError(f"--motion landmarks: {err}", avatar) from None
 
     source_t = None
     if animator is not None:
@@ -310,7 +313,7 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
                     except ValueError as err:
                         raise InputError(f"first frame: {err} (the performer's face must be visible in the "
                                          "first frame, which is the reference pose)", driving) from None
-                color, depth, _ = pre(frame.color, frame.depth)
+                color, depth, K_crop = pre(frame.color, frame.depth, frame.K)
                 has_face = detect_face_landmarks(color) is not None
                 if not has_face:
                     counts["no_face"] += 1
@@ -318,7 +321,7 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
                     emit(last_clean, color, *last_anim)  # hold the last pose
                 elif baseline is not None:
                     t = time.perf_counter()
-                    clean = baseline.deform_cleaned(color)
+                    clean = baseline.deform_cleaned(color, depth, K_crop)
                     timings["retarget_s"] += time.perf_counter() - t
                     emit(clean, color, color, _depth_to_rgb(pre.depth_norm.normalize(depth)))
                 else:

@@ -1,0 +1,169 @@
+"""Mesh retarget benchmarks: weight precompute and per-frame deform (figures, not asserts).
+
+    python benchmarks/bench_retarget.py [--sizes 10000 100000] [--controllers 478] [--frames 30]
+
+Prints, for each mesh size:
+  * geodesic solver build (graph) and k=10 weight time for K controllers, cold and from cache;
+  * geodesic accuracy against exact distances: the test mesh is a jittered icosphere cap
+    (a face-sized 10 cm radius sphere), where exact geodesics are great-circle arcs;
+  * the authors' approach, one heat-method solve per vertex (potpourri3d), timed on the 10k mesh
+    over a sample of vertices and extrapolated to all vertices (said so in the output);
+  * per-frame deform (tracking + unprojection + blend) at 256x256 with an oracle-like smooth flow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+import trimesh
+
+
+def cap_mesh(n_target: int, seed: int = 0, R: float = 0.1):
+    """A jittered icosphere cap with about ``n_target`` vertices, on the sphere of radius R (a
+    face-sized 10 cm): the smallest icosphere with enough vertices, cut at the height that keeps
+    ``n_target`` of them (a cap z > c R holds a fraction (1 - c) / 2 of the area)."""
+    sub = 1
+    while 10 * 4**sub + 2 < n_target:
+        sub += 1
+    m = trimesh.creation.icosphere(subdivisions=sub, radius=R)
+    V = m.vertices.copy()
+    rng = np.random.default_rng(seed)
+    V += rng.standard_normal(V.shape) * 0.25 * m.edges_unique_length.mean()
+    V = R * V / np.linalg.norm(V, axis=1, keepdims=True)
+    keep = V[:, 2] > (1 - 2 * min(1.0, n_target / len(V))) * R - 1e-12
+    F = m.faces[keep[m.faces].all(1)]
+    t = trimesh.Trimesh(V, F, process=False)
+    t.remove_unreferenced_vertices()
+    return np.asarray(t.vertices), np.asarray(t.faces, dtype=np.int64)
+
+
+def controllers_on(V, F, K, seed=1, zmin=0.5):
+    """K random surface points on the front (z > zmin R) -- where a face's landmarks are."""
+    rng = np.random.default_rng(seed)
+    R = np.linalg.norm(V, axis=1).max()
+    front = np.nonzero(V[F].mean(1)[:, 2] > zmin * R)[0]
+    tri = rng.choice(front, K, replace=False)
+    return tri, rng.dirichlet([1, 1, 1], K)
+
+
+def bench_weights(V, F, K, authors: bool):
+    from vfa.geometry.geodesic import GeodesicSolver, surface_points
+
+    tri, bary = controllers_on(V, F, K)
+    with tempfile.TemporaryDirectory() as cache:
+        t0 = time.perf_counter()
+        s = GeodesicSolver.cached(V, F, cache_dir=cache)
+        t_build = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        s2 = GeodesicSolver.cached(V, F, cache_dir=cache)
+        t_load = time.perf_counter() - t0
+    s.knn(tri, bary, k=10)  # warm-up: imports, component labels
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        res = s2.knn(tri, bary, k=10)
+        times.append(time.perf_counter() - t0)
+    t_knn = float(np.median(times))
+    # accuracy: exact great-circle arcs to the chosen controllers
+    R = np.linalg.norm(V, axis=1).mean()
+    P = surface_points(V, F, tri, bary)
+    U = V / np.linalg.norm(V, axis=1, keepdims=True)
+    Pu = P / np.linalg.norm(P, axis=1, keepdims=True)
+    ex = R * np.arccos(np.clip(np.einsum("vd,vkd->vk", U, Pu[res.index]), -1, 1))
+    ok = ex > 1e-3 * R
+    rel = (res.dist[ok] - ex[ok]) / ex[ok]
+    near = (ex[:, 0] < 0.1 * R)[:, None] & ok  # vertices among the controllers
+    rel_near = (res.dist[near] - ex[near]) / ex[near]
+    # exact k-nearest labels
+    sample = np.random.default_rng(2).choice(len(V), min(2000, len(V)), replace=False)
+    A = R * np.arccos(np.clip(U[sample] @ Pu.T, -1, 1))
+    exact_knn = np.argsort(A, 1)[:, :10]
+    agree = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(exact_knn, res.index[sample])])
+    print(f"  V={len(V):,} F={len(F):,} K={K}: graph build {t_build:.2f} s (cached load {t_load:.3f} s), "
+          f"k=10 weights {t_knn:.3f} s (median of 3)")
+    print(f"    cold total (build + weights) {t_build + t_knn:.2f} s; with the graph cached {t_load + t_knn:.2f} s")
+    print(f"    geodesic error vs exact arcs: median {100 * np.median(rel):.2f}% (vertices among the "
+          f"controllers {100 * np.median(rel_near):.2f}%), p95 {100 * np.percentile(rel, 95):.2f}%; "
+          f"k-NN label agreement {100 * agree:.1f}%")
+    if authors:
+        import potpourri3d as pp3d
+
+        t0 = time.perf_counter()
+        hs = pp3d.MeshHeatMethodDistanceSolver(V, F)
+        t_setup = time.perf_counter() - t0
+        n = 200
+        verts = np.random.default_rng(3).choice(len(V), n, replace=False)
+        t0 = time.perf_counter()
+        for v in verts:
+            hs.compute_distance(int(v))
+        per = (time.perf_counter() - t0) / n
+        print(f"    authors' approach (one heat solve per vertex, potpourri3d): setup {t_setup:.2f} s + "
+              f"{per * 1e3:.1f} ms/vertex, timed on {n} vertices, extrapolated to all {len(V):,}: "
+              f"{t_setup + per * len(V):.0f} s; at 100k vertices (x{100000 / len(V):.0f} vertices, "
+              f"each solve ~x{100000 / len(V):.0f} longer) ~{per * (100000 / len(V)) * 100000 / 3600:.1f} h")
+
+
+def bench_deform(V, F, K, frames: int):
+    from vfa.geometry.camera import frame_mesh, pixel_to_grid
+    from vfa.geometry.mesh import Mesh
+    from vfa.retarget.controllers import Controllers
+    from vfa.retarget.retarget import MeshRetargeter
+    from vfa.geometry.geodesic import surface_points
+
+    mesh = Mesh.from_arrays(V, F)
+    cam = frame_mesh(mesh.vertices, 256, 256, front=(0, 0, 1))
+    tri, bary = controllers_on(mesh.vertices, mesh.faces, K)
+    pts = surface_points(mesh.vertices, mesh.faces, tri, bary)
+    ctrl = Controllers(tri, bary, pts, np.arange(K))
+    t0 = time.perf_counter()
+    rts = {m: MeshRetargeter(mesh, cam, controllers=ctrl, blend_mode=m, cache_dir=None)
+           for m in ("translation", "rigid")}
+    t_build = time.perf_counter() - t0
+    depth = rts["translation"].rest_depth
+    v, u = np.mgrid[0:256, 0:256].astype(np.float64)
+    out = {}
+    for mode, rt in rts.items():
+        ts = []
+        for f in range(frames):
+            a = 2.0 * np.sin(f / 5)
+            src = np.stack([u + a * np.sin(v / 40), v + a * np.cos(u / 50)], -1)
+            flow = pixel_to_grid(src, 256, 256).astype(np.float32)
+            t0 = time.perf_counter()
+            rt.deform(flow, depth)
+            ts.append(time.perf_counter() - t0)
+        out[mode] = ts
+        tr = rt.track(flow, depth)
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        rts["translation"].track(flow, depth)
+    t_track = (time.perf_counter() - t0) / frames
+    print(f"  per-frame deform at 256x256, V={mesh.n_vertices:,}, K={K} (built both retargeters in {t_build:.1f} s): "
+          f"translation {1e3 * np.median(out['translation']):.1f} ms (p90 {1e3 * np.percentile(out['translation'], 90):.1f}), "
+          f"rigid {1e3 * np.median(out['rigid']):.1f} ms; of which tracking {1e3 * t_track:.2f} ms; "
+          f"{int(tr.valid.sum())}/{K} controllers tracked")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sizes", type=int, nargs="+", default=[10000, 100000])
+    p.add_argument("--controllers", type=int, default=478)
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--no-authors", action="store_true", help="skip the per-vertex heat baseline")
+    a = p.parse_args(argv)
+    import os
+
+    print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (timings scale with it)")
+    print("weights (geodesic k=10):")
+    for n in a.sizes:
+        V, F = cap_mesh(n)
+        bench_weights(V, F, a.controllers, authors=(not a.no_authors and n <= 20000))
+    print("per-frame deform:")
+    V, F = cap_mesh(max(a.sizes))
+    bench_deform(V, F, a.controllers, a.frames)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+"""Rebuild the demo's bundled data in ``src/vfa/assets/demo/`` from the synthetic world.
+
+    python scripts/make_demo_assets.py [--frames 60] [--seed 0]
+
+- ``avatar.obj`` (+ ``.mtl``, ``.png``): the stylised non-human head (exaggerated proportions,
+  non-skin texture), an avatar of its own topology, never seen in training.
+- ``driving/``: one RGBD clip in the dataset layout of a *held-out* (test split) identity of
+  world seed ``--seed``, the seed the default checkpoint was trained with, so the performer is
+  not a training identity either.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "src/vfa/assets/demo"))
+    args = ap.parse_args()
+
+    from vfa.data.synthetic.avatars import make_avatar
+    from vfa.data.synthetic.clips import synthesize
+    from vfa.export.obj import write_obj
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    head = make_avatar("stylised", seed=args.seed).head
+    write_obj(out / "avatar.obj", head.vertices(), head.faces, head.corner_uv, head.texture)
+    driving = out / "driving"
+    if driving.exists():
+        shutil.rmtree(driving)
+    synthesize(driving, people=1, clips_per_person=1, frames=args.frames, size=256, seed=args.seed,
+               test_people=1)
+    for gt in driving.glob("*/*/gt"):  # ground truth is for evaluation; the demo needs none
+        shutil.rmtree(gt)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,597 @@
+"""Geodesic k-nearest controllers on a triangle mesh, in about a second for 100k vertices.
+
+The paper weights each vertex by its 10 nearest controllers in *geodesic* distance, so that the
+upper lip is not driven by the lower lip across the mouth gap. The authors ran one heat-method
+solve per vertex (hours at 100k vertices). Here :class:`GeodesicSolver` is built once per mesh and
+answers "the ``k`` nearest sources of every vertex, with distances" for hundreds of sources at once.
+
+Method (chosen by measurement, see ``benchmarks/bench_retarget.py``):
+
+* A graph whose edges are surface paths: the mesh edges, plus for every pair of adjacent
+  triangles the straight line between their two far corners in the unfolded pair ("2-strip"),
+  plus the same across strips of three and four triangles unfolded into one plane ("3-" and
+  "4-strip"), each kept only when the unfolded segment crosses every shared edge (so it lies on
+  the surface). Every edge length is the length of a real path on the surface, so graph
+  distances are upper bounds of the geodesic distance and never cut across a gap (lips, eyelids,
+  nostrils). The extra edges raise the number of directions a shortest path can take from 6 to
+  about 24 per vertex, which cuts the metrication error of plain edge Dijkstra (~10% median on a
+  regular icosphere) to ~1% (measured: ``tests/test_geodesic.py``, ``benchmarks/bench_retarget.py``).
+  On a perfectly regular mesh 3-strips add nothing (their segment runs through a vertex), hence 4.
+* Sources are surface points (triangle + barycentrics), joined to their triangle's corners and,
+  unfolded, to the far corners of the three adjacent triangles by straight surface segments.
+* One C Dijkstra (``scipy.sparse.csgraph``) per source, truncated at a radius ``limit`` that
+  covers the ``k`` nearest sources of the vertices among the controllers; sources are processed
+  in chunks (memory ``chunk x V``), the reached (vertex, source, distance) triples are sorted
+  once and the ``k`` best kept per vertex. The radius is doubled until every connected
+  component holding sources has at least one vertex with all the sources it can have.
+* Vertices with fewer than ``k`` sources inside the radius (the back of a head, far from every
+  landmark) take the missing ones through their nearest fully-labelled vertex ``u``:
+  ``d(v, s) ~= d(v, u) + d(u, s)`` (an upper bound, exact when the path passes through ``u``).
+* Components (separate eyeballs, teeth, ...) that hold no source are bound to the ``k`` nearest
+  sources by Euclidean distance (``KNNResult.euclidean_fallback``): they have no surface path to any
+  controller, and Euclidean proximity makes an eyeball follow its eyelids and teeth the lips.
+  Components that hold fewer than ``k`` sources keep the ones they hold (the rest of the row is
+  padded with index -1, distance inf).
+
+Distances are in mesh units, float64.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "GeodesicSolver",
+    "KNNResult",
+    "knn_geodesic",
+    "knn_euclidean",
+    "surface_points",
+    "mesh_hash",
+    "default_cache_dir",
+]
+
+
+@dataclass
+class KNNResult:
+    """The ``k`` nearest sources of each vertex.
+
+    index ``(V, k) int64`` (-1 = no source, then ``dist`` is inf); dist ``(V, k) float64``
+    sorted ascending per row; ``method``: 'geodesic' or 'euclidean' per vertex is recorded in
+    ``euclidean_fallback (V,) bool`` (True where a vertex's component held no source).
+    """
+
+    index: np.ndarray
+    dist: np.ndarray
+    euclidean_fallback: np.ndarray
+
+    def save(self, path) -> None:
+        from vfa.errors import atomic_path
+
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, index=self.index, dist=self.dist, euclidean_fallback=self.euclidean_fallback)
+
+    @classmethod
+    def load(cls, path) -> "KNNResult":
+        with np.load(path) as z:
+            return cls(z["index"], z["dist"], z["euclidean_fallback"])
+
+
+# ---------------------------------------------------------------------- hashing / cache
+def mesh_hash(vertices: np.ndarray, faces: np.ndarray, *extra) -> str:
+    """Content hash (sha1 hex) of a mesh (and any extra arrays/values)."""
+    h = hashlib.sha1()
+    for a in (vertices, faces) + extra:
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    """``$VFA_CACHE_DIR`` or ``~/.cache/vfa`` (``$XDG_CACHE_HOME/vfa``)."""
+    if os.environ.get("VFA_CACHE_DIR"):
+        return Path(os.environ["VFA_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "vfa"
+
+
+# ---------------------------------------------------------------------- graph construction
+def _unfold(X, Y, lx, ly, Z):
+    """2D position of a point at distances ``lx`` from X and ``ly`` from Y (2D, (N,2) each) on the
+    opposite side of line XY from Z."""
+    e = Y - X
+    L = np.linalg.norm(e, axis=1)
+    L = np.maximum(L, 1e-300)
+    a = (lx**2 - ly**2 + L**2) / (2 * L)
+    h = np.sqrt(np.maximum(lx**2 - a**2, 0.0))
+    eu = e / L[:, None]
+    n = np.stack([-eu[:, 1], eu[:, 0]], axis=1)
+    side = np.sign(((Z - X) * n).sum(1))
+    side[side == 0] = 1
+    return X + a[:, None] * eu - (side * h)[:, None] * n
+
+
+def _cross2(a, b):
+    return a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+
+
+def _segments_cross(P, Q, A, B, tol=1e-12):
+    """Whether segment PQ crosses segment AB (strictly inside AB, 2D, vectorised)."""
+    d = Q - P
+    e = B - A
+    den = _cross2(d, e)
+    ok = np.abs(den) > tol * (np.linalg.norm(d, axis=1) * np.linalg.norm(e, axis=1) + 1e-300)
+    den = np.where(ok, den, 1.0)
+    s = _cross2(A - P, e) / den  # along PQ
+    r = _cross2(A - P, d) / den  # along AB
+    return ok & (s > 0) & (s < 1) & (r > 1e-9) & (r < 1 - 1e-9)
+
+
+def _face_neighbours(faces: np.ndarray):
+    """For each face f and corner k: the face across the edge opposite corner k and its far
+    vertex (-1 where the edge is a boundary or non-manifold). Returns ``nb, far`` ``(F,3)``."""
+    F = len(faces)
+    a = faces[:, [1, 2, 0]]
+    b = faces[:, [2, 0, 1]]
+    lo = np.minimum(a, b).ravel()
+    hi = np.maximum(a, b).ravel()
+    key = lo * (int(faces.max()) + 1) + hi
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    nb = np.full(3 * F, -1, dtype=np.int64)
+    same = ks[1:] == ks[:-1]
+    # manifold pairs: exactly two entries with the same key
+    first = np.nonzero(same)[0]
+    single_pair = np.ones(len(first), dtype=bool)
+    if len(first):
+        before = np.r_[False, same][first]  # key also equal to the previous one -> >2 faces
+        after = np.r_[same, False][first + 1]
+        single_pair = ~before & ~after
+    i0 = order[first[single_pair]]
+    i1 = order[first[single_pair] + 1]
+    nb[i0] = i1 // 3
+    nb[i1] = i0 // 3
+    nb = nb.reshape(F, 3)
+    # far vertex of the neighbour: the corner of nb not on the shared edge
+    far = np.full((F, 3), -1, dtype=np.int64)
+    has = nb >= 0
+    fi, ki = np.nonzero(has)
+    nf = faces[nb[fi, ki]]
+    shared = faces[fi, :]
+    ea, eb = shared[np.arange(len(fi)), (ki + 1) % 3], shared[np.arange(len(fi)), (ki + 2) % 3]
+    not_shared = (nf != ea[:, None]) & (nf != eb[:, None])
+    far[fi, ki] = nf[np.arange(len(fi)), np.argmax(not_shared, axis=1)]
+    return nb, far
+
+
+def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4):
+    """Symmetric edge list ``(i, j, w)`` of surface paths (see module docstring).
+
+    ``strips``: 1 = mesh edges only, 2 = + unfolded adjacent-triangle pairs, 3 = + unfolded
+    strips of three triangles, 4 = + strips of four. Also returns the per-face layout
+    ``(nb, far, P2, U)`` (neighbour face and far vertex across each edge, 2D corners, unfolded far
+    vertices) used to join sources to their surroundings, or None for ``strips=1``.
+    """
+    V = np.asarray(vertices, dtype=np.float64)
+    Fc = np.asarray(faces, dtype=np.int64)
+    layout = None
+    I = [Fc[:, [0, 1, 2]].ravel()]
+    J = [Fc[:, [1, 2, 0]].ravel()]
+    W = [np.linalg.norm(V[I[0]] - V[J[0]], axis=1)]
+    if strips >= 2:
+        nb, far = _face_neighbours(Fc)
+        T = V[Fc]  # (F,3,3)
+        # 2D layout of every triangle: corner 0 at origin, corner 1 on +x
+        e01 = T[:, 1] - T[:, 0]
+        l01 = np.linalg.norm(e01, axis=1)
+        ex = e01 / np.maximum(l01, 1e-300)[:, None]
+        e02 = T[:, 2] - T[:, 0]
+        cx = (e02 * ex).sum(1)
+        cy = np.linalg.norm(e02 - cx[:, None] * ex, axis=1)
+        P2 = np.zeros((len(Fc), 3, 2))
+        P2[:, 1, 0] = l01
+        P2[:, 2, 0] = cx
+        P2[:, 2, 1] = cy
+        # unfolded far vertex across each edge k (edge opposite corner k)
+        U = np.full((len(Fc), 3, 2), np.nan)
+        for k in range(3):
+            f = np.nonzero(nb[:, k] >= 0)[0]
+            a, b = (k + 1) % 3, (k + 2) % 3
+            p = far[f, k]
+            la = np.linalg.norm(V[p] - T[f, a], axis=1)
+            lb = np.linalg.norm(V[p] - T[f, b], axis=1)
+            U[f, k] = _unfold(P2[f, a], P2[f, b], la, lb, P2[f, k])
+            # 2-strip: corner k to the far vertex across edge k (each pair seen from both faces)
+            ok = _segments_cross(P2[f, k], U[f, k], P2[f, a], P2[f, b])
+            fo = f[ok]
+            I.append(Fc[fo, k])
+            J.append(far[fo, k])
+            W.append(np.linalg.norm(U[fo, k] - P2[fo, k], axis=1))
+        layout = (nb, far, P2, U)
+        if strips >= 3:
+            # 3-strip: far vertex across edge k1 to far vertex across edge k2; the two edges meet
+            # at the corner k3 (the third one), the segment must cross both edges.
+            for k1, k2 in ((0, 1), (1, 2), (2, 0)):
+                k3 = 3 - k1 - k2
+                f = np.nonzero((nb[:, k1] >= 0) & (nb[:, k2] >= 0))[0]
+                P, Q = U[f, k1], U[f, k2]
+                # edge k1 joins corners k2,k3; edge k2 joins corners k1,k3
+                ok = _segments_cross(P, Q, P2[f, k2], P2[f, k3]) & _segments_cross(
+                    P, Q, P2[f, k1], P2[f, k3]
+                )
+                fo = f[ok]
+                I.append(far[fo, k1])
+                J.append(far[fo, k2])
+                W.append(np.linalg.norm(U[fo, k1] - U[fo, k2], axis=1))
+        if strips >= 4:
+            # 4-strip t0-t1-t2-t3 around the middle edge k of t1 (shared with t2 = nb[t1, k]),
+            # each middle edge once (t1 < t2): far vertex of t0 to far vertex of t3, all unfolded
+            # into t1's frame; the segment must cross the three shared edges.
+            for k in range(3):
+                a, b = (k + 1) % 3, (k + 2) % 3
+                f = np.nonzero((nb[:, k] > np.arange(len(Fc))))[0]
+                t2 = nb[f, k]
+                Q = U[f, k]  # t2's far vertex in t1's frame
+                q = far[f, k]
+                for keep_c, other_c in ((a, b), (b, a)):
+                    # t3 across t2's edge (vertex keep_c of t1, q): opposite, in t2, to the vertex
+                    # Fc[t1, other_c]
+                    kk = np.argmax(Fc[t2] == Fc[f, other_c][:, None], axis=1)
+                    t3 = nb[t2, kk]
+                    r = far[t2, kk]
+                    g = t3 >= 0
+                    fg, rg, Qg = f[g], r[g], Q[g]
+                    lk = np.linalg.norm(V[rg] - V[Fc[fg, keep_c]], axis=1)
+                    lq = np.linalg.norm(V[rg] - V[q[g]], axis=1)
+                    Rg = _unfold(P2[fg, keep_c], Qg, lk, lq, P2[fg, other_c])
+                    cross_mid = _segments_cross  # alias for brevity
+                    for k0 in (a, b):  # t0 across t1's edge opposite corner k0 (joins k and the other)
+                        c_other = b if k0 == a else a
+                        h = nb[fg, k0] >= 0
+                        P = U[fg, k0]
+                        ok = (
+                            h
+                            & cross_mid(P, Rg, P2[fg, k], P2[fg, c_other])
+                            & cross_mid(P, Rg, P2[fg, a], P2[fg, b])
+                            & cross_mid(P, Rg, P2[fg, keep_c], Qg)
+                        )
+                        I.append(far[fg[ok], k0])
+                        J.append(rg[ok])
+                        W.append(np.linalg.norm(P[ok] - Rg[ok], axis=1))
+    I = np.concatenate(I)
+    J = np.concatenate(J)
+    W = np.concatenate(W)
+    keep = I != J
+    I, J, W = I[keep], J[keep], W[keep]
+    lo, hi = np.minimum(I, J), np.maximum(I, J)
+    return lo, hi, W, layout
+
+
+def surface_points(vertices: np.ndarray, faces: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Points on triangles: ``tri (K,)``, ``bary (K,3)`` -> ``(K,3)``."""
+    return np.einsum("kc,kcd->kd", np.asarray(bary, dtype=np.float64), vertices[faces[tri]])
+
+
+# ---------------------------------------------------------------------- solver
+class GeodesicSolver:
+    """Geodesic ``k``-nearest-source queries on one mesh; build once per avatar.
+
+    Args:
+        vertices: ``(V, 3)`` float.
+        faces: ``(F, 3)`` int.
+        strips: graph richness (1 to 4; 4 = default, see the module docstring).
+
+    The graph (``O(F)`` edges) is built in the constructor; :meth:`knn` then costs one truncated
+    Dijkstra per source.
+    """
+
+    def __init__(self, vertices, faces, strips: int = 4):
+        V = np.asarray(vertices, dtype=np.float64)
+        F = np.asarray(faces, dtype=np.int64)
+        if V.ndim != 2 or V.shape[1] != 3:
+            raise ValueError(f"vertices should be a (V, 3) array, got shape {V.shape}")
+        if F.ndim != 2 or F.shape[1] != 3 or (F.size and (F.min() < 0 or F.max() >= len(V))):
+            raise ValueError(f"faces should be an (F, 3) array of indices into {len(V)} vertices")
+        if strips not in (1, 2, 3, 4):
+            raise ValueError(f"strips must be 1, 2, 3 or 4, got {strips}")
+        self.vertices, self.faces, self.strips = V, F, strips
+        self.n = len(V)
+        lo, hi, w, self._layout = build_surface_graph(V, F, strips)
+        # dedupe (min length per vertex pair); csgraph treats 0 as "no edge": floor tiny lengths
+        key = lo * self.n + hi
+        order = np.lexsort((w, key))
+        key, w = key[order], w[order]
+        first = np.r_[True, key[1:] != key[:-1]]
+        key, w = key[first], np.maximum(w[first], 1e-12 * max(self._scale(), 1e-300))
+        self._i, self._j, self._w = key // self.n, key % self.n, w
+        self.n_edges = len(w)
+        self._vgraph = None
+        self._labels = None
+
+    # ------------------------------------------------------------------ disk cache
+    _ARRAYS = ("_i", "_j", "_w")
+    _LAYOUT = ("nb", "far", "P2", "U")
+
+    @classmethod
+    def cached(cls, vertices, faces, strips: int = 4, cache_dir=True) -> "GeodesicSolver":
+        """Build or load the solver for this mesh content from ``cache_dir`` (``True`` =
+        :func:`default_cache_dir`, None/False = no cache). A corrupt entry is rebuilt."""
+        if cache_dir is None or cache_dir is False:
+            return cls(vertices, faces, strips=strips)
+        V = np.asarray(vertices, dtype=np.float64)
+        F = np.asarray(faces, dtype=np.int64)
+        cdir = default_cache_dir() if cache_dir is True else Path(cache_dir)
+        path = cdir / "geodesic" / f"graph-{mesh_hash(V, F, np.array([strips]))}.npz"
+        if path.exists():
+            try:
+                with np.load(path) as z:
+                    self = cls.__new__(cls)
+                    self.vertices, self.faces, self.strips, self.n = V, F, strips, len(V)
+                    for name in cls._ARRAYS:
+                        setattr(self, name, z[name])
+                    self._layout = tuple(z[n] for n in cls._LAYOUT) if "nb" in z else None
+                    self.n_edges = len(self._w)
+                    self._vgraph = None
+                    self._labels = None
+                    self.loaded_from_cache = True
+                    return self
+            except Exception:  # unreadable entry: rebuild below
+                pass
+        self = cls(V, F, strips=strips)
+        from vfa.errors import atomic_path
+
+        arrays = {name: getattr(self, name) for name in cls._ARRAYS}
+        if self._layout is not None:
+            arrays.update(dict(zip(cls._LAYOUT, self._layout)))
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+        self.loaded_from_cache = False
+        return self
+
+    def _scale(self) -> float:
+        return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0))) if self.n else 1.0
+
+    def _graph(self, tri: np.ndarray, bary: np.ndarray):
+        """CSR graph with one extra node per source, with out-edges only (a source emits; no
+        path passes through it), to its triangle's corners and the unfolded far corners of the
+        adjacent triangles. The vertex rows are the cached surface graph's, unchanged."""
+        from scipy.sparse import csr_matrix
+
+        S = len(tri)
+        pts = surface_points(self.vertices, self.faces, tri, bary)
+        corners = self.faces[tri]  # (S,3)
+        sn = np.arange(self.n, self.n + S)
+        nodes = [corners.ravel()]
+        snode = [np.repeat(sn, 3)]
+        sw = [np.linalg.norm(self.vertices[corners] - pts[:, None, :], axis=2).ravel()]
+        if self._layout is not None:
+            # straight segments from the source to the far vertices of the adjacent triangles,
+            # unfolded, where they cross the shared edge (as the 2-strip graph edges)
+            nb, far, P2, U = self._layout
+            p2 = np.einsum("sc,scd->sd", bary, P2[tri])
+            for k in range(3):
+                a, b = (k + 1) % 3, (k + 2) % 3
+                ok = (nb[tri, k] >= 0) & _segments_cross(p2, U[tri, k], P2[tri, a], P2[tri, b])
+                nodes.append(far[tri[ok], k])
+                snode.append(sn[ok])
+                sw.append(np.linalg.norm(U[tri[ok], k] - p2[ok], axis=1))
+        nodes, snode = np.concatenate(nodes), np.concatenate(snode)
+        sw = np.maximum(np.concatenate(sw), 1e-12 * max(self._scale(), 1e-300))
+        # one entry per (source, vertex), the shortest, rows in order
+        o = np.lexsort((sw, nodes, snode))
+        snode, nodes, sw = snode[o], nodes[o], sw[o]
+        first = np.r_[True, (snode[1:] != snode[:-1]) | (nodes[1:] != nodes[:-1])]
+        snode, nodes, sw = snode[first], nodes[first], sw[first]
+        base = self._vertex_graph()
+        N = self.n + S
+        counts = np.bincount(snode - self.n, minlength=S)
+        indptr = np.concatenate([base.indptr, base.indptr[-1] + np.cumsum(counts)])
+        G = csr_matrix((np.concatenate([base.data, sw]), np.concatenate([base.indices, nodes]), indptr),
+                       shape=(N, N))
+        return G, pts
+
+    def distance(self, tri, bary) -> np.ndarray:
+        """Distances from one surface point (``tri`` int, ``bary (3,)``) to every vertex ``(V,)``
+        (inf on other components)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        G, _ = self._graph(np.array([tri]), np.asarray(bary, dtype=np.float64).reshape(1, 3))
+        return dijkstra(G, directed=True, indices=self.n)[: self.n]
+
+    def knn(self, tri, bary, k: int = 10, limit: float | None = None, chunk: int = 64,
+            limit_factor: float = 2.0) -> KNNResult:
+        """The ``k`` nearest sources of every vertex by geodesic distance.
+
+        Args:
+            tri: ``(K,)`` triangle of each source; bary: ``(K,3)`` its barycentrics.
+            k: neighbours per vertex.
+            limit: Dijkstra radius (mesh units). Default: ``limit_factor`` x the median over
+                sources of the Euclidean distance to their ``k``-th nearest other source, which covers the ``k``
+                nearest sources of vertices among the sources; vertices beyond it are completed
+                through their nearest complete vertex (module docstring).
+            chunk: sources per Dijkstra call (memory ``chunk x V`` float64).
+
+        Returns a :class:`KNNResult`. Vertices of components without any source get the ``k``
+        nearest sources by Euclidean distance (``euclidean_fallback`` True).
+        """
+        from scipy.sparse.csgraph import dijkstra
+        from scipy.spatial import cKDTree
+
+        tri = np.asarray(tri, dtype=np.int64).reshape(-1)
+        bary = np.asarray(bary, dtype=np.float64).reshape(-1, 3)
+        S = len(tri)
+        if S == 0:
+            raise ValueError("knn needs at least one source")
+        if len(bary) != S:
+            raise ValueError(f"tri {tri.shape} and bary {bary.shape} disagree")
+        if tri.min() < 0 or tri.max() >= len(self.faces):
+            raise ValueError("source triangle index out of range")
+        if not np.all(np.isfinite(bary)):
+            raise ValueError("source barycentrics must be finite")
+        k_eff = min(k, S)
+        G, pts = self._graph(tri, bary)
+        Vn = self.n
+        if limit is None:
+            if S > 1:
+                dd, _ = cKDTree(pts).query(pts, k=min(k_eff + 1, S))
+                limit = limit_factor * float(np.median(dd.reshape(S, -1)[:, -1]))
+            else:
+                limit = np.inf
+            limit = limit if limit > 0 else np.inf
+        # sources each vertex can reach: those on its connected component (at most k_eff)
+        labels = self.component_labels
+        n_src = np.bincount(labels[self.faces[tri, 0]], minlength=labels.max() + 1)
+        need = np.minimum(n_src[labels], k_eff)
+        while True:
+            best_d, best_i = self._truncated_pass(G, S, k_eff, limit, chunk)
+            found = np.isfinite(best_d).sum(axis=1)
+            complete = (found >= need) & (need > 0)
+            # every component with sources needs a complete vertex to complete the others from
+            comp_ok = np.bincount(labels[complete], minlength=len(n_src)) > 0
+            if np.all(comp_ok | (n_src == 0)) or not np.isfinite(limit):
+                break
+            limit = 2 * limit if limit < 0.5 * self._scale() else np.inf
+        self.last_limit = limit
+        # vertices with fewer sources than they can reach within the radius: complete them
+        # through the nearest complete vertex of the same component
+        if ((~complete) & (need > 0)).any():
+            best_d, best_i = self._complete_far(G, best_d, best_i, complete)
+        best_i = np.where(np.isfinite(best_d), best_i, -1)
+        # components without any source: Euclidean
+        fallback = ~np.isfinite(best_d[:, 0])
+        if fallback.any():
+            de, ie = cKDTree(pts).query(self.vertices[fallback], k=k_eff)
+            best_d[fallback] = de.reshape(-1, k_eff)
+            best_i[fallback] = ie.reshape(-1, k_eff)
+        if k_eff < k:
+            best_d = np.pad(best_d, ((0, 0), (0, k - k_eff)), constant_values=np.inf)
+            best_i = np.pad(best_i, ((0, 0), (0, k - k_eff)), constant_values=-1)
+        return KNNResult(best_i, best_d, fallback)
+
+    @property
+    def component_labels(self) -> np.ndarray:
+        """``(V,)`` connected component of each vertex (of the surface graph)."""
+        if getattr(self, "_labels", None) is None:
+            from scipy.sparse.csgraph import connected_components
+
+            self._labels = connected_components(self._vertex_graph(), directed=False)[1]
+        return self._labels
+
+    def _vertex_graph(self):
+        if self._vgraph is None:
+            from scipy.sparse import csr_matrix
+
+            n = self.n
+            self._vgraph = csr_matrix(
+                (np.r_[self._w, self._w], (np.r_[self._i, self._j], np.r_[self._j, self._i])), shape=(n, n)
+            )
+        return self._vgraph
+
+    def _truncated_pass(self, G, S, k_eff, limit, chunk):
+        """Dijkstra from every source node truncated at ``limit``; the ``k_eff`` nearest found
+        per vertex as ``(V, k_eff)`` distance (inf = not found) and index arrays."""
+        from scipy.sparse.csgraph import dijkstra
+
+        Vn = self.n
+        vs, ss, ds = [], [], []
+        for c0 in range(0, S, chunk):
+            idx = np.arange(c0, min(S, c0 + chunk))
+            D = dijkstra(G, directed=True, indices=Vn + idx, limit=limit)[:, :Vn]  # (c, V)
+            r, v = np.nonzero(D < np.inf)
+            vs.append(v)
+            ss.append(idx[r])
+            ds.append(D[r, v])
+        v = np.concatenate(vs)
+        s_ = np.concatenate(ss)
+        d = np.concatenate(ds)
+        # one sort by (vertex, distance): the fractional part orders distances within a vertex
+        # (measured faster than an integer sort plus a per-row partition)
+        span = float(d.max()) * 1.000001 + 1e-300 if len(d) else 1.0
+        order = np.argsort(v + d / span, kind="stable")
+        v, s_, d = v[order], s_[order], d[order]
+        starts = np.searchsorted(v, np.arange(Vn))
+        rank = np.arange(len(v)) - starts[v]
+        keep = rank < k_eff
+        best_d = np.full((Vn, k_eff), np.inf)
+        best_i = np.full((Vn, k_eff), -1, dtype=np.int64)
+        best_d[v[keep], rank[keep]] = d[keep]
+        best_i[v[keep], rank[keep]] = s_[keep]
+        return best_d, best_i
+
+    def _complete_far(self, G, best_d, best_i, complete):
+        """Fill missing labels of incomplete vertices: ``d(v,s) = d(v,u) + d(u,s)`` with ``u`` the
+        nearest complete vertex (one multi-source Dijkstra)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        Vn, k = best_d.shape
+        Gv = self._vertex_graph()
+        seeds = np.nonzero(complete)[0]
+        dvu, _, src = dijkstra(Gv, directed=True, indices=seeds, min_only=True, return_predecessors=True)
+        inc = np.nonzero(~complete & (src >= 0))[0]
+        if len(inc) == 0:
+            return best_d, best_i
+        u = src[inc]
+        via_d = dvu[inc, None] + best_d[u]  # (n,k)
+        via_i = best_i[u]
+        own_d, own_i = best_d[inc], best_i[inc]
+        cand_d = np.concatenate([own_d, via_d], axis=1)
+        cand_i = np.concatenate([own_i, via_i], axis=1)
+        # a source found directly and through u: keep the smaller (the direct one is exact-ish)
+        o = np.argsort(cand_d, axis=1, kind="stable")
+        cand_d = np.take_along_axis(cand_d, o, axis=1)
+        cand_i = np.take_along_axis(cand_i, o, axis=1)
+        # mark later duplicates of a source id in the row
+        dup = np.zeros_like(cand_i, dtype=bool)
+        for j in range(1, cand_i.shape[1]):
+            dup[:, j] = ((cand_i[:, :j] == cand_i[:, j : j + 1]) & (cand_i[:, j : j + 1] >= 0)).any(axis=1)
+        cand_d = np.where(dup | (cand_i < 0), np.inf, cand_d)
+        o = np.argsort(cand_d, axis=1, kind="stable")[:, :k]
+        best_d = best_d.copy()
+        best_i = best_i.copy()
+        best_d[inc] = np.take_along_axis(cand_d, o, axis=1)
+        best_i[inc] = np.take_along_axis(cand_i, o, axis=1)
+        return best_d, best_i
+
+
+# ---------------------------------------------------------------------- one-off functions
+def knn_geodesic(vertices, faces, tri, bary, k: int = 10, strips: int = 4, cache_dir=None) -> KNNResult:
+    """One-off :meth:`GeodesicSolver.knn`; cached on disk by content of (mesh, sources, k) when
+    ``cache_dir`` is given (``True`` = :func:`default_cache_dir`)."""
+    path = None
+    if cache_dir is not None and cache_dir is not False:
+        cdir = default_cache_dir() if cache_dir is True else Path(cache_dir)
+        key = mesh_hash(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
+                        np.asarray(tri, np.int64), np.asarray(bary, np.float64), np.array([k, strips]))
+        path = cdir / "geodesic" / f"{key}.npz"
+        if path.exists():
+            try:
+                return KNNResult.load(path)
+            except Exception:  # a corrupt cache entry is recomputed
+                pass
+    res = GeodesicSolver.cached(vertices, faces, strips=strips, cache_dir=cache_dir).knn(tri, bary, k=k)
+    if path is not None:
+        res.save(path)
+    return res
+
+
+def knn_euclidean(vertices, points, k: int = 10) -> KNNResult:
+    """The ``k`` nearest ``points (K,3)`` of every vertex by Euclidean distance (paper ablation)."""
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, dtype=np.float64)
+    P = np.asarray(points, dtype=np.float64)
+    k_eff = min(k, len(P))
+    d, i = cKDTree(P).query(V, k=k_eff)
+    d, i = d.reshape(len(V), k_eff), i.reshape(len(V), k_eff).astype(np.int64)
+    if k_eff < k:
+        d = np.pad(d, ((0, 0), (0, k - k_eff)), constant_values=np.inf)
+        i = np.pad(i, ((0, 0), (0, k - k_eff)), constant_values=-1)
+    return KNNResult(i, d, np.zeros(len(V), dtype=bool))

@@ -1,0 +1,248 @@
+"""MeshRetargeter: animated RGBD frame + backward flow -> deformed avatar (paper Sec. 3.2).
+
+Built once per avatar from ``(mesh, camera)``: controllers (MediaPipe on a render, or given),
+their ``k`` nearest-controller weights (geodesic by default, Euclidean for the paper's ablation)
+and rest pixels. Per frame, :meth:`MeshRetargeter.deform` tracks the controllers through the flow,
+reads the animated depth, unprojects with ``P^-1``, drops the controllers that cannot be tracked
+(weights renormalised for the frame) and blends their translations onto the vertices.
+
+Example::
+
+    rt = MeshRetargeter(mesh, camera)                    # once per avatar
+    for flow, depth in frames:                           # flow (H,W,2) grid coords, depth (H,W) m
+        verts = rt.deform(flow, depth)                   # (V_src, 3) float32, user's vertex order
+    print(rt.stats)
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from vfa.errors import InputError
+from vfa.geometry.geodesic import GeodesicSolver, knn_euclidean
+from vfa.geometry.skinning import SkinWeights, blend, kabsch_rotations
+from vfa.retarget.controllers import Controllers, find_controllers
+from vfa.retarget.track import REASONS, track_controllers
+
+__all__ = ["MeshRetargeter", "to_numpy_frame"]
+
+
+def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:
+    """A numpy view of one frame (float64, or its own float dtype with ``keep_dtype``): accepts
+    torch or numpy, drops leading singleton axes (``(1,H,W,2)``, ``(1,1,H,W)``); trailing dims are
+    checked by the caller."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    a = np.asarray(x)
+    if not np.issubdtype(a.dtype, np.number):
+        raise InputError(f"{name} must be a numeric array, got dtype {a.dtype}")
+    while a.ndim > 2 + len(trailing) and a.shape[0] == 1:
+        a = a[0]
+    if keep_dtype and np.issubdtype(a.dtype, np.floating):
+        return a
+    return a.astype(np.float64, copy=False)
+
+
+class MeshRetargeter:
+    """Deform one avatar from (backward flow, animated depth) frames.
+
+    Args:
+        mesh: :class:`vfa.geometry.mesh.Mesh` (cleaned; output is in its user's vertex order).
+        camera: :class:`vfa.geometry.camera.Camera` of the source render the flow refers to.
+        controllers: :class:`Controllers` to use; default: :func:`find_controllers` on a render.
+        weights: 'geodesic' (paper) or 'euclidean' (ablation).
+        k: controllers per vertex (paper: 10).
+        eps_rel: ``eps`` of ``1/(d^2+eps)`` as ``(eps_rel * mesh size)^2``.
+        depth_norm: a :class:`vfa.data.depthnorm.DepthNorm` when the animated depth is the
+            network's normalised channel; None when it is in metres (mesh units).
+        blend_mode: 'translation' (default, the paper's blend of translations) or 'rigid'
+            (per-controller rotation, Kabsch-fitted to the motion of its geodesic neighbours,
+            plus its translation: LBS with rigid transforms). On the synthetic-world ground truth
+            with oracle flows 'rigid' lowers the mean vertex error by 10-30% on every avatar kind
+            (``python -m vfa.evaluation.retarget_eval``), but costs ~2.5x per frame (12 ms vs
+            4.4 ms at 100k vertices, ``benchmarks/bench_retarget.py``), past the 5 ms budget, and
+            the gain (~0.1-0.3 mm) is far below a network's flow error: an option, not the default.
+        temporal_alpha: exponential smoothing of controller positions (1 = off).
+        depth_jump_rel: a controller whose 2x2 depth footprint varies more than this fraction of
+            the mesh size is dropped for the frame.
+        outlier_rel: a controller whose translation differs from the median translation of its
+            geodesic neighbours (its 10 nearest controllers) by more than this fraction of the mesh
+            size is dropped for the frame (None = off). The backward flow is not injective where
+            the animated frame shows surface hidden in the source (inside an opening mouth, behind
+            the nose): the inverse can land on that surface, several cm away in depth.
+        min_valid_fraction: below this fraction of trackable controllers the frame falls back to
+            the previous output (counted in ``stats['frames_fallback']``), or raises if ``strict``.
+        cache_dir: geodesic cache (True = default dir, None = no cache).
+    """
+
+    def __init__(
+        self,
+        mesh,
+        camera,
+        controllers: Controllers | None = None,
+        weights: str = "geodesic",
+        k: int = 10,
+        eps_rel: float = 1e-3,
+        depth_norm=None,
+        blend_mode: str = "translation",
+        temporal_alpha: float = 1.0,
+        depth_jump_rel: float = 0.05,
+        outlier_rel: float = 0.05,
+        min_valid_fraction: float = 0.2,
+        strict: bool = False,
+        cache_dir=True,
+        controller_options: dict | None = None,
+    ):
+        if weights not in ("geodesic", "euclidean"):
+            raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
+        if blend_mode not in ("translation", "rigid"):
+            raise ValueError(f"blend_mode must be 'translation' or 'rigid', got {blend_mode!r}")
+        if not 0 < temporal_alpha <= 1:
+            raise ValueError(f"temporal_alpha must be in (0, 1], got {temporal_alpha}")
+        self.mesh, self.camera = mesh, camera
+        self._P_inv = camera.P_inv
+        self.controllers = (
+            find_controllers(mesh, camera, **(controller_options or {})) if controllers is None else controllers
+        )
+        K = len(self.controllers)
+        self.weights_kind, self.k = weights, k
+        self.depth_norm = depth_norm
+        self.blend_mode = blend_mode
+        self.temporal_alpha = float(temporal_alpha)
+        self.depth_jump_m = depth_jump_rel * mesh.scale
+        self.outlier_m = None if outlier_rel is None else outlier_rel * mesh.scale
+        self.min_valid = max(1, int(np.ceil(min_valid_fraction * K)))
+        self.strict = strict
+        c = self.controllers
+        if weights == "geodesic":
+            self.solver = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir)
+            knn = self.solver.knn(c.tri, c.bary, k=k)
+        else:
+            self.solver = None
+            knn = knn_euclidean(mesh.vertices, c.points, k=k)
+        self.knn = knn
+        self.skin = SkinWeights.from_knn(knn.index, knn.dist, K, eps=(eps_rel * mesh.scale) ** 2)
+        self.source_uv = camera.project(c.points.astype(np.float64))[:, :2]
+        # rest positions read through the same path as the frames (bilinear depth of the source
+        # render at the controller pixel, unprojected), so that an identity flow with the source
+        # depth gives exactly zero motion; controllers whose rest depth cannot be read (silhouette)
+        # are never tracked
+        from vfa.geometry.render import Renderer
+
+        self.rest_depth = Renderer(mesh).render(camera, shading="none").depth
+        rest = track_controllers(
+            np.stack(np.meshgrid(np.arange(camera.width, dtype=np.float64),
+                                 np.arange(camera.height, dtype=np.float64)), axis=-1),
+            self.rest_depth.astype(np.float64), camera, self.source_uv, max_depth_jump_m=self.depth_jump_m)
+        self.trackable = rest.valid
+        self.rest_points = np.where(rest.valid[:, None], rest.positions, c.points)
+        # geodesic neighbourhoods of the controllers (rigid option, outlier test): the k nearest
+        # controllers of the corner vertex with the largest barycentric weight
+        corner = mesh.faces[c.tri, np.argmax(c.bary, axis=1)]
+        if weights == "geodesic":
+            nbr = knn.index[corner]
+        else:  # the ablation changes the blending weights only, not the tracking
+            gknn = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir).knn(c.tri, c.bary, k=k)
+            nbr = gknn.index[corner]
+        self._neighbours = np.where(nbr >= 0, nbr, np.arange(K)[:, None])
+        si = mesh.source_index
+        self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget temporal state and statistics (start of a new clip)."""
+        self._filtered = None
+        self._last = None
+        self.stats = {"frames": 0, "frames_fallback": 0, "vertices_without_controller": 0}
+        self.stats.update({f"dropped_{r}": 0 for r in REASONS + ("outlier",)})
+
+    # ------------------------------------------------------------------ per frame
+    def _check(self, flow, depth):
+        H, W = self.camera.height, self.camera.width
+        f = to_numpy_frame(flow, "flow", (2,), keep_dtype=True)
+        if f.shape != (H, W, 2):
+            raise InputError(f"flow should be ({H}, {W}, 2) grid_sample coordinates (or (1, {H}, {W}, 2)), got shape {f.shape}")
+        d = to_numpy_frame(depth, "depth", ())
+        if d.ndim == 3 and d.shape[0] == 1:
+            d = d[0]
+        if d.shape != (H, W):
+            raise InputError(f"animated depth should be ({H}, {W}) (or (1, 1, {H}, {W})), got shape {d.shape}")
+        if self.depth_norm is not None:
+            fin = np.isfinite(d)
+            d = np.where(fin, self.depth_norm.denormalize(np.where(fin, d, 0.0)), np.nan)
+        return f, d
+
+    def track(self, flow, animated_depth):
+        """Controller tracking only: a :class:`vfa.retarget.track.TrackResult` for one frame."""
+        f, d = self._check(flow, animated_depth)
+        return track_controllers(f, d, self.camera, self.source_uv, max_depth_jump_m=self.depth_jump_m,
+                                 grid=True, P_inv=self._P_inv)
+
+    def _outliers(self, t: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """``(K,)`` True where a valid controller's translation is far from the median of its
+        valid geodesic neighbours' (at least 3 of them)."""
+        nb = self._neighbours
+        K = len(t)
+        ok = valid[nb] & (nb != np.arange(K)[:, None])
+        T = np.where(ok[..., None], t[nb], np.nan)
+        n = ok.sum(1)
+        enough = n >= 3
+        # per-axis median of the valid neighbours: sort puts the NaNs last
+        Ts = np.sort(T, axis=1)
+        lo = np.take_along_axis(Ts, np.maximum((n - 1) // 2, 0)[:, None, None].repeat(3, 2), axis=1)[:, 0]
+        hi = np.take_along_axis(Ts, np.maximum(n // 2, 0)[:, None, None].repeat(3, 2), axis=1)[:, 0]
+        med = np.where(enough[:, None], 0.5 * (lo + hi), 0.0)
+        dev = np.linalg.norm(np.nan_to_num(t) - med, axis=1)
+        return valid & enough & (dev > self.outlier_m)
+
+    def deform_cleaned(self, flow, animated_depth) -> np.ndarray:
+        """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``."""
+        tr = self.track(flow, animated_depth)
+        self.stats["frames"] += 1
+        for r, n in tr.counts.items():
+            self.stats[f"dropped_{r}"] += n
+        valid = tr.valid & self.trackable
+        if self.outlier_m is not None and valid.any():
+            out_mask = self._outliers(tr.positions - self.rest_points, valid)
+            tr.counts["outlier"] = int(out_mask.sum())
+            self.stats["dropped_outlier"] += int(out_mask.sum())
+            valid = valid & ~out_mask
+        if valid.sum() < self.min_valid:
+            msg = (f"only {int(valid.sum())} of {len(valid)} controllers could be tracked in this frame "
+                   f"(dropped: {', '.join(f'{k} {v}' for k, v in tr.counts.items() if v)})")
+            if self.strict:
+                raise InputError(msg)
+            self.stats["frames_fallback"] += 1
+            warnings.warn(msg + "; keeping the previous frame", RuntimeWarning, stacklevel=2)
+            return self.mesh.vertices.copy() if self._last is None else self._last.copy()
+        X = tr.positions
+        if self.temporal_alpha < 1:
+            if self._filtered is None:
+                self._filtered = np.where(valid[:, None], X, self.rest_points)
+            else:
+                a = self.temporal_alpha
+                self._filtered = np.where(valid[:, None], a * X + (1 - a) * self._filtered, self._filtered)
+            X = np.where(valid[:, None], self._filtered, X)
+        t = np.where(valid[:, None], X - self.rest_points, 0.0)
+        if self.blend_mode == "rigid":
+            moved = np.where(valid[:, None], X, self.rest_points)
+            R = kabsch_rotations(self.rest_points, moved, self._neighbours, valid)
+            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, rotations=R, centers=self.rest_points)
+        else:
+            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
+        self.stats["vertices_without_controller"] += n_bad
+        self._last = out
+        return out
+
+    def deform(self, flow, animated_depth) -> np.ndarray:
+        """One frame: backward flow ``(H, W, 2)`` in ``grid_sample`` coordinates (animated ->
+        source) and animated depth ``(H, W)`` (metres, 0 = background; or the normalised channel
+        when ``depth_norm`` is set) -> deformed vertices ``(V_src, 3)`` float32 in the user's
+        vertex order. Raises :class:`InputError` for wrong shapes."""
+        out = self.deform_cleaned(flow, animated_depth)
+        if self._identity_order:
+            return out.astype(np.float32)
+        return self.mesh.to_source_order(out).astype(np.float32)

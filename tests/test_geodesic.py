@@ -1,0 +1,252 @@
+"""Geodesic k-nearest controllers, each checked against an exact or brute-force reference."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import Delaunay
+
+from vfa.geometry.geodesic import (GeodesicSolver, KNNResult, _unfold, knn_euclidean, knn_geodesic,
+                                   surface_points)
+
+
+def disk_mesh(n=1500, seed=0):
+    """Irregular Delaunay triangulation of a unit disk in z=0 (geodesic = Euclidean: convex)."""
+    rng = np.random.default_rng(seed)
+    r = np.sqrt(rng.random(n))
+    a = rng.random(n) * 2 * np.pi
+    ring = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    xy = np.concatenate([np.stack([r * np.cos(a), r * np.sin(a)], 1) * 0.98, np.stack([np.cos(ring), np.sin(ring)], 1)])
+    F = Delaunay(xy).simplices
+    return np.c_[xy, np.zeros(len(xy))], F.astype(np.int64)
+
+
+def sphere_mesh(subdiv=4, jitter=0.25, seed=0, R=1.0):
+    m = trimesh.creation.icosphere(subdivisions=subdiv, radius=R)
+    V = m.vertices.copy()
+    rng = np.random.default_rng(seed)
+    V += rng.standard_normal(V.shape) * jitter * m.edges_unique_length.mean()
+    V = R * V / np.linalg.norm(V, axis=1, keepdims=True)
+    return V, m.faces.astype(np.int64)
+
+
+def slit_mesh(n=41):
+    """Unit square grid (z=0) with a horizontal slit (the "mouth") from x=0.3 to x=0.7 at y=0.5:
+    the rows above and below the slit are not connected there. Returns V, F, slit end points."""
+    xs = np.linspace(0, 1, n)
+    X, Y = np.meshgrid(xs, xs)
+    V = np.c_[X.ravel(), Y.ravel(), np.zeros(n * n)]
+    idx = np.arange(n * n).reshape(n, n)
+    F = []
+    mid = (n - 1) // 2
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = idx[i, j], idx[i, j + 1], idx[i + 1, j], idx[i + 1, j + 1]
+            F += [[a, b, d], [a, d, c]]
+    F = np.array(F)
+    # duplicate the vertices of row `mid` strictly inside the slit for the faces above it
+    j0, j1 = round(0.3 * (n - 1)), round(0.7 * (n - 1))  # slit ends stay connected
+    inside = [idx[mid, j] for j in range(j0 + 1, j1)]
+    dup = {v: len(V) + k for k, v in enumerate(inside)}
+    V = np.concatenate([V, V[inside]])
+    above = V[F].mean(1)[:, 1] > 0.5
+    for v, w in dup.items():
+        F[above & (F == v).any(1)] = np.where(F[above & (F == v).any(1)] == v, w, F[above & (F == v).any(1)])
+    return V, F
+
+
+def exact_sphere(V, p, R=1.0):
+    u = V / np.linalg.norm(V, axis=1, keepdims=True)
+    return R * np.arccos(np.clip(u @ (p / np.linalg.norm(p)), -1, 1))
+
+
+def test_unfold_recovers_the_point_on_the_far_side():
+    rng = np.random.default_rng(1)
+    X, Y, P0 = rng.random((3, 50, 2))
+    # Z: P0 mirrored across the line XY, so the unfolded point on the far side of Z is P0
+    e = (Y - X) / np.linalg.norm(Y - X, axis=1, keepdims=True)
+    foot = X + ((P0 - X) * e).sum(1, keepdims=True) * e
+    Z = 2 * foot - P0
+    P = _unfold(X, Y, np.linalg.norm(P0 - X, axis=1), np.linalg.norm(P0 - Y, axis=1), Z)
+    assert np.allclose(P, P0, atol=1e-9)
+
+
+@pytest.mark.parametrize("strips, max_median", [(1, 0.12), (2, 0.04), (4, 0.02)])
+def test_planar_disk_against_euclidean(strips, max_median):
+    V, F = disk_mesh()
+    s = GeodesicSolver(V, F, strips=strips)
+    rng = np.random.default_rng(2)
+    errs = []
+    for f in rng.choice(len(F), 8, replace=False):
+        b = rng.dirichlet([1, 1, 1])
+        p = b @ V[F[f]]
+        d = s.distance(f, b)
+        ex = np.linalg.norm(V - p, axis=1)
+        m = ex > 0.05
+        assert np.all(d[m] >= ex[m] - 1e-9), "graph distances must be upper bounds (surface paths)"
+        errs.append((d[m] - ex[m]) / ex[m])
+    med = np.median(np.concatenate(errs))
+    assert med <= max_median
+    if strips == 4:
+        assert med < 0.02
+
+
+def test_sphere_against_exact_arcs_and_richer_graph_helps():
+    V, F = sphere_mesh(subdiv=4)
+    rng = np.random.default_rng(3)
+    med = {}
+    for strips in (1, 4):
+        s = GeodesicSolver(V, F, strips=strips)
+        errs = []
+        for f in rng.choice(len(F), 5, replace=False):
+            b = rng.dirichlet([1, 1, 1])
+            d = s.distance(f, b)
+            ex = exact_sphere(V, b @ V[F[f]])
+            m = (ex > 0.1) & (ex < 1.0)
+            errs.append((d[m] - ex[m]) / ex[m])
+        med[strips] = np.median(np.concatenate(errs))
+    assert med[4] < 0.02
+    assert med[1] > 3 * med[4]
+
+
+def test_against_potpourri3d_exact_paths_on_bumpy_mesh():
+    pp3d = pytest.importorskip("potpourri3d")
+    V, F = sphere_mesh(subdiv=3, jitter=0.1)
+    V = V * (1 + 0.08 * np.sin(3 * V[:, :1]) * np.cos(2 * V[:, 1:2]))  # not a sphere any more
+    s = GeodesicSolver(V, F)
+    ef = pp3d.EdgeFlipGeodesicSolver(V, F)
+    rng = np.random.default_rng(4)
+    rel = []
+    for src in rng.choice(len(V), 4, replace=False):
+        f = np.nonzero((F == src).any(1))[0][0]
+        b = (F[f] == src).astype(float)
+        d = s.distance(f, b)
+        for dst in rng.choice(len(V), 25, replace=False):
+            if dst == src:
+                continue
+            path = ef.find_geodesic_path(int(src), int(dst))
+            ex = np.linalg.norm(np.diff(path, axis=0), axis=1).sum()
+            if ex > 0.2:
+                rel.append((d[dst] - ex) / ex)
+    rel = np.array(rel)
+    assert np.median(rel) < 0.02
+    # edge-flip paths are locally shortest (they start from the edge-Dijkstra path), so a few can
+    # be longer than our global graph distance; nearly all are shorter or equal
+    assert np.mean(rel >= -1e-6) > 0.9
+
+
+def brute_knn(s, tri, bary, k):
+    D = np.stack([s.distance(t, b) for t, b in zip(tri, bary)], axis=1)  # (V, S)
+    order = np.argsort(D, axis=1, kind="stable")[:, :k]
+    return order, np.take_along_axis(D, order, axis=1)
+
+
+def test_knn_matches_brute_force_dijkstra():
+    V, F = sphere_mesh(subdiv=4)
+    rng = np.random.default_rng(5)
+    # sources on a cap only: vertices far from it exercise the far-field completion
+    cap = np.nonzero(V[F].mean(1)[:, 2] > 0.3)[0]
+    tri = rng.choice(cap, 60, replace=False)
+    bary = rng.dirichlet([1, 1, 1], 60)
+    s = GeodesicSolver(V, F)
+    res = s.knn(tri, bary, k=10, chunk=7)
+    ref_i, ref_d = brute_knn(s, tri, bary, 10)
+    near = np.isfinite(res.dist).all(1) & (ref_d[:, -1] <= s.last_limit)
+    assert near.mean() > 0.3
+    # within the Dijkstra radius: identical to the brute force on the same graph
+    assert np.allclose(res.dist[near], ref_d[near])
+    assert np.mean(np.sort(res.index[near], 1) == np.sort(ref_i[near], 1)) > 0.99
+    # beyond it: upper bounds, close to the true k-nearest distances
+    far = ~near
+    assert np.all(res.dist[far] >= ref_d[far] - 1e-9)
+    assert np.median(res.dist[far] / ref_d[far]) < 1.05
+    # rows sorted, indices valid
+    assert np.all(np.diff(res.dist, axis=1) >= 0)
+    assert res.index.min() >= 0 and res.index.max() < 60
+
+
+def test_slit_separates_lips_euclidean_does_not():
+    V, F = slit_mesh()
+    s = GeodesicSolver(V, F)
+    # one source just above the slit centre, one just below
+    def point_at(xy):
+        f = np.argmin(np.linalg.norm(V[F].mean(1)[:, :2] - xy, axis=1))
+        b = np.linalg.solve(np.c_[V[F[f]][:, :2], np.ones(3)].T, np.r_[xy, 1.0])
+        return f, b
+
+    (fa, ba), (fb, bb) = point_at((0.5, 0.52)), point_at((0.5, 0.48))
+    res = s.knn([fa, fb], [ba, bb], k=2)
+    eu = knn_euclidean(V, surface_points(V, F, np.array([fa, fb]), np.array([ba, bb])), k=2)
+    v_up = np.argmin(np.linalg.norm(V[:, :2] - (0.5, 0.525), axis=1))
+    # a vertex on the upper lip, one row above the slit, 4.5 cm from the lower source...
+    d_geo = res.dist[v_up][res.index[v_up] == 1][0]
+    d_eu = eu.dist[v_up][eu.index[v_up] == 1][0]
+    assert abs(d_eu - 0.045) < 1e-9
+    # ...but on the surface the path goes round an end of the slit (x = 0.3 or 0.7, y = 0.5)
+    exact = np.hypot(0.2, 0.025) + np.hypot(0.2, 0.02)
+    assert d_geo >= exact - 1e-9
+    assert (d_geo - exact) / exact < 0.02
+    assert res.index[v_up][0] == 0 and eu.index[v_up][0] == 0
+
+
+def test_component_without_sources_falls_back_to_euclidean():
+    V1, F1 = sphere_mesh(subdiv=2)
+    V2, F2 = sphere_mesh(subdiv=1, R=0.2)
+    V2 = V2 + [0, 0, 1.5]  # an "eyeball" in front of the face, no controller on it
+    V = np.concatenate([V1, V2])
+    F = np.concatenate([F1, F2 + len(V1)])
+    rng = np.random.default_rng(6)
+    tri = rng.choice(len(F1), 20, replace=False)
+    bary = rng.dirichlet([1, 1, 1], 20)
+    res = GeodesicSolver(V, F).knn(tri, bary, k=5)
+    eye = np.arange(len(V1), len(V))
+    assert res.euclidean_fallback[eye].all() and not res.euclidean_fallback[: len(V1)].any()
+    eu = knn_euclidean(V[eye], surface_points(V, F, tri, bary), k=5)
+    assert np.array_equal(res.index[eye], eu.index)
+    assert np.allclose(res.dist[eye], eu.dist)
+
+
+def test_fewer_sources_than_k_pads():
+    V, F = sphere_mesh(subdiv=2)
+    res = GeodesicSolver(V, F).knn([0, 5, 9], np.full((3, 3), 1 / 3), k=10)
+    assert res.index.shape == (len(V), 10)
+    assert (res.index[:, 3:] == -1).all() and np.isinf(res.dist[:, 3:]).all()
+    assert (res.index[:, :3] >= 0).all()
+
+
+def test_cache_round_trip_and_corrupt_entry(tmp_path):
+    V, F = sphere_mesh(subdiv=3)
+    tri, bary = np.arange(0, 200, 10), np.full((20, 3), 1 / 3)
+    a = GeodesicSolver.cached(V, F, cache_dir=tmp_path)
+    assert not a.loaded_from_cache
+    b = GeodesicSolver.cached(V, F, cache_dir=tmp_path)
+    assert b.loaded_from_cache
+    ra, rb = a.knn(tri, bary), b.knn(tri, bary)
+    assert np.array_equal(ra.index, rb.index) and np.array_equal(ra.dist, rb.dist)
+    for f in (tmp_path / "geodesic").glob("graph-*.npz"):
+        f.write_bytes(b"garbage")
+    c = GeodesicSolver.cached(V, F, cache_dir=tmp_path)
+    assert not c.loaded_from_cache
+    # a different mesh does not hit the same entry
+    d = GeodesicSolver.cached(V * 1.01, F, cache_dir=tmp_path)
+    assert not d.loaded_from_cache
+    r1 = knn_geodesic(V, F, tri, bary, cache_dir=tmp_path)
+    r2 = knn_geodesic(V, F, tri, bary, cache_dir=tmp_path)
+    assert np.array_equal(r1.index, r2.index) and np.array_equal(r1.index, ra.index)
+    path = tmp_path / "x.npz"
+    r1.save(path)
+    assert np.array_equal(KNNResult.load(path).dist, r1.dist)
+
+
+def test_bad_input():
+    V, F = sphere_mesh(subdiv=1)
+    with pytest.raises(ValueError, match="vertices"):
+        GeodesicSolver(V[:, :2], F)
+    with pytest.raises(ValueError, match="faces"):
+        GeodesicSolver(V, F + len(V))
+    s = GeodesicSolver(V, F)
+    with pytest.raises(ValueError, match="at least one"):
+        s.knn([], np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="out of range"):
+        s.knn([len(F)], [[1, 0, 0]])
+    with pytest.raises(ValueError, match="finite"):
+        s.knn([0], [[np.nan, 0, 0]])

@@ -1,0 +1,124 @@
+"""`vfa animate` end to end on a tiny synthetic clip, an avatar of another topology and a tiny
+(untrained) checkpoint: outputs, their frame counts and vertex order, and the bad-input paths."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import save_model
+    from vfa.data.synthetic.avatars import make_avatar
+    from vfa.data.synthetic.clips import synthesize
+
+    root = tmp_path_factory.mktemp("pipeline")
+    synthesize(root / "clips", people=1, clips_per_person=1, frames=6, size=128, seed=3,
+               test_people=0, n_vertices=2000, progress=False)
+    clip = next((root / "clips").glob("train/*/color/*.mp4"))
+    avatar = root / "avatar.glb"  # glTF splits vertices along UV seams: exercises the order map
+    make_avatar("remeshed", n_vertices=2000, seed=0).export(avatar)
+    torch.manual_seed(0)
+    ckpt = save_model(RGBDAnimator("tiny-64"), root / "tiny.vfa")
+    return {"root": root, "clip": clip, "avatar": avatar, "ckpt": ckpt}
+
+
+def _vfa(*args):
+    return subprocess.run([sys.executable, "-m", "vfa.cli", *map(str, args)], capture_output=True, text=True)
+
+
+def test_animate_writes_every_output_in_user_order(world, tmp_path):
+    from vfa.export.pointcache import read_pc2
+    from vfa.geometry.mesh import load_mesh
+
+    out = tmp_path / "anim"
+    proc = _vfa("animate", "--avatar", world["avatar"], "--driving", world["clip"], "--out", out,
+                "--checkpoint", world["ckpt"], "--batch-size", "4")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 6 and summary["frames_network"] + summary["frames_without_face"] == 6
+    mesh = load_mesh(world["avatar"])
+    V_src = len(mesh.source_vertices)
+    pc2, header = read_pc2(out / "animation.pc2")
+    assert pc2.shape == (6, V_src, 3)
+    npz = np.load(out / "animation.npz")
+    np.testing.assert_array_equal(npz["positions"], pc2)
+    assert npz["faces"].max() < V_src and float(npz["fps"]) == pytest.approx(30.0)
+    # user order: the avatar file repeats vertices along UV seams; every copy of a vertex
+    # carries the same position in every frame
+    assert np.isfinite(pc2).all()
+    idx = mesh.source_index
+    first_copy = np.zeros(idx.max() + 1, dtype=np.int64)
+    first_copy[idx[::-1]] = np.arange(len(idx))[::-1]
+    assert len(np.unique(idx)) < len(idx)  # the fixture does have repeated vertices
+    np.testing.assert_array_equal(pc2, pc2[:, first_copy[idx]])
+    import trimesh
+
+    scene = trimesh.load(out / "animation.glb")
+    assert sum(len(g.vertices) for g in scene.geometry.values()) == V_src
+    import av
+
+    with av.open(str(out / "preview.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 6 and frames[0].shape == (256, 1024, 3)
+    assert not list(out.glob(".*")), "scratch files left behind"
+
+
+def test_frames_without_face_hold_last_pose(world, tmp_path):
+    """Frames 2-3 blacked out: counted, and their output equals the frame before."""
+    from vfa.data.layout import ClipWriter, iter_clip, list_clips
+    from vfa.export.pointcache import read_pc2
+
+    ref = list_clips(world["root"] / "clips")[0]
+    frames = list(iter_clip(ref))
+    with ClipWriter(tmp_path / "holes", "train", "p", "c", fps=30, K=frames[0].K) as w:
+        for i, f in enumerate(frames):
+            black = i in (2, 3)
+            w.write(np.zeros_like(f.color) if black else f.color, f.depth)
+    clip = tmp_path / "holes" / "train" / "p" / "color" / "c.mp4"
+    out = tmp_path / "anim"
+    proc = _vfa("animate", "--avatar", world["avatar"], "--driving", clip, "--out", out,
+                "--checkpoint", world["ckpt"], "--no-preview")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_without_face"] == 2
+    pc2, _ = read_pc2(out / "animation.pc2")
+    np.testing.assert_array_equal(pc2[2], pc2[1])
+    np.testing.assert_array_equal(pc2[3], pc2[1])
+    assert "2 without a face" in proc.stdout
+
+
+@pytest.mark.parametrize("case", ["driving_type", "driving_missing", "checkpoint_missing",
+                                  "checkpoint_garbage", "avatar_no_face"])
+def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):
+    import trimesh
+
+    avatar, driving, ckpt = world["avatar"], world["clip"], world["ckpt"]
+    expect = {"driving_type": "unsupported", "driving_missing": "no such file",
+              "checkpoint_missing": "no such checkpoint", "checkpoint_garbage": "not a readable",
+              "avatar_no_face": "found no face"}[case]
+    if case == "driving_type":
+        driving = tmp_path / "clip.avi"
+        driving.write_bytes(b"RIFF....AVI ")
+    elif case == "driving_missing":
+        driving = tmp_path / "nope.mkv"
+    elif case == "checkpoint_missing":
+        ckpt = tmp_path / "nope.safetensors"
+    elif case == "checkpoint_garbage":
+        ckpt = tmp_path / "bad.safetensors"
+        ckpt.write_bytes(b"\x00" * 64)
+    else:
+        avatar = tmp_path / "ball.ply"
+        trimesh.creation.icosphere(subdivisions=3, radius=0.1).export(avatar)
+    out = tmp_path / "out"
+    proc = _vfa("animate", "--avatar", avatar, "--driving", driving, "--out", out, "--checkpoint", ckpt)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    err = [l for l in proc.stderr.splitlines() if l.startswith("vfa: error:")]
+    assert len(err) == 1 and expect in err[0], proc.stderr[-1000:]
+    assert "Traceback" not in proc.stderr
+    assert not out.exists() or not any(p for p in out.iterdir() if not p.name.startswith("."))
