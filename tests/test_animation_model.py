@@ -217,3 +217,23 @@ def test_paper_256_forward_backward():
     assert m.generator.to_flows[0].conv.weight.grad.abs().sum() > 0
     d = m.dense_flow(src, drv)
     assert d["flow"].shape == (1, 256, 256, 2)
+
+
+def test_session_matches_one_shot_animate_in_both_modes(model):
+    """Regression: vfa animate re-encoded the source and reference for every batch; a session
+    encodes them once and must give exactly the frames one animate() call gives."""
+    from vfa.animation.model import Animator
+
+    g = torch.Generator().manual_seed(3)
+    src, ref = torch.rand(1, 4, 64, 64, generator=g) * 2 - 1, torch.rand(1, 4, 64, 64, generator=g) * 2 - 1
+    drv = torch.rand(6, 4, 64, 64, generator=g) * 2 - 1
+    animator = Animator(model, batch_size=4)
+    for driving_ref in (None, ref):
+        rgbd, flow = animator.animate(src, drv, driving_ref)
+        session = animator.session(src, driving_ref)
+        parts = [session.animate(drv[:2]), session.animate(drv[2:5]), session.animate(drv[5:])]
+        torch.testing.assert_close(torch.cat([p[0] for p in parts]), rgbd, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(torch.cat([p[1] for p in parts]), flow, rtol=1e-5, atol=1e-5)
+    first = animator.session(src, "first")
+    a = first.animate(drv[:1])
+    torch.testing.assert_close(a[0], animator.animate(src, drv[:1], drv[:1])[0], rtol=1e-5, atol=1e-5)

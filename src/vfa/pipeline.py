@@ -278,12 +278,17 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
                     timings["preview_s"] += time.perf_counter() - t
                 bar.update(1)
 
+            session = None
+
             def flush():
+                nonlocal session
                 if not pending:
                     return
                 t = time.perf_counter()
                 drv = torch.stack([p[0] for p in pending])
-                rgbd, flow = animator.animate(source_t, drv, ref_t)
+                if session is None:  # the source and the first driving frame, encoded once
+                    session = animator.session(source_t, ref_t)
+                rgbd, flow = session.animate(drv)
                 if net_size != setup.camera.width:  # retarget at the preview resolution
                     rgbd = torch.nn.functional.interpolate(rgbd, size=setup.camera.height, mode="bilinear",
                                                            align_corners=False)
@@ -293,8 +298,6 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
                 counts["network_frames"] += len(pending)
                 rgbd_np, flow_np = rgbd.float().cpu().numpy(), flow.float().cpu().numpy()
                 for i, (_, drv_color) in enumerate(pending):
-                    if pending[i][0] is None:
-                        continue
                     t = time.perf_counter()
                     clean = retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3])
                     timings["retarget_s"] += time.perf_counter() - t

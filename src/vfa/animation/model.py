@@ -308,31 +308,10 @@ class Animator:
         Yields:
             ``(rgbd (b,C_img,H,W) clamped to [-1,1], flow (b,H,W,2))`` on the model's device.
         """
-        m = self.model
-        src = self._prep("source", source)
-        z_s, feats, alpha_s = m.encode(src)
-        alpha_r = None
-        if isinstance(driving_ref, str):
-            if driving_ref != "first":
-                raise ValueError(f"driving_ref should be a frame, 'first' or None, got {driving_ref!r}")
-        elif driving_ref is not None:
-            ref = self._prep("driving_ref", driving_ref)
-            if ref.shape[0] != 1:
-                raise ValueError(f"driving_ref should be one frame, got {ref.shape[0]}")
-            alpha_r = m.encode(ref)[2]
+        session = self.session(source, driving_ref)
 
         def run(batch: list[Tensor]) -> tuple[Tensor, Tensor]:
-            nonlocal alpha_r
-            d = torch.cat(batch)
-            if src.shape[0] not in (1, d.shape[0]):
-                raise ValueError(f"source has batch {src.shape[0]}; expected 1 or {d.shape[0]} (driving)")
-            alpha_d = m.encode(d)[2]
-            if driving_ref == "first" and alpha_r is None:
-                alpha_r = alpha_d[:1]
-            latent = m.compose_latent(z_s, alpha_d, alpha_r, alpha_s if alpha_r is not None else None)
-            out = m.decode(src, feats, latent)
-            df = m.flow_generator(out["source"], out["flow_logits"], latent)
-            return out["rgbd"].clamp(-1, 1), df["flow"]
+            return session.animate(torch.cat(batch))
 
         pending: list[Tensor] = []
         n = 0
@@ -345,3 +324,45 @@ class Animator:
                 pending, n = [], 0
         if pending:
             yield run(pending)
+
+    @torch.no_grad()
+    def session(self, source: Tensor, driving_ref: Tensor | str | None = None) -> "AnimationSession":
+        """Encode ``source`` (and ``driving_ref``) once for many calls; see :class:`AnimationSession`."""
+        return AnimationSession(self, source, driving_ref)
+
+
+class AnimationSession:
+    """One source (and reference) encoded once; :meth:`animate` then costs only the driving
+    frames. ``driving_ref``: a frame ``D_0`` (relative mode), ``"first"`` (the first driving frame
+    seen), or None (absolute mode)."""
+
+    def __init__(self, animator: Animator, source: Tensor, driving_ref: Tensor | str | None = None):
+        m = animator.model
+        self.animator, self.driving_ref = animator, driving_ref
+        self.src = animator._prep("source", source)
+        self.z_s, self.feats, self.alpha_s = m.encode(self.src)
+        self.alpha_r = None
+        if isinstance(driving_ref, str):
+            if driving_ref != "first":
+                raise ValueError(f"driving_ref should be a frame, 'first' or None, got {driving_ref!r}")
+        elif driving_ref is not None:
+            ref = animator._prep("driving_ref", driving_ref)
+            if ref.shape[0] != 1:
+                raise ValueError(f"driving_ref should be one frame, got {ref.shape[0]}")
+            self.alpha_r = m.encode(ref)[2]
+
+    @torch.no_grad()
+    def animate(self, driving: Tensor) -> tuple[Tensor, Tensor]:
+        """Driving frames ``(b,C_img,H,W)`` -> ``(rgbd (b,C_img,H,W) clamped to [-1,1], flow (b,H,W,2))``."""
+        m = self.animator.model
+        d = self.animator._prep("driving", driving)
+        if self.src.shape[0] not in (1, d.shape[0]):
+            raise ValueError(f"source has batch {self.src.shape[0]}; expected 1 or {d.shape[0]} (driving)")
+        alpha_d = m.encode(d)[2]
+        if self.driving_ref == "first" and self.alpha_r is None:
+            self.alpha_r = alpha_d[:1]
+        relative = self.alpha_r is not None
+        latent = m.compose_latent(self.z_s, alpha_d, self.alpha_r, self.alpha_s if relative else None)
+        out = m.decode(self.src, self.feats, latent)
+        df = m.flow_generator(out["source"], out["flow_logits"], latent)
+        return out["rgbd"].clamp(-1, 1), df["flow"]
