@@ -287,3 +287,22 @@ def test_oracle_flow_of_a_shifted_plane_is_a_constant_offset():
     assert np.allclose(src[m][:, 0], u[m] - sign * du, atol=1e-4)
     assert np.allclose(src[m][:, 1], v[m], atol=1e-4)
     assert np.allclose(src[~m][:, 0], u[~m]) and np.allclose(depth[m], z, atol=1e-6)
+
+
+def test_rebase_cancels_a_biased_reference_and_reset_undoes_it(scene):
+    """A network that renders the reference frame 1 cm too far (a depth bias) must not push the
+    avatar back: after rebase() on its reference output, only changes from it move the mesh."""
+    mesh, cam, ctrl, _ = scene
+    rt = MeshRetargeter(mesh, cam, controllers=ctrl, cache_dir=None)
+    bias = np.array([0.0, 0.0, 0.01])
+    ref_flow, ref_depth = oracle_flow(mesh.vertices, mesh.with_vertices(mesh.vertices + bias), cam)
+    biased = rt.deform_cleaned(ref_flow, ref_depth)
+    assert np.linalg.norm(biased - mesh.vertices, axis=1).mean() > 0.008  # the bias shows
+    assert rt.rebase(ref_flow, ref_depth) > 0.8 * len(ctrl)
+    np.testing.assert_allclose(rt.deform_cleaned(ref_flow, ref_depth), mesh.vertices, atol=1e-9)
+    shift = np.array([0.004, -0.003, 0.0])  # then the performer moves: that motion comes through
+    f2, d2 = oracle_flow(mesh.vertices, mesh.with_vertices(mesh.vertices + bias + shift), cam)
+    err = np.linalg.norm(rt.deform_cleaned(f2, d2) - (mesh.vertices + shift), axis=1)
+    assert np.median(err) < 5e-4, np.median(err)
+    rt.reset()
+    np.testing.assert_allclose(rt.deform_cleaned(ref_flow, ref_depth), biased, atol=1e-9)

@@ -54,6 +54,7 @@ class AnimateOptions:
     batch_size: int = 4
     device: str | None = None
     preview: bool = True
+    rebase: bool = True  # motion relative to the network's own rendering of the reference frame
     crop_face: bool | None = None  # None: off for dataset-layout clips (already crops), else on
 
 
@@ -297,6 +298,9 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
                 timings["network_s"] += time.perf_counter() - t
                 counts["network_frames"] += len(pending)
                 rgbd_np, flow_np = rgbd.float().cpu().numpy(), flow.float().cpu().numpy()
+                if opts.rebase and counts["network_frames"] == len(pending):
+                    # pending[0] is the reference frame: move the avatar by the change from it
+                    counts["controllers_after_rebase"] = retargeter.rebase(flow_np[0], rgbd_np[0, 3])
                 for i, (_, drv_color) in enumerate(pending):
                     t = time.perf_counter()
                     clean = retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3])
@@ -360,6 +364,7 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
         "frames": counts["frames"],
         "frames_without_face": counts["no_face"],
         "frames_network": counts["network_frames"],
+        "controllers_after_rebase": counts.get("controllers_after_rebase"),
         "glb_frames": n_glb,
         "fps_video": fps,
         "seconds": round(total_s, 3),

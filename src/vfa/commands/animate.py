@@ -49,6 +49,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=_count, default=4, help="driving frames per network batch")
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cpu)")
     p.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
+    p.add_argument("--no-rebase", action="store_true",
+                   help="measure controller motion from the avatar's render instead of from the "
+                        "network's output for the first driving frame (the reference pose)")
     p.add_argument("--no-crop", action="store_true",
                    help="driving frames are already face crops (default: crop, except dataset clips)")
 
@@ -60,7 +63,7 @@ def options_from(args):
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
                           front=args.front, max_frames=args.max_frames,
                           glb_max_frames=args.glb_max_frames, batch_size=args.batch_size,
-                          device=args.device, preview=not args.no_preview,
+                          device=args.device, preview=not args.no_preview, rebase=not args.no_rebase,
                           crop_face=False if args.no_crop else None)
 
 

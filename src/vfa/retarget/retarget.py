@@ -138,6 +138,7 @@ class MeshRetargeter:
             self.rest_depth.astype(np.float64), camera, self.source_uv, max_depth_jump_m=self.depth_jump_m)
         self.trackable = rest.valid
         self.rest_points = np.where(rest.valid[:, None], rest.positions, c.points)
+        self._source_rest = (self.rest_points.copy(), self.trackable.copy())
         # geodesic neighbourhoods of the controllers (rigid option, outlier test): the k nearest
         # controllers of the corner vertex with the largest barycentric weight
         corner = mesh.faces[c.tri, np.argmax(c.bary, axis=1)]
@@ -153,11 +154,28 @@ class MeshRetargeter:
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
-        """Forget temporal state and statistics (start of a new clip)."""
+        """Forget temporal state, statistics and any :meth:`rebase` (start of a new clip)."""
+        self.rest_points, self.trackable = (a.copy() for a in self._source_rest)
         self._filtered = None
         self._last = None
         self.stats = {"frames": 0, "frames_fallback": 0, "vertices_without_controller": 0}
         self.stats.update({f"dropped_{r}": 0 for r in REASONS + ("outlier",)})
+
+    def rebase(self, flow, animated_depth) -> int:
+        """Measure controller motion from this frame's tracked positions instead of the source
+        render's (until :meth:`reset`).
+
+        Called with the network's output for the reference driving frame, this cancels what the
+        network gets wrong about the source itself (a depth offset, a slightly shifted flow):
+        only the change from the reference frame moves the avatar, and the reference frame gives
+        exactly the rest shape. Controllers not trackable in this frame stay off. Returns how
+        many controllers remain trackable.
+        """
+        tr = self.track(flow, animated_depth)
+        ok = tr.valid & self.trackable
+        self.rest_points = np.where(ok[:, None], tr.positions, self.rest_points)
+        self.trackable = ok
+        return int(ok.sum())
 
     # ------------------------------------------------------------------ per frame
     def _check(self, flow, depth):
