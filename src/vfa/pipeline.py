@@ -55,6 +55,7 @@ class AnimateOptions:
     device: str | None = None
     preview: bool = True
     rebase: bool = True  # motion relative to the network's own rendering of the reference frame
+    threads: int | None = None  # torch CPU threads (None: torch's default)
     crop_face: bool | None = None  # None: off for dataset-layout clips (already crops), else on
 
 
@@ -198,6 +199,8 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
         raise InputError("exists and is not a directory", out_dir)
     stream = open_rgbd(driving)
 
+    if opts.threads is not None:
+        torch.set_num_threads(opts.threads)
     animator = None
     if opts.motion == "vfa":
         from vfa.animation.model import Animator

@@ -48,6 +48,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="frames stored in the .glb (one morph target each; default 600)")
     p.add_argument("--batch-size", type=_count, default=4, help="driving frames per network batch")
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cpu)")
+    p.add_argument("--threads", type=_count, default=None,
+                   help="torch CPU threads (default: torch's choice; 1 is faster on a busy machine)")
     p.add_argument("--no-preview", action="store_true", help="skip preview.mp4")
     p.add_argument("--no-rebase", action="store_true",
                    help="measure controller motion from the avatar's render instead of from the "
@@ -64,6 +66,7 @@ def options_from(args):
                           front=args.front, max_frames=args.max_frames,
                           glb_max_frames=args.glb_max_frames, batch_size=args.batch_size,
                           device=args.device, preview=not args.no_preview, rebase=not args.no_rebase,
+                          threads=args.threads,
                           crop_face=False if args.no_crop else None)
 
 
