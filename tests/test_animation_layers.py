@@ -18,15 +18,6 @@ from vfa.animation.layers import (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """One intra-op thread: on a shared 2-core machine, 2 OpenMP threads run these small convs >10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _upfirdn_naive(x, k, up, down, pad):
     """Zero insertion by explicit index loop, padding, then a Python loop over the filter taps."""
     b, c, h, w = x.shape

@@ -6,15 +6,6 @@ import torch
 from vfa.animation.motion import DepthMotionDictionary, MotionDictionary, orthonormal_basis
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """One intra-op thread: on a shared 2-core machine, 2 OpenMP threads run these small convs >10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.mark.parametrize("shape", [(512, 20), (32, 8), (16, 5)])
 def test_orthonormal_basis_columns(shape):
     torch.manual_seed(0)

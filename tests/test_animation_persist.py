@@ -21,14 +21,6 @@ from vfa.animation.persist import infer_lia_config, read_checkpoint
 from vfa.errors import InputError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """One intra-op thread: on a shared 2-core machine, 2 OpenMP threads run these small convs >10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 TINY = ModelConfig.preset("tiny-64")
 SQRT2 = math.sqrt(2)
 

@@ -16,14 +16,6 @@ from vfa.animation.flow import distillation_targets
 from vfa.animation.layers import identity_grid
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _single_thread():
-    """One intra-op thread: on a shared 2-core machine, 2 OpenMP threads run these small convs >10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 TINY = ModelConfig.preset("tiny-64")
 
 
