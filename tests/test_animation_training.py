@@ -7,7 +7,6 @@ within ~0.5 px of the identity; 25 distillation steps (Adam 1e-2) of the dense f
 against that frozen generator bring its L1 from 0.160 to 0.121.
 """
 
-import pytest
 import torch
 import torch.nn.functional as F
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vfa.data.synthetic.clips import plan_clips, synthesize, write_clip
-from vfa.data.synthetic.expressions import EXPRESSIONS, talking_trajectory
+from vfa.data.synthetic.expressions import EXPRESSIONS
 from vfa.data.synthetic.interior import hole_loops
 from vfa.data.synthetic.world import build_head, sample_identity, template_head
 
@@ -100,7 +100,7 @@ def test_same_seed_same_files_and_resume(tmp_path):
     kw = dict(people=2, clips_per_person=1, frames=4, size=96, seed=11, n_vertices=SMALL, progress=False)
     r1 = synthesize(tmp_path / "a", **kw)
     r2 = synthesize(tmp_path / "b", **kw)
-    assert r1 == {"written": 2, "skipped": 0, "clips": 2}
+    assert r1 == r2 == {"written": 2, "skipped": 0, "clips": 2}
     da, db = _tree_digest(tmp_path / "a"), _tree_digest(tmp_path / "b")
     assert da == db and len(da) == 8
     assert any(k.startswith("train/") for k in da) and any(k.startswith("test/") for k in da)

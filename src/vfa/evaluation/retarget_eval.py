@@ -173,8 +173,24 @@ def _figure(path, head, camera, gt_v, preds: dict, jaw_value: float):
         out.save(tmp, format="PNG")
 
 
+def eval_avatar(kind: str, n_vertices: int | None = None):
+    """The evaluation's avatar of ``kind``: ``"same_topology"`` is the astronaut template head itself
+    (every face vertex its own reference point), the others :func:`make_avatar` (``n_vertices``
+    overrides their default size; the template head keeps its 10k)."""
+    from vfa.data.synthetic.avatars import Avatar, make_avatar
+    from vfa.data.synthetic.world import template_head
+
+    if kind != "same_topology":
+        return make_avatar(kind) if n_vertices is None else make_avatar(kind, n_vertices)
+    head = template_head("astronaut", 10000)
+    ff = head.face_faces
+    ref_tri = np.array([np.nonzero((ff == i).any(1))[0][0] for i in range(head.n_face_vertices)])
+    ref_bary = (ff[ref_tri] == np.arange(head.n_face_vertices)[:, None]).astype(float)
+    return Avatar(kind="same_topology", head=head, reference=head, ref_tri=ref_tri, ref_bary=ref_bary)
+
+
 def evaluate_world(kinds=("same_topology", "remeshed", "dense", "stylised"), n_frames: int = 40, seed: int = 3,
-                   figure_path=None, log=print) -> dict:
+                   figure_path=None, log=print, avatar_vertices: int | None = None) -> dict:
     """The issue's ground-truth evaluation: per avatar kind, geodesic vs Euclidean weights (oracle
     flow; 'geodesic'/'euclidean' blend translations as the paper, '*_rigid' the per-controller
     rigid transforms, the retargeter's default), temporal smoothing (alpha 0.5), and the
@@ -183,9 +199,7 @@ def evaluate_world(kinds=("same_topology", "remeshed", "dense", "stylised"), n_f
     import time
     import warnings
 
-    from vfa.data.synthetic.avatars import make_avatar
     from vfa.data.synthetic.expressions import EXPRESSIONS
-    from vfa.data.synthetic.world import template_head
     from vfa.errors import InputError
     from vfa.retarget.controllers import find_controllers
     from vfa.retarget.landmarks import LandmarkRetargeter
@@ -197,20 +211,8 @@ def evaluate_world(kinds=("same_topology", "remeshed", "dense", "stylised"), n_f
     report = {"frames": int(len(expr)), "open_frames": int(len(open_frames)), "avatars": {}}
     for kind in kinds:
         t0 = time.perf_counter()
-        if kind == "same_topology":
-            head = template_head("astronaut", 10000)
-
-            class _Same:  # the reference itself: every vertex its own reference point
-                pass
-
-            av = _Same()
-            av.head, av.reference = head, head
-            ff = head.face_faces
-            av.ref_tri = np.array([np.nonzero((ff == i).any(1))[0][0] for i in range(head.n_face_vertices)])
-            av.ref_bary = (ff[av.ref_tri] == np.arange(head.n_face_vertices)[:, None]).astype(float)
-        else:
-            av = make_avatar(kind)
-            head = av.head
+        av = eval_avatar(kind, avatar_vertices)
+        head = av.head
         lips = _avatar_lips(av)
         upper = np.nonzero(lips == 1)[0]
         face = np.arange(head.n_face_vertices)
@@ -279,6 +281,304 @@ def evaluate_world(kinds=("same_topology", "remeshed", "dense", "stylised"), n_f
     return report
 
 
+# ---------------------------------------------------------------------- the trained network, end to end
+def network_checkpoint(path, work_dir) -> tuple:
+    """``(path Animator.from_pretrained reads, info)`` for a model file or directory written by
+    :func:`vfa.animation.persist.save_model` (a run's ``model.safetensors``) or a trainer checkpoint
+    ``step-*.pt`` (its model is written to ``work_dir/model.safetensors``). ``info``: path, step,
+    stage, model size."""
+    from pathlib import Path
+
+    from vfa.animation.persist import read_checkpoint, save_model
+    from vfa.training.trainer import load_checkpoint, load_model_weights
+
+    path = Path(path)
+    if path.is_file() and path.suffix == ".pt":
+        ckpt = load_checkpoint(path)
+        step, stage = ckpt.get("step"), (ckpt.get("train_config") or {}).get("stage")
+        del ckpt
+        model = load_model_weights(path)
+        Path(work_dir).mkdir(parents=True, exist_ok=True)
+        usable = save_model(model, Path(work_dir) / "model.safetensors",
+                            extra_metadata={"step": str(step), "stage": str(stage), "from": str(path)})
+        size = model.config.size
+    else:
+        config, _, meta = read_checkpoint(path)
+        step, stage, usable, size = meta.get("step"), meta.get("stage"), path, config.size
+    step = int(step) if step not in (None, "None") else None
+    return usable, {"path": str(path), "step": step, "stage": None if stage in (None, "None") else str(stage),
+                    "size": int(size)}
+
+
+def write_driving_clip(root, head, expr: np.ndarray, pose: np.ndarray, size: int, clip: str, fps: float = 30.0):
+    """Render ``head`` through ``expr``/``pose`` with its face-crop camera like ``vfa synth``
+    (:func:`vfa.data.synthetic.clips.render_frames`) and write a dataset-layout clip; returns its
+    :class:`~vfa.data.layout.ClipRef`."""
+    from vfa.data.layout import ClipWriter
+    from vfa.data.synthetic.clips import render_frames
+
+    cam = head.camera(size)
+    extra = {"synthetic": {"identity": head.identity.to_dict(), "camera": cam.to_dict(),
+                           "purpose": "retarget_eval driving clip"}}
+    with ClipWriter(root, "test", head.identity.name, clip, fps=fps, K=cam.K, extra_meta=extra) as w:
+        for color, depth, _ in render_frames(head, expr, pose, cam):
+            w.write(color, depth)
+    return w.ref
+
+
+def _score(P: np.ndarray, gt: np.ndarray, face: np.ndarray, upper: np.ndarray, open_frames: np.ndarray,
+           fw: float) -> dict:
+    """Summaries of predicted ``(T, V, 3)`` against ``gt``: all face vertices, upper lip in the
+    open-mouth frames, the neutral first frame, and the per-frame mean (mm)."""
+    err = vertex_errors(P[:, face], gt[:, face])
+    out = {"all": summarize(err, fw),
+           "upper_lip_open": summarize(vertex_errors(P[open_frames][:, upper], gt[open_frames][:, upper]), fw)
+           if len(open_frames) and len(upper) else None,
+           "neutral_frame_mm": float(err[0].mean() * 1e3),
+           "depth_axis_mean_mm": float(np.abs(P[:, face, 2] - gt[:, face, 2]).mean() * 1e3),
+           "per_frame_mean_mm": [round(float(x) * 1e3, 3) for x in err.mean(1)]}
+    # the motion alone: the prediction's own first (neutral) frame taken as the rest pose
+    Pm = P - P[:1] + gt[:1]
+    out["offset_removed"] = {"all": summarize(vertex_errors(Pm[:, face], gt[:, face]), fw)}
+    if len(open_frames) and len(upper):
+        out["offset_removed"]["upper_lip_open"] = summarize(
+            vertex_errors(Pm[open_frames][:, upper], gt[open_frames][:, upper]), fw)
+    return out
+
+
+def _panel(img: np.ndarray, label: str, size: int = 256):
+    from PIL import Image, ImageDraw
+
+    pil = Image.fromarray(np.ascontiguousarray(img)).resize((size, size))
+    ImageDraw.Draw(pil).text((6, 6), label, fill=(255, 255, 255))
+    return pil
+
+
+def _preview_panels(path, panel: int, size: int | None = None) -> list | None:
+    """Panel ``panel`` (0-based, ``PREVIEW_SIZE`` wide) of every frame of a ``vfa animate``
+    ``preview.mp4``, or None when it cannot be read."""
+    import cv2
+
+    from vfa.pipeline import PREVIEW_SIZE
+
+    size = size or PREVIEW_SIZE
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    while True:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        out.append(np.ascontiguousarray(bgr[:, size * panel:size * (panel + 1), ::-1]))
+    cap.release()
+    return out or None
+
+
+def _network_figure(path, driver, drv_expr, drv_pose, av, gt, preds: dict, frames, vmax_m: float, title: str,
+                    net_frames: list | None = None):
+    """Rows = frames: driving | the network's animated frame (when ``net_frames``) | ground-truth
+    avatar | each method's avatar coloured by vertex error (``_heat_colors``, black 0 .. white
+    ``vmax_m``)."""
+    from PIL import Image, ImageDraw
+
+    from vfa.errors import atomic_path
+    from vfa.geometry.mesh import Mesh
+    from vfa.geometry.render import Renderer
+
+    S = 256
+    dcam, acam = driver.camera(S), av.head.camera(S)
+    rows = []
+    for t in frames:
+        row = [_panel(driver.render(dcam, drv_expr[t], drv_pose[t]).color, f"driving t={t}")]
+        if net_frames is not None and t < len(net_frames):
+            row.append(_panel(net_frames[t], "network frame (RGB)"))
+        row.append(_panel(av.head.render(acam, vertices=gt[t]).color, "ground truth"))
+        for name, P in preds.items():
+            err = np.linalg.norm(P[t] - gt[t], axis=1)
+            nf = av.head.n_face_vertices
+            m = Mesh(vertices=np.asarray(P[t], np.float64), faces=av.head.faces,
+                     vertex_colors=_heat_colors(err, vmax_m))
+            row.append(_panel(Renderer(m).render(acam).color,
+                              f"{name}: {1e3 * err[:nf].mean():.1f} mm"))
+        rows.append(row)
+    W, H = S * len(rows[0]), S * len(rows) + 20
+    out = Image.new("RGB", (W, H), (0, 0, 0))
+    for i, row in enumerate(rows):
+        for j, p in enumerate(row):
+            out.paste(p, (S * j, S * i))
+    ImageDraw.Draw(out).text((6, H - 16), f"{title}; colour = vertex error, black 0 .. white "
+                             f"{vmax_m * 1e3:.0f} mm; label = mean face error", fill=(255, 255, 255))
+    with atomic_path(path) as tmp:
+        out.save(tmp, format="PNG")
+
+
+def _oracle_through_setup(setup, gt: np.ndarray) -> np.ndarray:
+    """The exact flow and depth of each ground-truth frame ``gt (T, V_src, 3)`` fed to the retargeter
+    ``vfa animate`` builds (:func:`vfa.pipeline.setup_avatar`: its camera, controllers and depth
+    normalisation): what a perfect network would give through the same path. ``(T, V_src, 3)``."""
+    mesh, rt = setup.mesh, setup.retargeter
+    idx = mesh.source_index
+    keep = idx >= 0
+    rt.reset()
+    out = []
+    for v in gt:
+        cleaned = mesh.vertices.copy()
+        cleaned[idx[keep]] = v[keep]
+        flow, depth = oracle_flow(mesh.vertices, mesh.with_vertices(cleaned), rt.camera)
+        out.append(mesh.to_source_order(rt.deform_cleaned(flow, setup.depth_norm.normalize(depth))))
+    rt.reset()
+    return np.stack(out).astype(np.float64)
+
+
+def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "stylised"), n_frames: int = 40,
+                     seed: int = 3, out_dir="runs/retarget_eval", world_seed: int = 0, test_identity: int = 0,
+                     with_pose: bool = True, avatar_vertices: int | None = None, device: str | None = None,
+                     batch_size: int = 4, figure: bool = True, vmax_m: float = 0.01, log=print) -> dict:
+    """The trained network against the landmark baseline, end to end, on the synthetic world.
+
+    A held-out (``test`` split) identity of world ``world_seed`` performs :func:`_sequence`
+    (neutral first frame, talking, mouth opening wide), rendered at the network's size with its
+    face-crop camera and written as a dataset-layout clip (``out_dir/driving``). Each avatar
+    (:func:`eval_avatar`, exported as ``.obj`` in its own vertex order) is animated by that clip
+    through :func:`vfa.pipeline.animate` itself -- ``--motion vfa`` with ``checkpoint`` (relative
+    driving, the first frame as ``D_0``) and ``--motion landmarks`` -- and scored against the
+    avatar performing the same trajectory (:meth:`Avatar.animate`): expression only (pose zero,
+    the main figure) and, with ``with_pose``, expression and head pose. ``rest`` is the avatar not
+    moving at all (what a method must beat to help).
+
+    Returns ``{"checkpoint", "driving", "variants", "avatars": {kind: {variant: {method: ...}}}}``.
+    """
+    import tempfile
+    import time
+    import warnings
+    from pathlib import Path
+
+    from vfa.data.synthetic.expressions import EXPRESSIONS
+    from vfa.data.synthetic.identity import sample_identity
+    from vfa.data.synthetic.world import build_head
+    from vfa.errors import InputError
+    from vfa.pipeline import AnimateOptions, animate, setup_avatar
+
+    out_dir = Path(out_dir)
+    work = out_dir / "work"
+    usable, info = network_checkpoint(checkpoint, work)
+    size = info["size"]
+    expr, pose = _sequence(n_frames, seed)
+    jaw = expr[:, EXPRESSIONS.index("jaw_open")]
+    open_frames = np.nonzero(jaw >= 0.3)[0]
+    driver = build_head(sample_identity(world_seed, "test", test_identity))
+    variants = {"expr_only": np.zeros_like(pose)}
+    if with_pose:
+        variants["with_pose"] = pose
+    clips = {v: write_driving_clip(out_dir / "driving", driver, expr, p, size, v) for v, p in variants.items()}
+    report = {"checkpoint": info,
+              "driving": {"identity": driver.identity.name, "photo": driver.identity.photo,
+                          "world_seed": int(world_seed), "split": "test", "size": int(size),
+                          "frames": int(len(expr)), "open_frames": int(len(open_frames)),
+                          "trajectory_seed": int(seed), "clips": {v: str(c.root) for v, c in clips.items()}},
+              "variants": list(variants), "avatars": {}}
+    log(f"network: {info['path']} (step {info['step']}, {size} px); driving {driver.identity.name} "
+        f"({driver.identity.photo}), {len(expr)} frames, variants {list(variants)}")
+    for kind in kinds:
+        t0 = time.perf_counter()
+        av = eval_avatar(kind, avatar_vertices)
+        head = av.head
+        upper = np.nonzero(_avatar_lips(av) == 1)[0]
+        face = np.arange(head.n_face_vertices)
+        fw = float(head.rig.face_width) if hasattr(head.rig, "face_width") else 0.14
+        entry = {"vertices": int(head.n_vertices), "face_vertices": int(head.n_face_vertices),
+                 "upper_lip_vertices": int(len(upper)), "face_width_m": fw}
+        preds_fig, net_frames = {}, None
+        with tempfile.TemporaryDirectory(prefix=f"vfa-eval-{kind}-") as tmp:
+            obj = Path(tmp) / "avatar.obj"
+            av.export(obj)
+            setup = setup_avatar(obj, size, AnimateOptions())  # as vfa animate rigs it, for the oracle
+            for variant, vpose in variants.items():
+                gt = av.animate(expr, vpose if variant == "with_pose" else None)
+                res = {"rest": _score(np.broadcast_to(gt[0], gt.shape), gt, face, upper, open_frames, fw),
+                       "oracle_clip": _score(_oracle_through_setup(setup, gt), gt, face, upper, open_frames, fw)}
+                for method, motion in (("network", "vfa"), ("landmarks_clip", "landmarks")):
+                    want_frames = figure and kind == kinds[0] and variant == "expr_only" and motion == "vfa"
+                    opts = AnimateOptions(checkpoint=str(usable), motion=motion, preview=want_frames,
+                                          device=device, batch_size=batch_size)
+                    run_dir = Path(tmp) / f"{variant}-{motion}"
+                    try:
+                        with warnings.catch_warnings():
+                            warnings.simplefilter("ignore", RuntimeWarning)
+                            summary = animate(obj, clips[variant], run_dir, opts, progress=False)
+                    except InputError as e:
+                        res[method] = {"error": str(e)}
+                        log(f"{kind} {variant} {method}: {e}")
+                        continue
+                    with np.load(run_dir / "animation.npz") as z:
+                        P = np.asarray(z["positions"], dtype=np.float64)
+                    if P.shape != gt.shape:
+                        raise RuntimeError(f"{kind}: animate wrote {P.shape}, ground truth is {gt.shape}")
+                    r = _score(P, gt, face, upper, open_frames, fw)
+                    r["frames_without_face"] = summary["frames_without_face"]
+                    r["timings_s"] = summary["timings_s"]
+                    r["retarget_stats"] = summary["retarget"]
+                    r["controllers"] = summary["controllers"]
+                    r["animate_options"] = {k: v for k, v in summary["options"].items()
+                                            if k not in ("checkpoint", "device", "preview")}
+                    if "controllers_after_rebase" in summary:
+                        r["controllers_after_rebase"] = summary["controllers_after_rebase"]
+                    res[method] = r
+                    if variant == "expr_only":
+                        preds_fig[method] = P
+                    if want_frames:  # the network's animated frames, from the preview's 2nd panel
+                        net_frames = _preview_panels(run_dir / "preview.mp4", 1)
+                entry[variant] = res
+                if variant == "expr_only":
+                    gt_fig = gt
+        entry["seconds"] = time.perf_counter() - t0
+        report["avatars"][kind] = entry
+        ex = entry["expr_only"]
+        line = f"{kind:14s} V={head.n_vertices:6d}"
+        for m in ("network", "landmarks_clip", "rest"):
+            if "all" in ex.get(m, {}):
+                line += f" | {m}: mean {ex[m]['all']['mean_mm']:.2f} p95 {ex[m]['all']['p95_mm']:.2f} mm"
+        log(line)
+        if figure and preds_fig:
+            T = len(expr)
+            talk = 1 + int(np.argmax(np.linalg.norm(gt_fig[1:T - 5, face] - gt_fig[0, face], axis=-1).mean(1)))
+            frames = sorted({talk, (1 + T - 5) // 2, T - 3, T - 1})
+            name = "network_vs_landmarks.png" if kind == kinds[0] else f"network_vs_landmarks_{kind}.png"
+            _network_figure(out_dir / name, driver, expr, variants["expr_only"], av, gt_fig,
+                            {k.replace("landmarks_clip", "landmarks"): v for k, v in preds_fig.items()},
+                            frames, vmax_m, f"{kind}, step {info['step']}, expression only",
+                            net_frames=net_frames)
+            entry["figure"] = name
+    return report
+
+
+def _table(report: dict) -> str:
+    """Compact table: per avatar kind, mean / p95 over the face and the upper lip (open mouth), mm."""
+    lines = [f"{'avatar':14s} {'variant':10s} {'method':26s} {'mean':>7s} {'p95':>7s} {'lip-open':>8s} {'neutral':>7s} {'-offset':>7s}"]
+
+    def row(kind, variant, name, r):
+        if not r or "all" not in r:
+            lines.append(f"{kind:14s} {variant:10s} {name:26s} {'error: ' + str((r or {}).get('error', '-'))[:40]}")
+            return
+        lip = r.get("upper_lip_open") or {}
+        neutral = r.get("neutral_frame_mm")
+        lines.append(f"{kind:14s} {variant:10s} {name:26s} {r['all']['mean_mm']:7.2f} {r['all']['p95_mm']:7.2f} "
+                     f"{lip.get('mean_mm', float('nan')):8.2f} "
+                     + (f"{neutral:7.2f}" if neutral is not None else f"{'':7s}")
+                     + (f" {r['offset_removed']['all']['mean_mm']:7.2f}" if "offset_removed" in r else ""))
+
+    for kind, e in report["avatars"].items():
+        for m, label in (("geodesic", "oracle flow (geodesic)"), ("geodesic_rigid", "oracle flow (rigid)"),
+                         ("landmarks", "landmarks (own render)")):
+            if m in e:
+                row(kind, "own+pose", label, e[m])
+        for variant, r in (("expr_only", e), ("with_pose", e.get("with_pose", {}))):
+            for m, label in (("network", "network"), ("landmarks_clip", "landmarks (clip)"),
+                             ("oracle_clip", "oracle flow (animate rig)"), ("rest", "rest (no motion)")):
+                if m in r:
+                    row(kind, variant, label, r[m])
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     import argparse
     import json
@@ -289,15 +589,45 @@ def main(argv=None) -> int:
     p.add_argument("--kinds", nargs="+", default=["same_topology", "remeshed", "dense", "stylised"])
     p.add_argument("--frames", type=int, default=40, help="talking frames (plus 1 neutral + 5 mouth-opening)")
     p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--checkpoint", default=None,
+                   help="a trained network (model.safetensors / save_model output, or a trainer step-*.pt): "
+                        "adds the network and the landmark baseline driven by a held-out identity's clip")
+    p.add_argument("--world-seed", type=int, default=0, help="synthetic world of the driving identity (--checkpoint)")
+    p.add_argument("--test-identity", type=int, default=0, help="index of the test-split driving identity")
+    p.add_argument("--no-pose", action="store_true", help="--checkpoint: skip the with-head-pose variant")
+    p.add_argument("--skip-oracle", action="store_true", help="only the --checkpoint evaluation")
+    p.add_argument("--avatar-vertices", type=int, default=None, help="size of the remeshed/dense/stylised avatars")
+    p.add_argument("--device", default=None, help="torch device for the network (default CPU)")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    rep = evaluate_world(a.kinds, a.frames, a.seed, figure_path=out / "wave_lip.png")
+    if a.skip_oracle and a.checkpoint is None:
+        p.error("--skip-oracle needs --checkpoint")
+    rep = {"avatars": {}} if a.skip_oracle else evaluate_world(a.kinds, a.frames, a.seed, figure_path=out / "wave_lip.png",
+                                                               avatar_vertices=a.avatar_vertices)
+    written = [out / "report.json"] + ([] if a.skip_oracle else [out / "wave_lip.png"])
+    if a.checkpoint is not None:
+        net = evaluate_network(a.checkpoint, a.kinds, a.frames, a.seed, out_dir=out, world_seed=a.world_seed,
+                               test_identity=a.test_identity, with_pose=not a.no_pose,
+                               avatar_vertices=a.avatar_vertices, device=a.device)
+        rep["network"] = {k: net[k] for k in ("checkpoint", "driving", "variants")}
+        for kind, e in net["avatars"].items():
+            dst = rep["avatars"].setdefault(kind, {})
+            for key, val in e.items():
+                if key == "expr_only":  # the main figure, next to the oracle rows and 'landmarks'
+                    dst.update(val)
+                elif key in ("seconds", "figure"):
+                    dst[f"network_{key}"] = val
+                else:
+                    dst.setdefault(key, val)
+        written += [out / "network_vs_landmarks.png"]
     from vfa.errors import atomic_path
 
     with atomic_path(out / "report.json") as tmp:
         tmp.write_text(json.dumps(rep, indent=2))
-    print(f"wrote {out / 'report.json'} and {out / 'wave_lip.png'}")
+    if a.checkpoint is not None or not a.skip_oracle:
+        print(_table(rep))
+    print("wrote " + ", ".join(str(w) for w in written))
     return 0
 
 

@@ -422,7 +422,6 @@ class GeodesicSolver:
         Returns a :class:`KNNResult`. Vertices of components without any source get the ``k``
         nearest sources by Euclidean distance (``euclidean_fallback`` True).
         """
-        from scipy.sparse.csgraph import dijkstra
         from scipy.spatial import cKDTree
 
         tri = np.asarray(tri, dtype=np.int64).reshape(-1)
@@ -438,7 +437,6 @@ class GeodesicSolver:
             raise ValueError("source barycentrics must be finite")
         k_eff = min(k, S)
         G, pts = self._graph(tri, bary)
-        Vn = self.n
         if limit is None:
             if S > 1:
                 dd, _ = cKDTree(pts).query(pts, k=min(k_eff + 1, S))

@@ -118,7 +118,6 @@ def blend(
         raise ValueError(f"translations should be ({K}, 3), got {t.shape}")
     m = np.ones(K) if valid is None else np.asarray(valid, dtype=np.float64)
     t = np.where(m[:, None] > 0, t, 0.0)
-    W = weights.matrix
     if rotations is None:
         W32 = weights.matrix32
         if m.all():  # every controller tracked: rows already sum to 1 (or 0 for no controller)

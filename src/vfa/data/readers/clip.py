@@ -10,7 +10,7 @@ from vfa.data.rgbd_io import RGBDStream
 from vfa.errors import InputError
 
 
-def clip_ref_for(path) -> "ClipRef | None":
+def clip_ref_for(path):
     """The clip a ``color/<clip>.mp4``, ``depth/<clip>.nut`` or ``meta/<clip>.json`` path belongs
     to, when the color and depth files both exist; else None."""
     from vfa.data.layout import ClipRef

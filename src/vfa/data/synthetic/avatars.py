@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from vfa.data.synthetic.expressions import EXPRESSIONS, ExpressionRig
+from vfa.data.synthetic.expressions import EXPRESSIONS
 from vfa.data.synthetic.interior import Interior, STRIP_PX, hole_loops
 from vfa.data.synthetic.world import SyntheticHead, template_head
 

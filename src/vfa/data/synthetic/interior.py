@@ -180,7 +180,7 @@ class Interior:
         loops = hole_loops(rest, faces) if loops is None else loops
         self.mouth = np.asarray(loops["mouth"])
         self._lips = split_loop(rest, faces, self.mouth)
-        parts_v, parts_f, parts_uv = [], [], []
+        parts_f, parts_uv = [], []
         self._builders = []
         offset = [self.n_face_vertices]
 
@@ -283,7 +283,6 @@ class Interior:
 
     def _cavity(self, rest: np.ndarray, loop: np.ndarray, base: int):
         m = len(loop)
-        p = rest[loop]
         # side: +1 on the upper lip .. -1 on the lower lip, 0 at the corners
         upper, lower = self._lips
         side = np.zeros(m)

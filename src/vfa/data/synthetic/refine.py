@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from vfa.data.synthetic.template import N_LANDMARKS, boundary_loops, tesselation_triangles
+from vfa.data.synthetic.template import N_LANDMARKS, boundary_loops
 
 
 def vertex_count(n: int, n_vertices: int = N_LANDMARKS, n_edges: int = 1322, n_faces: int = 852) -> int:
