@@ -93,10 +93,12 @@ def save_model(model: nn.Module, path: str | os.PathLike, extra_metadata: Mappin
     if path.suffix == ".safetensors":
         with atomic_path(path) as tmp:
             save_file(state, str(tmp), metadata=metadata)
+            tmp.chmod(0o644)  # safetensors creates its files owner-only
     else:
         with atomic_path(path) as tmp:
             tmp.mkdir()
             save_file(state, str(tmp / _WEIGHTS), metadata=metadata)
+            (tmp / _WEIGHTS).chmod(0o644)  # safetensors creates its files owner-only
             (tmp / _CONFIG).write_text(json.dumps(model.config.to_dict(), indent=2, sort_keys=True) + "\n")
     return path
 

@@ -1,0 +1,498 @@
+"""Training pairs: (source, driving) frames of one clip, as network tensors.
+
+Three kinds of clip, found by :func:`find_clips`:
+
+- ``layout``: our dataset on disk (= MMFace4D's layout, :mod:`vfa.data.layout`), already face
+  crops with a black background; depth normalised with the clip's stored ``depth_norm`` (or one
+  fixed from frame 0 when the meta has none, as for MMFace4D).
+- ``rgbd``: a generic RGBD folder ``<clip>/color/*.png|jpg`` (or ``rgb/``) + ``<clip>/depth/*.png``
+  16-bit, ``depth_scale`` units per metre (1000 = millimetres; TUM RGB-D: 5000). Color and depth
+  files pair by equal names; TUM's timestamp names pair by nearest time (<= 20 ms); otherwise by
+  sorted order when the counts agree. Frames go through :class:`vfa.data.preprocess.ClipPreprocessor`
+  (MediaPipe face crop, background removal by depth, per-clip depth normalisation).
+- ``video``: RGB-only clips (VoxCeleb-style pre-training): video files (``.mp4 .avi .mkv .mov
+  .webm``) or folders of ``.png/.jpg`` frames without a depth folder. The depth channel holds the
+  background value and ``has_depth`` is False, so the depth losses are off for them.
+
+Every clip is checked when the dataset is built; a clip with missing depth, an unreadable video,
+mismatched color/depth frame counts or no face is skipped with one warning listing its files. A
+clip that fails later (mid-epoch) is skipped the same way and the item is drawn from the next
+good clip, never a crash. No usable clip at all raises :class:`vfa.errors.InputError` at once.
+
+Items are deterministic in ``(seed, epoch, index)`` (:meth:`PairDataset.set_epoch`), so a resumed
+run sees exactly the pairs and augmentations the uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vfa.data.depthnorm import DepthNorm
+from vfa.data.preprocess import ClipPreprocessor, to_tensor
+from vfa.errors import InputError
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+VIDEO_EXTS = (".mp4", ".avi", ".mkv", ".mov", ".webm")
+TUM_MAX_DT_S = 0.02
+
+
+def _warn(msg: str) -> None:
+    print(f"vfa: warning: {msg}", file=sys.stderr)
+
+
+@dataclass
+class Clip:
+    """One usable clip. ``kind`` in {layout, rgbd, video}; ``files`` names it in warnings."""
+
+    kind: str
+    name: str
+    n_frames: int
+    has_depth: bool
+    files: list = field(default_factory=list)
+    ref: object = None  # layout.ClipRef
+    color_files: list = field(default_factory=list)  # rgbd / image-folder frames
+    depth_files: list = field(default_factory=list)
+    video: Path | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# discovery
+
+
+def _images(d: Path) -> list[Path]:
+    return sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS and not
+                  p.name.startswith("."))
+
+
+def _pair_rgbd(colors: list[Path], depths: list[Path]):
+    """Pair color and depth files (equal stems, TUM timestamps, or sorted order)."""
+    cs = {p.stem: p for p in colors}
+    ds = {p.stem: p for p in depths}
+    if set(cs) == set(ds):
+        keys = sorted(cs)
+        return [cs[k] for k in keys], [ds[k] for k in keys]
+    num = re.compile(r"^\d+(\.\d+)?$")
+    if all(num.match(p.stem) for p in colors + depths) and any("." in p.stem for p in colors):
+        ct = np.array([float(p.stem) for p in colors])
+        dt = np.array([float(p.stem) for p in depths])
+        order = np.argsort(dt)
+        dt_sorted = dt[order]
+        pc, pd = [], []
+        for i, t in enumerate(ct):
+            j = int(np.searchsorted(dt_sorted, t))
+            cand = [k for k in (j - 1, j) if 0 <= k < len(dt_sorted)]
+            k = min(cand, key=lambda k: abs(dt_sorted[k] - t))
+            if abs(dt_sorted[k] - t) <= TUM_MAX_DT_S:
+                pc.append(colors[i])
+                pd.append(depths[order[k]])
+        if pc:
+            return pc, pd
+        raise ValueError("no color frame has a depth frame within 20 ms")
+    if len(colors) == len(depths):
+        return colors, depths
+    raise ValueError(f"{len(colors)} color frames but {len(depths)} depth frames")
+
+
+def _color_dir(d: Path) -> Path | None:
+    for name in ("color", "rgb"):
+        if (d / name).is_dir():
+            return d / name
+    return None
+
+
+def _probe_frames(path: Path) -> int:
+    """Frame count of a video by demuxing (no decoding); raises InputError when unreadable."""
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            n = sum(1 for pkt in c.demux(s) if pkt.size)
+    except (av.error.FFmpegError, IndexError, FileNotFoundError) as err:
+        raise InputError(f"not a readable video ({err})", path) from None
+    if n == 0:
+        raise InputError("video has no frames", path)
+    return n
+
+
+def _check_layout_clip(ref) -> Clip:
+    from vfa.data import layout
+
+    meta = layout.read_meta(ref)
+    if not ref.depth_path.is_file():
+        raise InputError("depth video missing", ref.depth_path)
+    nc, nd = _probe_frames(ref.color_path), _probe_frames(ref.depth_path)
+    if nc != nd:
+        raise InputError(f"{nc} color frames but {nd} depth frames", ref.depth_path)
+    n_meta = meta.get("n_frames")
+    if n_meta and int(n_meta) != nc:
+        raise InputError(f"meta says {n_meta} frames, the videos hold {nc}", ref.meta_path)
+    files = [ref.color_path, ref.depth_path] + ([ref.meta_path] if ref.meta_path.is_file() else [])
+    return Clip("layout", ref.name, nc, True, files=files, ref=ref)
+
+
+def find_clips(root, data_format: str = "auto", split: str | None = "train"):
+    """Discover clips under ``root``: ``(good clips, [(files, reason)] of skipped ones)``.
+
+    Raises :class:`InputError` when ``root`` does not exist or holds no clip at all.
+    """
+    root = Path(root)
+    if not root.exists():
+        raise InputError("training data not found", root)
+    bad: list[tuple[list, str]] = []
+    good: list[Clip] = []
+
+    def attempt(files, fn):
+        try:
+            good.append(fn())
+        except (InputError, ValueError, OSError) as err:
+            bad.append(([str(f) for f in files], str(getattr(err, "problem", err))))
+
+    fmt = data_format
+    if fmt in ("auto", "layout") and root.is_dir():
+        from vfa.data import layout
+
+        refs = []
+        try:
+            splits = [p.name for p in root.iterdir() if p.is_dir()]
+            use_split = split if (split is not None and split in splits) else None
+            refs = layout.list_clips(root, use_split)
+        except InputError:
+            refs = []
+        # clips with a color video but no depth video are bad clips of this layout
+        persons = [p for s in root.iterdir() if s.is_dir() for p in s.iterdir()
+                   if p.is_dir() and (p / "color").is_dir()
+                   and (split is None or s.name == split or split not in splits)]
+        if refs or fmt == "layout" or any((p / "depth").is_dir() for p in persons):
+            listed = {r.color_path for r in refs}
+            for p in persons:
+                for c in sorted((p / "color").glob("*.mp4")):
+                    if c not in listed and not c.name.startswith("."):
+                        bad.append(([str(c)], "depth video missing"))
+            for r in refs:
+                attempt([r.color_path, r.depth_path], lambda r=r: _check_layout_clip(r))
+            fmt = "layout"
+    if fmt in ("auto", "rgbd"):
+        cands = [root] if _color_dir(root) else (
+            sorted(d for d in root.rglob("*") if d.is_dir() and _color_dir(d)) if root.is_dir()
+            else [])
+        for d in cands:
+            cdir = _color_dir(d)
+            ddir = d / "depth"
+            if not ddir.is_dir():
+                if fmt == "rgbd":
+                    bad.append(([str(cdir)], "depth folder missing"))
+                continue
+
+            def mk(d=d, cdir=cdir, ddir=ddir):
+                colors, depths = _images(cdir), _images(ddir)
+                if not colors:
+                    raise ValueError("no color images")
+                if not depths:
+                    raise ValueError("depth folder holds no images")
+                colors, depths = _pair_rgbd(colors, depths)
+                return Clip("rgbd", str(d), len(colors), True, files=[cdir, ddir],
+                            color_files=colors, depth_files=depths)
+
+            attempt([cdir, ddir], mk)
+        if cands and fmt == "auto" and any(_color_dir(d) and (d / "depth").is_dir() for d in cands):
+            fmt = "rgbd"
+    if fmt in ("auto", "video"):
+        if root.is_file():
+            vids, dirs = ([root] if root.suffix.lower() in VIDEO_EXTS else []), []
+        else:
+            # files only: FOMM's VoxCeleb frames come as directories named <clip>.mp4/
+            vids = sorted(p for p in root.rglob("*") if p.suffix.lower() in VIDEO_EXTS
+                          and p.is_file() and not p.name.startswith("."))
+            dirs = sorted(d for d in [root, *root.rglob("*")] if d.is_dir()
+                          and d.name != "depth" and not (d.parent / "depth").is_dir()
+                          and any(p.suffix.lower() in IMAGE_EXTS for p in d.iterdir()))
+        for v in vids:
+            attempt([v], lambda v=v: Clip("video", str(v), _probe_frames(v), False,
+                                          files=[v], video=v))
+        for d in dirs:
+            attempt([d], lambda d=d: Clip("video", str(d), len(_images(d)), False, files=[d],
+                                          color_files=_images(d)))
+    return good, bad
+
+
+# --------------------------------------------------------------------------------------------
+# reading frames
+
+
+def _read_image_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    a = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if a is None:
+        raise InputError("unreadable image", path)
+    return np.ascontiguousarray(a[..., ::-1])
+
+
+def _read_depth_png(path: Path, units_per_m: float) -> np.ndarray:
+    import cv2
+
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if a is None:
+        raise InputError("unreadable depth image", path)
+    if a.dtype != np.uint16 or a.ndim != 2:
+        raise InputError(f"depth PNG should be 16-bit single channel, got {a.dtype} "
+                         f"{a.shape}", path)
+    return (a.astype(np.float32) / np.float32(units_per_m)).astype(np.float32)
+
+
+def _read_video_frames(path: Path, indices) -> dict[int, np.ndarray]:
+    import av
+
+    want = set(int(i) for i in indices)
+    out = {}
+    try:
+        with av.open(str(path)) as c:
+            for k, f in enumerate(c.decode(video=0)):
+                if k in want:
+                    out[k] = f.to_ndarray(format="rgb24")
+                if len(out) == len(want):
+                    break
+    except (av.error.FFmpegError, IndexError) as err:
+        raise InputError(f"corrupt video ({err})", path) from None
+    missing = want - set(out)
+    if missing:
+        raise InputError(f"frames {sorted(missing)} could not be decoded", path)
+    return out
+
+
+def read_clip_frames(clip: Clip, indices, depth_scale: float = 1000.0):
+    """``[(color (H,W,3) uint8, depth (H,W) float32 metres | None)]`` for ``indices``."""
+    if clip.kind == "layout":
+        from vfa.data import layout
+
+        return [(f.color, f.depth) for f in layout.read_frames(clip.ref, list(indices))]
+    if clip.kind == "rgbd":
+        out = []
+        for i in indices:
+            c = _read_image_rgb(clip.color_files[i])
+            d = _read_depth_png(clip.depth_files[i], depth_scale)
+            if c.shape[:2] != d.shape:
+                raise InputError(f"color is {c.shape[1]}x{c.shape[0]}, depth "
+                                 f"{d.shape[1]}x{d.shape[0]}", clip.depth_files[i])
+            out.append((c, d))
+        return out
+    if clip.video is not None:
+        got = _read_video_frames(clip.video, indices)
+        return [(got[int(i)], None) for i in indices]
+    return [(_read_image_rgb(clip.color_files[i]), None) for i in indices]
+
+
+# --------------------------------------------------------------------------------------------
+# augmentation
+
+
+def color_jitter(rgb: torch.Tensor, fg: torch.Tensor | None, brightness: float, contrast: float,
+                 saturation: float, hue_turns: float) -> torch.Tensor:
+    """Jitter ``rgb (...,3,H,W)`` in [-1, 1] by fixed factors (one draw for the whole pair).
+
+    ``brightness``/``contrast``/``saturation`` are multiplicative factors (1 = unchanged), ``hue``
+    a rotation in turns about the gray axis (YIQ chroma rotation). Only ``fg`` (...,1,H,W) pixels
+    change when given, so the black background stays black.
+    """
+    x = (rgb + 1) * 0.5
+    y = x * brightness
+    gray_w = torch.tensor([0.299, 0.587, 0.114], dtype=x.dtype).view(3, 1, 1)
+    lum = (y * gray_w).sum(-3, keepdim=True)
+    m = lum.mean(dim=(-1, -2), keepdim=True) if fg is None else (
+        (lum * fg).sum(dim=(-1, -2), keepdim=True) / fg.sum(dim=(-1, -2), keepdim=True).clamp(min=1))
+    y = (y - m) * contrast + m
+    lum = (y * gray_w).sum(-3, keepdim=True)
+    y = (y - lum) * saturation + lum
+    if hue_turns:
+        to_yiq = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322],
+                               [0.211, -0.523, 0.312]], dtype=x.dtype)
+        a = 2 * np.pi * hue_turns
+        rot = torch.tensor([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]],
+                           dtype=x.dtype)
+        M = torch.linalg.inv(to_yiq) @ rot @ to_yiq
+        y = torch.einsum("ij,...jhw->...ihw", M, y)
+    y = y.clamp(0, 1)
+    if fg is not None:
+        y = y * fg + x * (1 - fg)
+    return y * 2 - 1
+
+
+# --------------------------------------------------------------------------------------------
+# datasets
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """(source, driving) pairs from one clip at a time.
+
+    ``PairDataset(root, size, data_format="auto", split="train", depth_scale=1000.0,
+    crop_face=None, remove_background=None, pairs_per_clip=16, max_frame_gap=None,
+    augment=True, flip_p=0.5, jitter=(0.1, 0.1, 0.1, 0.05), seed=0)``.
+
+    Item ``i`` -> dict ``source (4,S,S)``, ``driving (4,S,S)`` float32 in [-1, 1], ``has_depth``
+    bool tensor, ``clip`` index (int), ``frames`` (2,) int64. Length = clips x ``pairs_per_clip``.
+    The same flip and color jitter apply to both frames of a pair.
+    """
+
+    def __init__(self, root, size: int, data_format: str = "auto", split: str | None = "train",
+                 depth_scale: float = 1000.0, crop_face: bool | None = None,
+                 remove_background: bool | None = None, pairs_per_clip: int = 16,
+                 max_frame_gap: int | None = None, augment: bool = True, flip_p: float = 0.5,
+                 jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0):
+        self.size = int(size)
+        self.depth_scale = float(depth_scale)
+        self.crop_face = crop_face
+        self.remove_background = remove_background
+        self.pairs_per_clip = int(pairs_per_clip)
+        self.max_frame_gap = max_frame_gap
+        self.augment = augment
+        self.flip_p = float(flip_p)
+        self.jitter = tuple(jitter)
+        self.seed = int(seed)
+        self.epoch = 0
+        good, bad = find_clips(root, data_format, split)
+        self._prep: dict[int, ClipPreprocessor] = {}
+        clips = []
+        for c in good:
+            if c.n_frames < 1:
+                bad.append(([str(f) for f in c.files], "no frames"))
+                continue
+            try:
+                self._prep[len(clips)] = self._fit(c)
+            except (InputError, ValueError, OSError, IndexError) as err:
+                bad.append(([str(f) for f in c.files], str(getattr(err, "problem", err))))
+                continue
+            clips.append(c)
+        self.clips = clips
+        self.skipped = bad
+        if int(os.environ.get("RANK", "0")) == 0:  # under torchrun: once, not once per process
+            for files, why in bad:
+                _warn(f"skipping clip ({why}): {', '.join(files)}")
+        if not clips:
+            raise InputError(
+                f"no usable training clip ({len(bad)} skipped). Expected the dataset layout "
+                f"<root>/<split>/<person>/color/<clip>.mp4 + depth/<clip>.nut, RGBD folders "
+                f"<clip>/color/*.png|jpg + <clip>/depth/*.png, or RGB videos / frame folders",
+                root)
+        self._bad: set[int] = set()
+
+    def _fit(self, c: Clip) -> ClipPreprocessor:
+        crop = self.crop_face if self.crop_face is not None else (c.kind != "layout")
+        rmbg = self.remove_background if self.remove_background is not None else (c.kind == "rgbd")
+        norm = None
+        if c.kind == "layout":
+            from vfa.data import layout
+
+            dn = layout.read_meta(c.ref).get("depth_norm")
+            norm = DepthNorm.from_dict(dn) if dn else None
+        prep = ClipPreprocessor(self.size, crop_face=crop, remove_bg=rmbg, depth_norm=norm)
+        if c.kind == "layout" and not crop and not rmbg and norm is not None:
+            prep.fitted = True  # nothing to look at: crops already, map stored in the meta
+            return prep
+        (color, depth), = read_clip_frames(c, [0], self.depth_scale)
+        return prep.fit(color, depth)
+
+    def __len__(self) -> int:
+        return len(self.clips) * self.pairs_per_clip
+
+    def set_epoch(self, epoch: int) -> None:
+        """Pairs and augmentation of epoch ``epoch`` (call before iterating, as for a sampler)."""
+        self.epoch = int(epoch)
+
+    def _pick(self, rng: np.random.Generator, n: int) -> tuple[int, int]:
+        if n == 1:
+            return 0, 0
+        i = int(rng.integers(n))
+        if self.max_frame_gap is None:
+            j = int(rng.integers(n - 1))
+            j += j >= i
+        else:
+            lo, hi = max(0, i - self.max_frame_gap), min(n - 1, i + self.max_frame_gap)
+            j = int(rng.integers(lo, hi))
+            j += j >= i
+        return i, j
+
+    def __getitem__(self, index: int) -> dict:
+        n_clips = len(self.clips)
+        rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+        ci = int(index) % n_clips
+        for attempt in range(n_clips):
+            k = (ci + attempt) % n_clips
+            if k in self._bad:
+                continue
+            try:
+                return self._item(k, rng)
+            except (InputError, ValueError, OSError, IndexError, RuntimeError) as err:
+                self._bad.add(k)
+                files = ", ".join(str(f) for f in self.clips[k].files)
+                _warn(f"skipping clip mid-epoch ({getattr(err, 'problem', err)}): {files}")
+        raise RuntimeError("every training clip failed to read; see the warnings above")
+
+    def _item(self, k: int, rng: np.random.Generator) -> dict:
+        clip = self.clips[k]
+        prep = self._prep[k]
+        i, j = self._pick(rng, clip.n_frames)
+        frames = read_clip_frames(clip, [i, j], self.depth_scale)
+        src, drv = (prep.tensor(c, d) for c, d in frames)
+        has_depth = clip.has_depth
+        flip = rng.random() < self.flip_p
+        jit = [1 + rng.uniform(-v, v) for v in self.jitter[:3]] + [rng.uniform(-1, 1)
+                                                                  * self.jitter[3]]
+        if self.augment:
+            pair = torch.stack([src, drv])
+            if flip:
+                pair = pair.flip(-1)
+            bg = prep.depth_norm.background if prep.depth_norm else DepthNorm.background
+            fg = (pair[:, 3:] > bg + 1e-3).to(pair.dtype) if has_depth else None
+            pair[:, :3] = color_jitter(pair[:, :3], fg, *jit)
+            src, drv = pair[0], pair[1]
+        return {"source": src, "driving": drv, "has_depth": torch.tensor(has_depth),
+                "clip": k, "frames": torch.tensor([i, j])}
+
+
+class FixedPairDataset(torch.utils.data.Dataset):
+    """The same (source, driving) pair ``length`` times: overfitting checks and tests.
+
+    ``source``, ``driving``: ``(4,S,S)`` tensors in [-1, 1].
+    """
+
+    def __init__(self, source: torch.Tensor, driving: torch.Tensor, has_depth: bool = True,
+                 length: int = 1):
+        if source.shape != driving.shape or source.dim() != 3 or source.shape[0] != 4:
+            raise ValueError(f"source and driving should be (4,S,S), got {tuple(source.shape)} "
+                             f"and {tuple(driving.shape)}")
+        self.source, self.driving = source.float(), driving.float()
+        self.has_depth = has_depth
+        self.length = int(length)
+        self.size = source.shape[-1]
+        self.clips = [None]
+
+    def set_epoch(self, epoch: int) -> None:
+        pass
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict:
+        return {"source": self.source, "driving": self.driving,
+                "has_depth": torch.tensor(self.has_depth), "clip": 0,
+                "frames": torch.tensor([0, 1])}
+
+
+def pair_from_frames(color_s, depth_s, color_d, depth_d, size: int, crop_face: bool = False,
+                     remove_bg: bool = False):
+    """Two frames of one clip -> ``(source (4,S,S), driving (4,S,S))`` with a shared preprocessor
+    fitted on the source frame."""
+    prep = ClipPreprocessor(size, crop_face=crop_face, remove_bg=remove_bg).fit(color_s, depth_s)
+    return prep.tensor(color_s, depth_s), prep.tensor(color_d, depth_d)
+
+
+__all__ = ["Clip", "find_clips", "read_clip_frames", "color_jitter", "PairDataset",
+           "FixedPairDataset", "pair_from_frames", "to_tensor"]

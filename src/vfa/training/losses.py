@@ -1,0 +1,165 @@
+"""The paper's training losses (Sec. 3.3): ``L = L_vgg + 200 L_rec + 200 L_sm + 50 L_sp``.
+
+All functions take network tensors (RGB and depth in [-1, 1], depth normalised per clip) and
+take device and dtype from their inputs.
+
+- ``rec_loss``: L1 between the animated frame and the driving frame.
+- ``laplacian`` / ``smooth_loss``: ``L_sm = E |lap(D) - lap(D^)|_2`` with the 4-neighbour
+  Laplacian ``lap D(x,y) = D(x+1,y) + D(x-1,y) + D(x,y+1) + D(x,y-1) - 4 D(x,y)``, evaluated on
+  interior pixels only (no padding, so image borders add no artificial edges).
+- ``central_gradient`` / ``structure_loss``: ``L_sp = E_p | max_{q in 5x5(p)} |grad D(q)| -
+  max_{q in 5x5(p)} |grad D^(q)| |`` (Jeon et al.), central differences
+  ``grad_x D = D(x+1,y) - D(x-1,y)`` on interior pixels, the max over a 5x5 window clipped to the
+  image (max-pooling, stride 1, padding 2).
+
+``|.|_2`` over a per-pixel vector is its Euclidean norm over channels; for one-channel depth it is
+the absolute value. ``D`` is the target (driving) depth, ``D^`` the prediction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# Inside the gradient magnitude: sqrt(gx^2 + gy^2 + eps) keeps the backward finite at 0.
+_GRAD_EPS = 1e-12
+
+
+def _per_sample_mean(x: torch.Tensor) -> torch.Tensor:
+    return x.flatten(1).mean(1)
+
+
+def _channel_norm(x: torch.Tensor) -> torch.Tensor:
+    """``(B,C,H,W) -> (B,H,W)``: Euclidean norm over C (``abs`` when C == 1)."""
+    if x.shape[1] == 1:
+        return x[:, 0].abs()
+    return torch.linalg.vector_norm(x, dim=1)
+
+
+def rec_loss(pred: torch.Tensor, target: torch.Tensor, per_sample: bool = False) -> torch.Tensor:
+    """Mean absolute error; ``(B,C,H,W)`` pair -> scalar, or ``(B,)`` with ``per_sample``."""
+    d = _per_sample_mean((pred - target).abs())
+    return d if per_sample else d.mean()
+
+
+def laplacian(x: torch.Tensor) -> torch.Tensor:
+    """4-neighbour Laplacian on interior pixels: ``(B,C,H,W) -> (B,C,H-2,W-2)``."""
+    c = x[..., 1:-1, 1:-1]
+    return (x[..., 1:-1, 2:] + x[..., 1:-1, :-2] + x[..., 2:, 1:-1] + x[..., :-2, 1:-1] - 4 * c)
+
+
+def smooth_loss(pred: torch.Tensor, target: torch.Tensor, per_sample: bool = False) -> torch.Tensor:
+    """``L_sm``: mean over pixels of ``|lap(target) - lap(pred)|_2``; ``(B,C,H,W)`` depth maps."""
+    d = _per_sample_mean(_channel_norm(laplacian(target) - laplacian(pred)))
+    return d if per_sample else d.mean()
+
+
+def central_gradient(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences on interior pixels: ``(B,C,H,W) -> (gx, gy)``, each (B,C,H-2,W-2)."""
+    gx = x[..., 1:-1, 2:] - x[..., 1:-1, :-2]
+    gy = x[..., 2:, 1:-1] - x[..., :-2, 1:-1]
+    return gx, gy
+
+
+def gradient_magnitude(x: torch.Tensor) -> torch.Tensor:
+    """``(B,C,H,W) -> (B,1,H-2,W-2)``: Euclidean norm of the central gradient over x, y and C."""
+    gx, gy = central_gradient(x)
+    return torch.sqrt((gx * gx + gy * gy).sum(1, keepdim=True) + _GRAD_EPS)
+
+
+def local_max(x: torch.Tensor, window: int = 5) -> torch.Tensor:
+    """Max over a ``window x window`` neighbourhood clipped to the image; shape kept."""
+    return F.max_pool2d(x, kernel_size=window, stride=1, padding=window // 2)
+
+
+def structure_loss(pred: torch.Tensor, target: torch.Tensor, window: int = 5,
+                   per_sample: bool = False) -> torch.Tensor:
+    """``L_sp``: mean |local_max|grad target| - local_max|grad pred||; ``(B,C,H,W)`` depth maps."""
+    d = local_max(gradient_magnitude(target), window) - local_max(gradient_magnitude(pred), window)
+    d = _per_sample_mean(d.abs())
+    return d if per_sample else d.mean()
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """``L = vgg * L_vgg + rec * L_rec + sm * L_sm + sp * L_sp`` (paper: 1, 200, 200, 50)."""
+
+    vgg: float = 1.0
+    rec: float = 200.0
+    sm: float = 200.0
+    sp: float = 50.0
+
+
+class AnimatorLoss(nn.Module):
+    """The full training loss of the RGBD animation module.
+
+    ``forward(pred (B,4,H,W), target (B,4,H,W), has_depth (B,) bool) -> (total, terms)``.
+    ``terms`` holds the unweighted batch means ``rec``, ``vgg``, ``sm``, ``sp`` (detached) and
+    ``total``. For samples without depth (RGB-only data) the depth channel is left out of
+    ``L_rec`` and ``L_sm``/``L_sp`` are not applied; ``L_vgg`` always uses RGB only.
+    ``perceptual`` is a :class:`vfa.training.perceptual.PerceptualLoss` or None (term off).
+    """
+
+    def __init__(self, weights: LossWeights = LossWeights(), perceptual: nn.Module | None = None,
+                 sp_window: int = 5):
+        super().__init__()
+        self.weights = weights
+        self.perceptual = perceptual
+        self.sp_window = sp_window
+
+    def forward(self, pred: torch.Tensor, target: torch.Tensor, has_depth: torch.Tensor | None = None):
+        if pred.shape != target.shape or pred.shape[1] != 4:
+            raise ValueError(f"expected (B,4,H,W) pred and target, got {tuple(pred.shape)} "
+                             f"and {tuple(target.shape)}")
+        B = pred.shape[0]
+        if has_depth is None:
+            has_depth = torch.ones(B, dtype=torch.bool, device=pred.device)
+        hd = has_depth.to(device=pred.device, dtype=pred.dtype).view(B)
+        pred = pred.float() if pred.dtype in (torch.float16, torch.bfloat16) else pred
+        target = target.to(pred.dtype)
+        hd = hd.to(pred.dtype)
+        w = self.weights
+        rgb_l1 = rec_loss(pred[:, :3], target[:, :3], per_sample=True)
+        dep_l1 = rec_loss(pred[:, 3:], target[:, 3:], per_sample=True)
+        rec = ((3 * rgb_l1 + hd * dep_l1) / (3 + hd)).mean()
+        n_depth = hd.sum().clamp(min=1)
+        sm = (smooth_loss(pred[:, 3:], target[:, 3:], per_sample=True) * hd).sum() / n_depth
+        sp = (structure_loss(pred[:, 3:], target[:, 3:], self.sp_window, per_sample=True)
+              * hd).sum() / n_depth
+        total = w.rec * rec + w.sm * sm + w.sp * sp
+        vgg = pred.new_zeros(())
+        if self.perceptual is not None and w.vgg != 0:
+            vgg = self.perceptual(pred[:, :3], target[:, :3])
+            total = total + w.vgg * vgg
+        terms = {"rec": rec.detach(), "vgg": vgg.detach(), "sm": sm.detach(), "sp": sp.detach(),
+                 "total": total.detach()}
+        return total, terms
+
+
+class DistillLoss(nn.Module):
+    """Stage two: the dense flow generator's image against the frozen generator's output.
+
+    ``forward(student (B,C,H,W), teacher (B,C,H,W)) -> (total, terms)`` with
+    ``total = rec * L1 + vgg * L_vgg`` (RGB channels for ``L_vgg``); the teacher is detached.
+    """
+
+    def __init__(self, rec_weight: float = 200.0, vgg_weight: float = 1.0,
+                 perceptual: nn.Module | None = None):
+        super().__init__()
+        self.rec_weight = rec_weight
+        self.vgg_weight = vgg_weight
+        self.perceptual = perceptual
+
+    def forward(self, student: torch.Tensor, teacher: torch.Tensor):
+        teacher = teacher.detach().float()
+        student = student.float()
+        rec = rec_loss(student, teacher)
+        total = self.rec_weight * rec
+        vgg = student.new_zeros(())
+        if self.perceptual is not None and self.vgg_weight != 0:
+            vgg = self.perceptual(student[:, :3], teacher[:, :3])
+            total = total + self.vgg_weight * vgg
+        return total, {"rec": rec.detach(), "vgg": vgg.detach(), "total": total.detach()}

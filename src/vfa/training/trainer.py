@@ -1,0 +1,600 @@
+"""The trainer: one process on CPU or GPU, or many through ``torchrun`` (DDP, one GPU per process,
+gloo on CPU, NCCL on GPU, multi-node as torchrun sets it up).
+
+Stage ``generator``: encoder, motion dictionary and RGBD generator learn to reconstruct the
+driving frame (:class:`vfa.training.losses.AnimatorLoss`). Stage ``flow``: everything but the dense
+flow generator is frozen (loaded from ``TrainConfig.init``) and the dense flow generator is distilled
+against the frozen generator's frame (:class:`vfa.training.losses.DistillLoss`).
+
+Run directory ``<out>/<NNNNN>-<desc>/`` (the next free number, EDM-style) holds ``config.json``
+(the resolved training + model config, world size, data summary), ``checkpoints/step-XXXXXXXX.pt``
+(atomic, every ``ckpt_every`` steps and at exit; the newest ``keep_checkpoints`` are kept),
+``log.jsonl`` (one line of scalars per ``log_every`` steps), TensorBoard event files (scalars and
+``samples`` image grids: source | driving | output, color row above depth row) and, at the end,
+``model.safetensors``: the trained network alone (:func:`vfa.animation.persist.save_model`, no DDP
+prefixes, config inside), for ``Animator.from_pretrained``.
+
+Exact resume (``resume=``): the checkpoint holds the step, model, optimizer, grad scaler and every
+rank's RNG states (python, numpy, torch CPU and CUDA). Data order is a pure function of the seed
+and the number of micro-batches consumed (DistributedSampler seeded per epoch, dataset items
+deterministic in (seed, epoch, index), DataLoader with its own generator), so a resumed run
+continues exactly where the interrupted one stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import re
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+from vfa.errors import InputError, atomic_path
+from vfa.training.config import TrainConfig
+
+CKPT_FORMAT = "vfa-train-checkpoint"
+CKPT_VERSION = 1
+MODEL_FILE = "model.safetensors"
+_CKPT_RE = re.compile(r"^step-(\d{8})\.pt$")
+
+
+# --------------------------------------------------------------------------------------------
+# small helpers
+
+
+def _log(msg: str, rank: int = 0) -> None:
+    if rank == 0:
+        print(f"vfa train: {msg}", file=sys.stderr, flush=True)
+
+
+def next_run_dir(out: Path, desc: str) -> Path:
+    """``out/<NNNNN>-<desc>`` with NNNNN one more than the largest number already there."""
+    names = [p.name for p in out.iterdir()] if out.is_dir() else []
+    nums = [int(m.group(1)) for n in names if (m := re.match(r"^(\d{5})-", n))]
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", desc).strip("_") or "run"
+    return out / f"{(max(nums) + 1) if nums else 0:05d}-{safe}"
+
+
+def list_checkpoints(run_dir: Path) -> list[Path]:
+    """Checkpoints of a run, oldest first."""
+    d = Path(run_dir) / "checkpoints"
+    if not d.is_dir():
+        return []
+    return sorted(p for p in d.iterdir() if _CKPT_RE.match(p.name))
+
+
+def resolve_resume(path) -> Path:
+    """A checkpoint file, or a run directory (its newest checkpoint)."""
+    p = Path(path)
+    if p.is_dir():
+        ckpts = list_checkpoints(p)
+        if not ckpts:
+            raise InputError("run directory has no checkpoints/step-*.pt to resume from", p)
+        return ckpts[-1]
+    if not p.is_file():
+        raise InputError("checkpoint to resume from not found", p)
+    return p
+
+
+def load_checkpoint(path) -> dict:
+    """Read a trainer checkpoint (InputError when it is not one)."""
+    path = Path(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # pickle/zip errors: the file is not a checkpoint
+        raise InputError(f"not a readable checkpoint ({err.__class__.__name__}: {err})", path) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        raise InputError(f"not a vfa training checkpoint (format {CKPT_FORMAT!r})", path)
+    return ckpt
+
+
+def load_model_weights(path, model_config=None) -> nn.Module:
+    """A :class:`RGBDAnimator` from a trainer checkpoint, a file/directory written by
+    :func:`vfa.animation.persist.save_model` (the trainer's ``model.safetensors``), or a LIA
+    checkpoint (``vox.pt``: RGB parts imported, depth layers and dense flow initialised)."""
+    from vfa.animation.config import ModelConfig
+    from vfa.animation.model import RGBDAnimator
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError("model checkpoint not found", path)
+    obj = None
+    if path.is_file():
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception:
+            obj = None
+    if isinstance(obj, dict) and "gen" in obj:  # a LIA checkpoint (vox.pt): the paper's warm start
+        from vfa.animation.persist import import_lia_checkpoint
+
+        m, report = import_lia_checkpoint(obj, config=model_config)
+        _log(f"LIA weights from {path}: {len(report['loaded'])} tensors loaded, "
+             f"{len(report['initialised'])} initialised (depth layers, dense flow)")
+        return m
+    if isinstance(obj, dict) and "model" in obj and "model_config" in obj:
+        mc = ModelConfig.from_dict(obj["model_config"])
+        if model_config is not None and mc != model_config:
+            raise InputError(f"checkpoint model config {mc} differs from the configured "
+                             f"{model_config}", path)
+        m = RGBDAnimator(mc)
+        m.load_state_dict(obj["model"])
+        return m
+    from vfa.animation.persist import load_model
+
+    m = load_model(path, map_location="cpu")
+    if model_config is not None and m.config != model_config:
+        raise InputError(f"model config {m.config} differs from the configured {model_config}",
+                         path)
+    return m
+
+
+def save_model_file(model: nn.Module, path, step: int, stage: str) -> Path:
+    """The trained network alone (``vfa.animation.persist.save_model``: safetensors + config),
+    loadable by ``Animator.from_pretrained``."""
+    from vfa.animation.persist import save_model
+
+    return save_model(model, path, extra_metadata={"step": str(step), "stage": stage})
+
+
+def rng_state() -> dict:
+    s = {"python": random.getstate(), "numpy": np.random.get_state(),
+         "torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        s["cuda"] = torch.cuda.get_rng_state_all()
+    return s
+
+
+def set_rng_state(s: dict) -> None:
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+class _SkipSampler(torch.utils.data.Sampler):
+    """Indices of ``base`` after skipping the first ``skip``."""
+
+    def __init__(self, base, skip: int):
+        self.base, self.skip = base, int(skip)
+
+    def __iter__(self):
+        for k, i in enumerate(self.base):
+            if k >= self.skip:
+                yield i
+
+    def __len__(self):
+        return max(0, len(self.base) - self.skip)
+
+
+def image_grid(source: torch.Tensor, driving: torch.Tensor, output: torch.Tensor,
+               count: int = 4) -> torch.Tensor:
+    """``(B,4,H,W)`` x3 in [-1,1] -> ``(3, 2*count*H, 3*W)`` in [0,1]: per sample a color row
+    (source | driving | output) above a depth row (gray)."""
+    rows = []
+    n = min(count, source.shape[0])
+    for b in range(n):
+        ims = [t[b].detach().float().cpu().clamp(-1, 1) for t in (source, driving, output)]
+        rows.append(torch.cat([(x[:3] + 1) / 2 for x in ims], dim=-1))
+        rows.append(torch.cat([((x[3:4] + 1) / 2).expand(3, -1, -1) for x in ims], dim=-1))
+    return torch.cat(rows, dim=-2)
+
+
+# --------------------------------------------------------------------------------------------
+# the trainer
+
+
+class Trainer:
+    """``Trainer(config, out_dir="runs", resume=None, dataset=None, device=None).run()``.
+
+    ``config``: a :class:`TrainConfig` (``config.data`` names the training data unless a
+    ``dataset`` object is given: anything with ``__len__``, ``__getitem__`` -> dict of
+    ``source``, ``driving`` (4,S,S), ``has_depth``, and optionally ``set_epoch``). ``resume``: a
+    checkpoint file or run directory; the run continues in that checkpoint's run directory.
+    ``device``: "cpu", "cuda", "cuda:N" or None (GPU ``LOCAL_RANK`` when there is one, else CPU).
+    Under ``torchrun`` (``WORLD_SIZE > 1``) the process group is set up here.
+    """
+
+    def __init__(self, config: TrainConfig, out_dir="runs", resume=None, dataset=None,
+                 device: str | None = None):
+        self.cfg = config.validate()
+        self.out_dir = Path(out_dir)
+        self.resume_path = resolve_resume(resume) if resume is not None else None
+        self._dataset = dataset
+        self._device_arg = device
+        self._stop_signal = None
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.run_dir: Path | None = None
+        self.step = 0
+        self.micro_done = 0  # micro-batches consumed per process (the data position)
+        self.distributed = False
+
+    # -- setup -------------------------------------------------------------------------------
+    def _setup_device(self):
+        arg = self._device_arg
+        if arg in (None, "auto"):
+            dev = torch.device(f"cuda:{self.local_rank}") if torch.cuda.is_available() else \
+                torch.device("cpu")
+        else:
+            dev = torch.device(arg)
+            if dev.type == "cuda" and dev.index is None:
+                dev = torch.device(f"cuda:{self.local_rank}")
+            if dev.type == "cuda" and not torch.cuda.is_available():
+                raise InputError("device cuda requested but no GPU is available")
+        if dev.type == "cuda":
+            torch.cuda.set_device(dev)
+        self.device = dev
+        p = self.cfg.precision
+        if p == "auto":
+            p = "fp32" if dev.type != "cuda" else ("bf16" if torch.cuda.is_bf16_supported()
+                                                  else "fp16")
+        if p == "fp16" and dev.type != "cuda":
+            raise InputError("precision fp16 needs a GPU; use fp32 or bf16 on CPU")
+        self.precision = p
+        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(p)
+        self.autocast = (lambda: torch.autocast(device_type=dev.type, dtype=dtype)) if dtype \
+            else contextlib.nullcontext
+        self.scaler = torch.amp.GradScaler("cuda", enabled=(p == "fp16"))
+
+    def _setup_dist(self):
+        self.distributed = self.world > 1
+        if self.distributed and not dist.is_initialized():
+            backend = "nccl" if self.device.type == "cuda" else "gloo"
+            dist.init_process_group(backend=backend)
+        if self.distributed:
+            self.world, self.rank = dist.get_world_size(), dist.get_rank()
+
+    def _build_dataset(self):
+        if self._dataset is not None:
+            return self._dataset
+        cfg = self.cfg
+        if not cfg.data:
+            raise InputError("no training data: pass --data or set 'data' in the config")
+        from vfa.data.datasets import PairDataset
+
+        return PairDataset(cfg.data, self.model_config.size, data_format=cfg.data_format,
+                           split=cfg.split, depth_scale=cfg.depth_scale, crop_face=cfg.crop_face,
+                           remove_background=cfg.remove_background,
+                           pairs_per_clip=cfg.pairs_per_clip, max_frame_gap=cfg.max_frame_gap,
+                           augment=cfg.augment, flip_p=cfg.flip_p, jitter=cfg.jitter,
+                           seed=cfg.seed)
+
+    def _build_model(self):
+        from vfa.animation.model import RGBDAnimator
+
+        cfg = self.cfg
+        torch.manual_seed(cfg.seed)
+        if cfg.init:
+            model = load_model_weights(cfg.init, self.model_config)
+        else:
+            model = RGBDAnimator(self.model_config)
+        if cfg.stage == "generator":
+            train_params = list(model.animation_parameters())
+        else:
+            train_params = list(model.dense_flow_parameters())
+        ids = {id(p) for p in train_params}
+        for p in model.parameters():
+            p.requires_grad_(id(p) in ids)
+        return model.to(self.device), train_params
+
+    def _build_losses(self):
+        from vfa.training.losses import AnimatorLoss, DistillLoss, LossWeights
+        from vfa.training.perceptual import PerceptualLoss, load_vgg19
+
+        cfg = self.cfg
+        need_vgg = (cfg.lambda_vgg if cfg.stage == "generator" else cfg.distill_vgg) != 0
+        perceptual = None
+        if need_vgg:
+            try:
+                vgg = load_vgg19(cfg.vgg_weights, fallback=cfg.vgg_fallback, seed=cfg.seed)
+            except ValueError as err:
+                raise InputError(str(err)) from None
+            if vgg is not None:
+                perceptual = PerceptualLoss(vgg, cfg.vgg_scales, cfg.vgg_layer_weights)
+        self.vgg_active = perceptual is not None
+        if cfg.stage == "generator":
+            loss = AnimatorLoss(LossWeights(cfg.lambda_vgg, cfg.lambda_rec, cfg.lambda_sm,
+                                            cfg.lambda_sp), perceptual, cfg.sp_window)
+        else:
+            loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual)
+        return loss.to(self.device)
+
+    def describe(self) -> str:
+        cfg = self.cfg
+        data = Path(cfg.data).name if cfg.data else "custom"
+        eff = cfg.batch_size * cfg.grad_accum * self.world
+        return cfg.desc or f"{cfg.model}-{cfg.stage}-{data}-b{eff}"
+
+    def setup(self, dry_run: bool = False) -> dict:
+        """Build everything; returns a summary dict. With ``dry_run`` nothing is written."""
+        cfg = self.cfg
+        self.model_config = cfg.model_config()
+        self._setup_device()
+        self._setup_dist()
+        self.dataset = self._build_dataset()
+        self.model, self.train_params = self._build_model()
+        self.loss_fn = self._build_losses()
+        per_rank = len(self.dataset) // self.world
+        self.batches_per_epoch = per_rank // cfg.batch_size
+        if self.batches_per_epoch < 1:
+            raise InputError(f"the dataset has {len(self.dataset)} pairs: fewer than one batch "
+                             f"of {cfg.batch_size} per process x {self.world} processes; lower "
+                             f"batch_size or raise pairs_per_clip")
+        self.optimizer = torch.optim.Adam(self.train_params, lr=cfg.lr, betas=cfg.betas,
+                                          weight_decay=cfg.weight_decay)
+        self.ddp = None
+        if self.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            target = self.model if cfg.stage == "generator" else self.model.flow_generator
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.ddp = DDP(target, device_ids=ids)
+        n_train = sum(p.numel() for p in self.train_params)
+        summary = {
+            "stage": cfg.stage, "model": cfg.model, "model_config": self.model_config.to_dict(),
+            "parameters_trained": n_train,
+            "parameters_total": sum(p.numel() for p in self.model.parameters()),
+            "device": str(self.device), "precision": self.precision, "world_size": self.world,
+            "dataset_pairs": len(self.dataset),
+            "dataset_clips": len(getattr(self.dataset, "clips", []) or []),
+            "clips_skipped": len(getattr(self.dataset, "skipped", []) or []),
+            "batches_per_epoch": self.batches_per_epoch,
+            "effective_batch": cfg.batch_size * cfg.grad_accum * self.world,
+            "perceptual": "on" if self.vgg_active else "off",
+        }
+        self.summary = summary
+        if dry_run:
+            return summary
+        if self.resume_path is not None:
+            self._restore(load_checkpoint(self.resume_path))
+            self.run_dir = self.resume_path.parent.parent
+        else:
+            self.run_dir = next_run_dir(self.out_dir, self.describe()) if self.rank == 0 else None
+        if self.distributed:
+            obj = [str(self.run_dir) if self.run_dir else None]
+            dist.broadcast_object_list(obj, src=0)
+            self.run_dir = Path(obj[0])
+        if self.rank == 0:
+            (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+            resolved = {"train": cfg.to_dict(), "summary": summary,
+                        "resumed_from": str(self.resume_path) if self.resume_path else None,
+                        "argv": sys.argv}
+            name = "config.json" if self.resume_path is None else f"config-resume-{self.step:08d}.json"
+            with atomic_path(self.run_dir / name) as tmp:
+                tmp.write_text(json.dumps(resolved, indent=1, default=str))
+        return summary
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def _restore(self, ckpt: dict) -> None:
+        if ckpt.get("train_config", {}).get("stage") != self.cfg.stage:
+            raise InputError(f"checkpoint is from stage {ckpt.get('train_config', {}).get('stage')!r}, "
+                             f"this run is stage {self.cfg.stage!r}", self.resume_path)
+        from vfa.animation.config import ModelConfig
+
+        if ModelConfig.from_dict(ckpt["model_config"]) != self.model_config:
+            raise InputError("checkpoint model config differs from the configured model",
+                             self.resume_path)
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("scaler"):
+            self.scaler.load_state_dict(ckpt["scaler"])
+        self.step = int(ckpt["step"])
+        self.micro_done = int(ckpt["micro_batches"])
+        states = ckpt.get("rng") or []
+        if len(states) == self.world:
+            set_rng_state(states[self.rank])
+        else:
+            _log(f"checkpoint was written by {len(states)} processes, this run has {self.world}: "
+                 f"data order continues, per-process RNG states are re-seeded", self.rank)
+            torch.manual_seed(self.cfg.seed + self.step * 1000 + self.rank)
+        _log(f"resumed from {self.resume_path} at step {self.step}", self.rank)
+
+    def save_checkpoint(self) -> Path | None:
+        """Write ``checkpoints/step-<step>.pt`` atomically (rank 0); prune old ones."""
+        states = [rng_state()]
+        if self.distributed:
+            states = [None] * self.world
+            dist.all_gather_object(states, rng_state())
+        if self.rank != 0:
+            return None
+        ckpt = {
+            "format": CKPT_FORMAT, "version": CKPT_VERSION, "step": self.step,
+            "micro_batches": self.micro_done, "world_size": self.world,
+            "model_config": self.model_config.to_dict(), "train_config": self.cfg.to_dict(),
+            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
+            "rng": states,
+        }
+        path = self.run_dir / "checkpoints" / f"step-{self.step:08d}.pt"
+        with atomic_path(path) as tmp:
+            torch.save(ckpt, tmp)
+        for old in list_checkpoints(self.run_dir)[:-self.cfg.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+        return path
+
+    # -- data --------------------------------------------------------------------------------
+    def _batches(self):
+        """Endless micro-batches starting at ``self.micro_done`` (resume position)."""
+        cfg = self.cfg
+        epoch, offset = divmod(self.micro_done, self.batches_per_epoch)
+        while True:
+            if hasattr(self.dataset, "set_epoch"):
+                self.dataset.set_epoch(epoch)
+            sampler = torch.utils.data.DistributedSampler(
+                self.dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
+                seed=cfg.seed, drop_last=True)
+            sampler.set_epoch(epoch)
+            s = _SkipSampler(sampler, offset * cfg.batch_size)
+            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+            loader = torch.utils.data.DataLoader(
+                self.dataset, batch_size=cfg.batch_size, sampler=s, drop_last=True,
+                num_workers=cfg.num_workers, generator=gen,
+                pin_memory=self.device.type == "cuda",
+                persistent_workers=False)
+            for batch in loader:
+                yield batch
+            epoch, offset = epoch + 1, 0
+
+    # -- one step ----------------------------------------------------------------------------
+    def _forward_loss(self, batch):
+        src = batch["source"].to(self.device, non_blocking=True)
+        drv = batch["driving"].to(self.device, non_blocking=True)
+        hd = batch["has_depth"].to(self.device)
+        with self.autocast():
+            if self.cfg.stage == "generator":
+                net = self.ddp if self.ddp is not None else self.model
+                out = net(src, drv)
+                loss, terms = self.loss_fn(out["rgbd"], drv, hd)
+                output = out["rgbd"]
+            else:
+                with torch.no_grad():
+                    teacher = self.model(src, drv)
+                fg = self.ddp if self.ddp is not None else self.model.flow_generator
+                student = fg(teacher["source"], teacher["flow_logits"].detach(),
+                             teacher["latent"].detach())
+                loss, terms = self.loss_fn(student["rgbd"], teacher["rgbd"])
+                output = student["rgbd"]
+        return loss, terms, (src, drv, output)
+
+    def _on_signal(self, signum, frame):
+        if self._stop_signal is not None:  # second signal: stop hard
+            raise KeyboardInterrupt
+        self._stop_signal = signum
+        _log(f"signal {signum}: finishing the step and writing a checkpoint "
+             f"(send again to stop at once)", self.rank)
+
+    def _should_stop(self) -> bool:
+        flag = 1.0 if self._stop_signal is not None else 0.0
+        if self.distributed:
+            t = torch.tensor([flag], device=self.device if self.device.type == "cuda" else "cpu")
+            dist.all_reduce(t, op=dist.ReduceOp.MAX)
+            flag = float(t.item())
+        return flag > 0
+
+    # -- the loop ----------------------------------------------------------------------------
+    def run(self, max_steps: int | None = None) -> dict:
+        """Train to ``config.steps`` (or stop after ``max_steps`` more steps, as if interrupted).
+
+        Returns ``{"step", "run_dir", "interrupted", "last": {term: value}, "checkpoint"}``.
+        """
+        from tqdm import tqdm
+
+        if not hasattr(self, "model"):
+            self.setup()
+        cfg = self.cfg
+        writer = None
+        if self.rank == 0:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                writer = SummaryWriter(str(self.run_dir), purge_step=self.step or None)
+            except ImportError:  # tensorboard is a dependency; keep training without it
+                _log("tensorboard unavailable: no event files, log.jsonl only")
+        old_handlers = {}
+        if threading_main():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old_handlers[sig] = signal.signal(sig, self._on_signal)
+        self.model.train()
+        if cfg.stage == "flow":  # the frozen teacher runs as at inference
+            self.model.eval()
+            self.model.flow_generator.train()
+        batches = self._batches()
+        target_step = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
+        pbar = tqdm(total=cfg.steps, initial=self.step, disable=self.rank != 0,
+                    desc=f"{cfg.stage}", dynamic_ncols=True, file=sys.stderr)
+        last: dict = {}
+        interrupted = False
+        ckpt_path = None
+        t_last, step_last = time.time(), self.step
+        try:
+            while self.step < target_step:
+                if self._should_stop():
+                    interrupted = True
+                    break
+                self.optimizer.zero_grad(set_to_none=True)
+                lr = cfg.lr_at(self.step)  # a function of the step: resumes exactly
+                for group in self.optimizer.param_groups:
+                    group["lr"] = lr
+                sums: dict[str, float] = {}
+                for micro in range(cfg.grad_accum):
+                    batch = next(batches)
+                    sync_ctx = self.ddp.no_sync() if (self.ddp is not None and
+                                                      micro < cfg.grad_accum - 1) else \
+                        contextlib.nullcontext()
+                    with sync_ctx:
+                        loss, terms, vis = self._forward_loss(batch)
+                        if not torch.isfinite(loss):
+                            raise RuntimeError(f"loss is {loss.item()} at step {self.step}; "
+                                               f"lower lr or use fp32")
+                        self.scaler.scale(loss / cfg.grad_accum).backward()
+                    self.micro_done += 1
+                    for k, v in terms.items():
+                        sums[k] = sums.get(k, 0.0) + float(v) / cfg.grad_accum
+                if cfg.grad_clip > 0:
+                    self.scaler.unscale_(self.optimizer)
+                    torch.nn.utils.clip_grad_norm_(self.train_params, cfg.grad_clip)
+                self.scaler.step(self.optimizer)
+                self.scaler.update()
+                self.step += 1
+                last = sums
+                pbar.update(1)
+                pbar.set_postfix(loss=f"{sums['total']:.4f}", rec=f"{sums['rec']:.4f}")
+                if self.step % cfg.log_every == 0 or self.step == target_step:
+                    now = time.time()
+                    sec = (now - t_last) / max(self.step - step_last, 1)
+                    t_last, step_last = now, self.step
+                    if self.rank == 0:
+                        rec = {"step": self.step, **{f"loss/{k}": v for k, v in sums.items()},
+                               "lr": self.optimizer.param_groups[0]["lr"], "sec_per_step": sec}
+                        with open(self.run_dir / "log.jsonl", "a") as fh:
+                            fh.write(json.dumps(rec) + "\n")
+                        if writer is not None:
+                            for k, v in rec.items():
+                                if k != "step":
+                                    writer.add_scalar(k, v, self.step)
+                if writer is not None and cfg.image_every and self.step % cfg.image_every == 0:
+                    writer.add_image("samples", image_grid(*vis, count=cfg.image_count),
+                                     self.step)
+                if self.step % cfg.ckpt_every == 0 and self.step < target_step:
+                    ckpt_path = self.save_checkpoint() or ckpt_path
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            pbar.close()
+            for sig, h in old_handlers.items():
+                signal.signal(sig, h)
+        # at exit (end, interruption): always a checkpoint of the last finished step
+        if self.step > 0:
+            ckpt_path = self.save_checkpoint() or ckpt_path
+        if self.rank == 0 and not interrupted and self.step >= cfg.steps:
+            save_model_file(self.model, self.run_dir / MODEL_FILE, self.step, cfg.stage)
+        if writer is not None:
+            writer.flush()
+            writer.close()
+        if interrupted or self.step < cfg.steps:
+            _log(f"stopped at step {self.step}; continue with --resume {self.run_dir}", self.rank)
+        else:
+            _log(f"done: step {self.step}, model in {self.run_dir / MODEL_FILE}", self.rank)
+        return {"step": self.step, "run_dir": self.run_dir, "interrupted": interrupted,
+                "last": last, "checkpoint": ckpt_path}
+
+    def close(self) -> None:
+        if self.distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def threading_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
