@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--motion", default="vfa")
     ap.add_argument("--preview", action="store_true")
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     from vfa.commands.demo import demo_paths
 
@@ -52,7 +53,8 @@ def main() -> None:
         for seconds in args.seconds:
             clip = make_clip(tmp / "clips", seconds)
             cmd = [sys.executable, "-m", "vfa.cli", "animate", "--avatar", str(avatar), "--driving",
-                   str(clip), "--out", str(tmp / f"out{int(seconds)}"), "--motion", args.motion]
+                   str(clip), "--out", str(tmp / f"out{int(seconds)}"), "--motion", args.motion,
+                   "--threads", str(args.threads)]
             if args.checkpoint:
                 cmd += ["--checkpoint", args.checkpoint]
             if not args.preview:

@@ -2,8 +2,11 @@
 
     python scripts/make_demo_assets.py [--frames 60] [--seed 0]
 
-- ``avatar.obj`` (+ ``.mtl``, ``.png``): the stylised non-human head (exaggerated proportions,
-  non-skin texture), an avatar of its own topology, never seen in training.
+- ``avatar.obj`` (+ ``.mtl``, ``.png``): a remeshed face (its own topology, no vertex is a
+  landmark) with the astronaut photo's texture; not one of the training identities, but near
+  their distribution (they are seeded variations of the same two photos).
+- ``stylised.obj`` (+ ``.mtl``, ``.png``): the stylised non-human head (exaggerated proportions,
+  non-skin texture): ``vfa demo --stylised``. Out of the default checkpoint's distribution.
 - ``driving/``: one RGBD clip in the dataset layout of a *held-out* (test split) identity of
   world seed ``--seed``, the seed the default checkpoint was trained with, so the performer is
   not a training identity either.
@@ -29,8 +32,9 @@ def main() -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    head = make_avatar("stylised", seed=args.seed).head
-    write_obj(out / "avatar.obj", head.vertices(), head.faces, head.corner_uv, head.texture)
+    for kind, name in (("remeshed", "avatar.obj"), ("stylised", "stylised.obj")):
+        head = make_avatar(kind, seed=args.seed).head
+        write_obj(out / name, head.vertices(), head.faces, head.corner_uv, head.texture)
     driving = out / "driving"
     if driving.exists():
         shutil.rmtree(driving)

@@ -141,3 +141,17 @@ def test_stylised_avatar_gets_controllers_from_its_untextured_geometry():
     # the controllers lie on the surface: barycentric points of their triangles
     pts = np.einsum("kc,kcd->kd", ctrl.bary, mesh.vertices[mesh.faces[ctrl.tri]])
     np.testing.assert_allclose(pts, ctrl.points, atol=1e-9)
+
+
+def test_demo_runs_on_the_bundled_data_and_checkpoint(tmp_path):
+    """`vfa demo` (the README's main command) on the bundled avatar, clip and checkpoint."""
+    from vfa.pipeline import bundled_checkpoint
+
+    assert bundled_checkpoint() is not None, "the package ships its default checkpoint"
+    out = tmp_path / "demo"
+    proc = _vfa("demo", "--out", out, "--max-frames", "6", "--no-preview", "--threads", "1")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 6 and summary["frames_network"] == 6
+    assert summary["checkpoint"].endswith("default-small-128")
+    assert "animation.glb" in proc.stdout and "preview.mp4" not in proc.stdout
