@@ -94,14 +94,14 @@ def test_frames_without_face_hold_last_pose(world, tmp_path):
 
 
 @pytest.mark.parametrize("case", ["driving_type", "driving_missing", "checkpoint_missing",
-                                  "checkpoint_garbage", "avatar_no_face"])
+                                  "checkpoint_garbage", "avatar_no_face", "driving_no_face"])
 def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):
     import trimesh
 
     avatar, driving, ckpt = world["avatar"], world["clip"], world["ckpt"]
     expect = {"driving_type": "unsupported", "driving_missing": "no such file",
               "checkpoint_missing": "no such checkpoint", "checkpoint_garbage": "not a readable",
-              "avatar_no_face": "found no face"}[case]
+              "avatar_no_face": "found no face", "driving_no_face": "first frame: no face"}[case]
     if case == "driving_type":
         driving = tmp_path / "clip.avi"
         driving.write_bytes(b"RIFF....AVI ")
@@ -112,6 +112,13 @@ def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):
     elif case == "checkpoint_garbage":
         ckpt = tmp_path / "bad.safetensors"
         ckpt.write_bytes(b"\x00" * 64)
+    elif case == "driving_no_face":  # a performer out of view in the reference frame
+        from vfa.data.layout import ClipWriter
+
+        with ClipWriter(tmp_path / "empty", "test", "p", "c", fps=30, K=np.diag([100.0, 100, 1])) as w:
+            for _ in range(3):
+                w.write(np.zeros((64, 64, 3), np.uint8), np.full((64, 64), 0.6, np.float32))
+        driving = tmp_path / "empty" / "test" / "p" / "color" / "c.mp4"
     else:
         avatar = tmp_path / "ball.ply"
         trimesh.creation.icosphere(subdivisions=3, radius=0.1).export(avatar)
@@ -121,7 +128,7 @@ def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):
     err = [l for l in proc.stderr.splitlines() if l.startswith("vfa: error:")]
     assert len(err) == 1 and expect in err[0], proc.stderr[-1000:]
     assert "Traceback" not in proc.stderr
-    assert not out.exists() or not any(p for p in out.iterdir() if not p.name.startswith("."))
+    assert not out.exists()
 
 
 def test_stylised_avatar_gets_controllers_from_its_untextured_geometry():

@@ -179,8 +179,20 @@ def _resize(img: np.ndarray, size: int) -> np.ndarray:
 def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progress: bool = True) -> dict:
     """Animate the mesh file ``avatar`` with the RGBD video ``driving``; write into ``out_dir``.
 
-    Returns the summary dict (also written as ``summary.json``).
+    Returns the summary dict (also written as ``summary.json``). On failure no output file is
+    left, and an output directory this call created is removed again if it stayed empty.
     """
+    out_dir = Path(out_dir)
+    created = not out_dir.exists()
+    try:
+        return _animate(avatar, driving, out_dir, opts, progress)
+    except BaseException:
+        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
+
+
+def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progress: bool) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -194,7 +206,6 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
     opts = AnimateOptions() if opts is None else opts
     if opts.motion not in ("vfa", "landmarks"):
         raise InputError(f"--motion must be 'vfa' or 'landmarks', got {opts.motion!r}")
-    out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("exists and is not a directory", out_dir)
     stream = open_rgbd(driving)
@@ -325,6 +336,9 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
                                          "first frame, which is the reference pose)", driving) from None
                 color, depth, K_crop = pre(frame.color, frame.depth, frame.K)
                 has_face = detect_face_landmarks(color) is not None
+                if not has_face and counts["frames"] == 0 and not pending:
+                    raise InputError("first frame: no face found (the performer's face must be visible "
+                                     "in the first frame, which is the reference pose)", driving)
                 if not has_face:
                     counts["no_face"] += 1
                     flush()  # keep the order of frames
