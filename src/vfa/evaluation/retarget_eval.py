@@ -12,6 +12,11 @@ of the face width, and the same on a vertex subset (for example the upper lip).
 
 ``python -m vfa.evaluation.retarget_eval`` runs the synthetic-world evaluation (per avatar type,
 geodesic vs Euclidean weights, landmark baseline) and writes a JSON report and a figure.
+
+With ``--checkpoint`` (:func:`evaluate_network`) it also scores the trained network end to end:
+a held-out identity's synthetic clip drives each avatar through :func:`vfa.pipeline.animate`
+(network, and the landmark baseline on the same clip) against the avatar performing the same
+trajectory; ``network_vs_landmarks.png`` shows a few frames.
 """
 
 from __future__ import annotations
@@ -545,7 +550,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
             name = "network_vs_landmarks.png" if kind == kinds[0] else f"network_vs_landmarks_{kind}.png"
             _network_figure(out_dir / name, driver, expr, variants["expr_only"], av, gt_fig,
                             {k.replace("landmarks_clip", "landmarks"): v for k, v in preds_fig.items()},
-                            frames, vmax_m, f"{kind}, step {info['step']}, expression only",
+                            frames, vmax_m, f"{kind}, {info['stage'] or ''} step {info['step']}, expression only",
                             net_frames=net_frames)
             entry["figure"] = name
     return report
@@ -553,7 +558,8 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
 
 def _table(report: dict) -> str:
     """Compact table: per avatar kind, mean / p95 over the face and the upper lip (open mouth), mm."""
-    lines = [f"{'avatar':14s} {'variant':10s} {'method':26s} {'mean':>7s} {'p95':>7s} {'lip-open':>8s} {'neutral':>7s} {'-offset':>7s}"]
+    lines = [f"{'avatar':14s} {'variant':10s} {'method':26s} {'mean':>7s} {'p95':>7s} {'lip-open':>8s} "
+             f"{'neutral':>7s} {'-offset':>7s}"]
 
     def row(kind, variant, name, r):
         if not r or "all" not in r:
@@ -603,8 +609,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if a.skip_oracle and a.checkpoint is None:
         p.error("--skip-oracle needs --checkpoint")
-    rep = {"avatars": {}} if a.skip_oracle else evaluate_world(a.kinds, a.frames, a.seed, figure_path=out / "wave_lip.png",
-                                                               avatar_vertices=a.avatar_vertices)
+    rep = {"avatars": {}} if a.skip_oracle else evaluate_world(
+        a.kinds, a.frames, a.seed, figure_path=out / "wave_lip.png", avatar_vertices=a.avatar_vertices)
     written = [out / "report.json"] + ([] if a.skip_oracle else [out / "wave_lip.png"])
     if a.checkpoint is not None:
         net = evaluate_network(a.checkpoint, a.kinds, a.frames, a.seed, out_dir=out, world_seed=a.world_seed,
