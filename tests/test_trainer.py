@@ -19,21 +19,13 @@ from vfa.errors import InputError
 from vfa.training.config import TrainConfig
 from vfa.training.trainer import Trainer, list_checkpoints, load_checkpoint, next_run_dir
 
+from frames import blob_frame as _blob
+
 SIZE = 64
 
 
-def blob_frame(t: float, size: int = SIZE):
-    """A textured disk moving right with t, nearer in its centre; black background."""
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
-    cx, cy, r = size * (0.4 + 0.2 * t), size * 0.5, size * 0.3
-    rr = np.sqrt((xx - cx) ** 2 + (yy - cy) ** 2)
-    fg = rr < r
-    color = np.zeros((size, size, 3), np.uint8)
-    color[..., 0] = np.where(fg, 120 + 100 * (xx - cx) / r, 0).clip(0, 255)
-    color[..., 1] = np.where(fg, 120 + 100 * (yy - cy) / r, 0).clip(0, 255)
-    color[..., 2] = np.where(fg, 200, 0)
-    depth = np.where(fg, 0.6 - 0.05 * np.cos(np.pi / 2 * np.minimum(rr / r, 1)), 0)
-    return color, depth.astype(np.float32)
+def _blob_sized(t: float):
+    return _blob(t, SIZE)
 
 
 @pytest.fixture(autouse=True)
@@ -55,7 +47,7 @@ def layout_data(tmp_path_factory):
     for c in range(2):
         with ClipWriter(root, "train", f"p{c}", f"c{c}", fps=25, K=K) as w:
             for i in range(5):
-                w.write(*blob_frame((i + c) / 5))
+                w.write(*_blob_sized((i + c) / 5))
     return root
 
 
@@ -67,8 +59,8 @@ def tiny_cfg(**kw) -> TrainConfig:
 
 
 def fixed_pair():
-    cs, zs = blob_frame(0.0)
-    cd, zd = blob_frame(1.0)
+    cs, zs = _blob_sized(0.0)
+    cd, zd = _blob_sized(1.0)
     return pair_from_frames(cs, zs, cd, zd, SIZE)
 
 
@@ -149,7 +141,7 @@ def test_killed_and_resumed_run_matches_an_uninterrupted_one(tmp_path, layout_da
     res = subprocess.run([sys.executable, "-m", "vfa.cli", "train", "--resume", str(run_dir)],
                          env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert f"resumed from" in res.stderr
+    assert "resumed from" in res.stderr
     a, b = _weights(full_run / "model.safetensors"), _weights(run_dir / "model.safetensors")
     assert a.keys() == b.keys()
     for k in a:
