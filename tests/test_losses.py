@@ -222,3 +222,24 @@ def test_perceptual_loss_matches_explicit_sum():
     loss(pred, target).backward()
     assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
     assert loss(target, target).item() == 0.0
+
+
+def test_warp_term_off_by_default_and_an_l1_of_the_warped_source_when_on():
+    g = torch.Generator().manual_seed(5)
+    pred, target, warped = (torch.rand(2, 4, 12, 12, generator=g) * 2 - 1 for _ in range(3))
+    has_depth = torch.tensor([True, False])
+    base, terms = L.AnimatorLoss()(pred, target, has_depth, warped=warped)
+    assert "warp" not in terms  # the paper's loss
+    on, terms_on = L.AnimatorLoss(L.LossWeights(warp=7.0))(pred, target, has_depth, warped=warped)
+    # slow reference: mean |.| over RGB, plus depth for the sample that has it, averaged per sample
+    per = []
+    for b in range(2):
+        vals = [abs(float(warped[b, c, y, x] - target[b, c, y, x]))
+                for c in range(4 if has_depth[b] else 3) for y in range(12) for x in range(12)]
+        rgb = sum(vals[: 3 * 144]) / (3 * 144)
+        dep = sum(vals[3 * 144:]) / 144 if has_depth[b] else 0.0
+        per.append((3 * rgb + (dep if has_depth[b] else 0.0)) / (4 if has_depth[b] else 3))
+    assert float(terms_on["warp"]) == pytest.approx(sum(per) / 2, rel=1e-5)
+    assert float(on) == pytest.approx(float(base) + 7.0 * sum(per) / 2, rel=1e-5)
+    with pytest.raises(ValueError, match="warped source"):
+        L.AnimatorLoss(L.LossWeights(warp=1.0))(pred, target, has_depth)

@@ -68,6 +68,7 @@ class TrainConfig:
     lambda_rec: float = 200.0
     lambda_sm: float = 200.0
     lambda_sp: float = 50.0
+    lambda_warp: float = 0.0  # L1 of the warped source against the driving frame (not in the paper)
     sp_window: int = 5
     vgg_weights: str | None = None
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)

@@ -85,12 +85,15 @@ def structure_loss(pred: torch.Tensor, target: torch.Tensor, window: int = 5,
 
 @dataclass(frozen=True)
 class LossWeights:
-    """``L = vgg * L_vgg + rec * L_rec + sm * L_sm + sp * L_sp`` (paper: 1, 200, 200, 50)."""
+    """``L = vgg * L_vgg + rec * L_rec + sm * L_sm + sp * L_sp`` (paper: 1, 200, 200, 50),
+    plus ``warp * L1(warped source, driving)`` when ``warp > 0`` (not in the paper; off by default):
+    a direct signal for the final flow, which the paper's losses reach only through the decoder."""
 
     vgg: float = 1.0
     rec: float = 200.0
     sm: float = 200.0
     sp: float = 50.0
+    warp: float = 0.0
 
 
 class AnimatorLoss(nn.Module):
@@ -110,7 +113,8 @@ class AnimatorLoss(nn.Module):
         self.perceptual = perceptual
         self.sp_window = sp_window
 
-    def forward(self, pred: torch.Tensor, target: torch.Tensor, has_depth: torch.Tensor | None = None):
+    def forward(self, pred: torch.Tensor, target: torch.Tensor, has_depth: torch.Tensor | None = None,
+                warped: torch.Tensor | None = None):
         if pred.shape != target.shape or pred.shape[1] != 4:
             raise ValueError(f"expected (B,4,H,W) pred and target, got {tuple(pred.shape)} "
                              f"and {tuple(target.shape)}")
@@ -134,8 +138,17 @@ class AnimatorLoss(nn.Module):
         if self.perceptual is not None and w.vgg != 0:
             vgg = self.perceptual(pred[:, :3], target[:, :3])
             total = total + w.vgg * vgg
-        terms = {"rec": rec.detach(), "vgg": vgg.detach(), "sm": sm.detach(), "sp": sp.detach(),
-                 "total": total.detach()}
+        terms = {"rec": rec.detach(), "vgg": vgg.detach(), "sm": sm.detach(), "sp": sp.detach()}
+        if w.warp != 0:
+            if warped is None:
+                raise ValueError("LossWeights.warp > 0 needs the warped source image")
+            warped = warped.to(pred.dtype)
+            w_rgb = rec_loss(warped[:, :3], target[:, :3], per_sample=True)
+            w_dep = rec_loss(warped[:, 3:], target[:, 3:], per_sample=True)
+            warp = ((3 * w_rgb + hd * w_dep) / (3 + hd)).mean()
+            total = total + w.warp * warp
+            terms["warp"] = warp.detach()
+        terms["total"] = total.detach()
         return total, terms
 
 

@@ -305,7 +305,7 @@ class Trainer:
         self.vgg_active = perceptual is not None
         if cfg.stage == "generator":
             loss = AnimatorLoss(LossWeights(cfg.lambda_vgg, cfg.lambda_rec, cfg.lambda_sm,
-                                            cfg.lambda_sp), perceptual, cfg.sp_window)
+                                            cfg.lambda_sp, cfg.lambda_warp), perceptual, cfg.sp_window)
         else:
             loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual)
         return loss.to(self.device)
@@ -455,7 +455,7 @@ class Trainer:
             if self.cfg.stage == "generator":
                 net = self.ddp if self.ddp is not None else self.model
                 out = net(src, drv)
-                loss, terms = self.loss_fn(out["rgbd"], drv, hd)
+                loss, terms = self.loss_fn(out["rgbd"], drv, hd, warped=out["warped"])
                 output = out["rgbd"]
             else:
                 with torch.no_grad():
