@@ -132,18 +132,17 @@ def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):
 
 
 def test_stylised_avatar_gets_controllers_from_its_untextured_geometry():
-    """MediaPipe finds no face on the stylised head's striped texture; the pipeline then places
-    the controllers from a render of the bare geometry (same surface, so valid points)."""
+    """MediaPipe finds no face on the stylised head's striped texture; the controllers then come
+    from a render of the bare geometry (same surface, so valid points)."""
     from vfa.data.synthetic.avatars import make_avatar
     from vfa.geometry.camera import frame_mesh
     from vfa.geometry.render import Renderer
-    from vfa.pipeline import find_controllers_any_look
-    from vfa.retarget.controllers import detect_landmarks
+    from vfa.retarget.controllers import detect_landmarks, find_controllers
 
     mesh = make_avatar("stylised", seed=0).head.mesh()
     cam = frame_mesh(mesh.vertices, 256, 256, front=(0, 0, 1))
     assert detect_landmarks(Renderer(mesh).render(cam).color) is None  # the premise
-    ctrl = find_controllers_any_look(mesh, cam)
+    ctrl = find_controllers(mesh, cam)
     assert len(ctrl) > 100 and (ctrl.landmark >= 0).all()
     # the controllers lie on the surface: barycentric points of their triangles
     pts = np.einsum("kc,kcd->kd", ctrl.bary, mesh.vertices[mesh.faces[ctrl.tri]])

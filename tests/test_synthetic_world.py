@@ -171,18 +171,9 @@ def test_depth_on_disk_equals_the_ground_truth_mesh_depth(tmp_path):
 
 
 def test_mediapipe_finds_a_face_in_rendered_frames(tmp_path):
-    from mediapipe.python.solutions import face_mesh as fm
-
-    from vfa.data.layout import iter_clip, list_clips
-
     synthesize(tmp_path, people=2, clips_per_person=1, frames=12, size=256, seed=2,
                n_vertices=SMALL, progress=False)
-    found = total = 0
-    with fm.FaceMesh(static_image_mode=True, max_num_faces=1) as det:
-        for ref in list_clips(tmp_path):
-            for frame in iter_clip(ref):
-                total += 1
-                found += det.process(frame.color).multi_face_landmarks is not None
+    found, total = _detections(tmp_path)
     rate = found / total
     print(f"MediaPipe face detection rate: {found}/{total} = {rate:.1%}")
     assert total == 24 and rate >= 0.95
@@ -190,17 +181,8 @@ def test_mediapipe_finds_a_face_in_rendered_frames(tmp_path):
 
 @pytest.mark.slow
 def test_mediapipe_detection_rate_over_a_larger_world(tmp_path):
-    from mediapipe.python.solutions import face_mesh as fm
-
-    from vfa.data.layout import iter_clip, list_clips
-
     synthesize(tmp_path, people=6, clips_per_person=2, frames=30, size=256, seed=21, progress=False)
-    found = total = 0
-    with fm.FaceMesh(static_image_mode=True, max_num_faces=1) as det:
-        for ref in list_clips(tmp_path):
-            for frame in iter_clip(ref):
-                total += 1
-                found += det.process(frame.color).multi_face_landmarks is not None
+    found, total = _detections(tmp_path)
     print(f"MediaPipe face detection rate: {found}/{total} = {found / total:.1%}")
     assert found / total >= 0.95
 
@@ -229,3 +211,18 @@ def test_cli_writes_a_world_with_progress(tmp_path):
     assert "vfa synth" in proc.stderr  # tqdm bar
     assert "1 clips written" in proc.stdout
     assert (tmp_path / "train" / "train000" / "gt" / "c000.npz").is_file()
+
+
+def _detections(root):
+    """(frames where MediaPipe finds a face, frames) over every clip under ``root``."""
+    from mediapipe.python.solutions import face_mesh as fm
+
+    from vfa.data.layout import iter_clip, list_clips
+
+    found = total = 0
+    with fm.FaceMesh(static_image_mode=True, max_num_faces=1) as det:
+        for ref in list_clips(root):
+            for frame in iter_clip(ref):
+                total += 1
+                found += det.process(frame.color).multi_face_landmarks is not None
+    return found, total

@@ -119,10 +119,7 @@ def setup_avatar(mesh_path, net_size: int, opts: AnimateOptions) -> AvatarSetup:
         raise InputError("the avatar render is empty (is --front pointing away from the mesh?)", mesh_path)
     depth_norm = DepthNorm.from_reference(src.depth)
     t1 = time.perf_counter()
-    if opts.controllers is not None:
-        controllers = controllers_from_file(opts.controllers, mesh)
-    else:
-        controllers = find_controllers_any_look(mesh, camera, renderer)
+    controllers = None if opts.controllers is None else controllers_from_file(opts.controllers, mesh)
     retargeter = MeshRetargeter(mesh, camera, controllers=controllers, weights=opts.weights,
                                 depth_norm=depth_norm)
     t2 = time.perf_counter()
@@ -143,23 +140,6 @@ def _preprocessor_for(stream, size: int, crop_face: bool | None):
         norm = DepthNorm.from_dict(stream.meta["depth_norm"])
     crop = (not is_clip) if crop_face is None else crop_face
     return ClipPreprocessor(size=size, crop_face=crop, remove_bg=not is_clip, depth_norm=norm)
-
-
-def find_controllers_any_look(mesh, camera, renderer=None):
-    """Controllers from MediaPipe on the textured render; if it finds no face there (a
-    non-skin texture, a stylised head), on an untextured shaded render of the same geometry.
-    Controllers are surface points (triangle + barycentrics), so either render gives valid ones."""
-    import dataclasses
-
-    from vfa.retarget.controllers import find_controllers
-
-    try:
-        return find_controllers(mesh, camera, renderer=renderer)
-    except InputError:
-        if mesh.texture is None and mesh.vertex_colors is None:
-            raise
-    plain = dataclasses.replace(mesh, texture=None, corner_uv=None, vertex_colors=None)
-    return find_controllers(plain, camera)
 
 
 def _depth_to_rgb(d: np.ndarray) -> np.ndarray:

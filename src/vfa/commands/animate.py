@@ -4,28 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from vfa.commands._args import float_range, int_range, vec3
+
 HELP = "animate an avatar mesh from a driving RGBD video (.glb, .pc2, .npz, preview.mp4)"
 
 
-def _vec3(text: str):
-    parts = [p for p in text.replace(",", " ").split() if p]
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected three numbers like '0,0,1', got {text!r}")
-    return tuple(float(p) for p in parts)
-
-
-def _angle(text: str) -> float:
-    v = float(text)
-    if not -89.0 <= v <= 89.0:
-        raise argparse.ArgumentTypeError(f"must be between -89 and 89 degrees, got {v}")
-    return v
-
-
-def _count(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
+_angle = float_range(-89.0, 89.0, " degrees")
+_count = int_range(1)
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
@@ -41,7 +26,7 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="landmarks file placing the controllers instead of MediaPipe on the render")
     p.add_argument("--yaw", type=_angle, default=0.0, help="turn the avatar's view by this many degrees")
     p.add_argument("--pitch", type=_angle, default=0.0, help="tilt the avatar's view by this many degrees")
-    p.add_argument("--front", type=_vec3, default=None,
+    p.add_argument("--front", type=vec3, default=None,
                    help="direction the avatar's face looks towards, e.g. '0,0,1' (default: estimated)")
     p.add_argument("--max-frames", type=_count, default=None, help="animate at most this many frames")
     p.add_argument("--glb-max-frames", type=_count, default=600,

@@ -4,43 +4,25 @@ from __future__ import annotations
 
 import argparse
 
+from vfa.commands._args import float_range, int_range, vec3
+
 HELP = "render a mesh to color.png, depth.png (uint16 mm) and camera.json"
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if not 16 <= value <= 8192:
-        raise argparse.ArgumentTypeError(f"must be between 16 and 8192, got {value}")
-    return value
-
-
-def _fov(text: str) -> float:
-    value = float(text)
-    if not 1.0 <= value <= 120.0:
-        raise argparse.ArgumentTypeError(f"must be between 1 and 120 degrees, got {value}")
-    return value
-
-
-def _vec3(text: str) -> tuple[float, float, float]:
-    parts = [p for p in text.replace(",", " ").split() if p]
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected three numbers like '0,0,1', got {text!r}")
-    vec = tuple(float(p) for p in parts)
-    if sum(v * v for v in vec) == 0:
-        raise argparse.ArgumentTypeError("must be a non-zero vector")
-    return vec
+_size = int_range(16, 8192)
+_fov = float_range(1.0, 120.0, " degrees")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("mesh", help="mesh file: .obj .ply .glb .gltf .stl .off")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--size", type=_positive_int, default=256, help="image width and height in pixels (default 256)")
+    p.add_argument("--size", type=_size, default=256, help="image width and height in pixels (default 256)")
     p.add_argument("--fov-deg", type=_fov, default=20.0, help="vertical field of view in degrees (default 20)")
     p.add_argument("--fill", type=float, default=0.85, help="fraction of the image the mesh spans (default 0.85)")
-    p.add_argument("--front", type=_vec3, default=None,
+    p.add_argument("--front", type=vec3, default=None,
                    help="direction the face looks towards, e.g. '0,0,1' (default: estimated)")
-    p.add_argument("--up", type=_vec3, default=(0.0, 1.0, 0.0), help="world up direction (default '0,1,0')")
-    p.add_argument("--light", type=_vec3, default=None,
+    p.add_argument("--up", type=vec3, default=(0.0, 1.0, 0.0), help="world up direction (default '0,1,0')")
+    p.add_argument("--light", type=vec3, default=None,
                    help="camera-space direction towards the light (default '-0.3,-0.45,-1')")
     p.add_argument("--shading", choices=["smooth", "flat", "none"], default="smooth")
 

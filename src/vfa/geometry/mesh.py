@@ -163,6 +163,10 @@ class Mesh:
             raise ValueError(f"expected vertices of shape {self.vertices.shape}, got {vertices.shape}")
         return replace(self, vertices=vertices, _labels=self._labels)
 
+    def untextured(self) -> "Mesh":
+        """The same geometry without texture or vertex colors (renders in plain grey)."""
+        return replace(self, texture=None, corner_uv=None, vertex_colors=None, _labels=self._labels)
+
     def to_source_order(self, positions):
         """Cleaned-order positions ``(..., V, 3)`` -> the user's order ``(..., V_src, 3)``.
 

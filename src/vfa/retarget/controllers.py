@@ -152,6 +152,11 @@ def find_controllers(
     r = renderer.render(det_cam)
     if landmarks_px is None:
         lm = detect_landmarks(r.color)
+        if lm is None and (mesh.texture is not None or mesh.vertex_colors is not None):
+            # a non-skin texture (a stylised head): the bare geometry may still read as a face;
+            # controllers are surface points, so either render gives valid ones
+            r = Renderer(mesh.untextured()).render(det_cam)
+            lm = detect_landmarks(r.color)
         if lm is None:
             raise InputError(NO_FACE_HELP, mesh.path)
         uv_det = lm[:, :2]

@@ -49,14 +49,11 @@ class LandmarkRetargeter:
         # the avatar's eye-corner distance (metres), from MediaPipe on its own render
         from vfa.geometry.render import Renderer
 
-        import dataclasses
-
         mesh = retargeter.mesh
         r = Renderer(mesh).render(retargeter.camera)
         lm = self.detect(r.color)
         if lm is None:  # a non-skin texture: the untextured geometry may still read as a face
-            plain = dataclasses.replace(mesh, texture=None, corner_uv=None, vertex_colors=None)
-            r = Renderer(plain).render(retargeter.camera)
+            r = Renderer(mesh.untextured()).render(retargeter.camera)
             lm = self.detect(r.color)
         if lm is None:
             raise ValueError("MediaPipe finds no face on the avatar's render")
