@@ -14,6 +14,9 @@ training), for pairs (source = frame 0, driving = every ``--stride``-th later fr
   (output = source);
 - ``dense_*``: the same for the dense flow generator's own frame (``m * warp(S, Phi) + (1-m) *
   inpaint``, what stage ``flow`` distils), and ``dense_vs_generator_l1`` against the generator;
+- ``flow_epe_px`` / ``base_flow_epe_px``: for clips with ground truth, the mean end-point error
+  in pixels of the dense flow ``Phi`` (what the retargeter consumes) against the exact flow
+  (:mod:`vfa.data.correspondence`, pixels visible in both frames), and of no motion;
 - with ``--checkpoints RUN_DIR``, the same for every checkpoint of a run: the training curve.
 
 Figures are printed as JSON lines; nothing here asserts.
@@ -71,6 +74,9 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4, device="cpu
     refs = layout.list_clips(data, split)
     if not refs:
         raise SystemExit(f"no {split} clips under {data}")
+    from vfa.data.correspondence import ClipFlows
+    from vfa.training.losses import flow_loss
+
     for ref in refs:
         meta = layout.read_meta(ref)
         norm = DepthNorm.from_dict(meta["depth_norm"])
@@ -84,6 +90,15 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4, device="cpu
         res = model.dense_flow(src.expand(len(drv), -1, -1, -1), drv)
         out = res["rgbd"].clamp(-1, 1)
         dense = res["reconstruction"].clamp(-1, 1)  # the dense flow generator's own frame
+        if ref.gt_path.is_file():
+            flows = ClipFlows(ref.gt_path, (meta["width"], meta["height"]), size)
+            gts = [flows(0, j) for j in idx[1:]]
+            gt = torch.stack([torch.from_numpy(f) for f, _ in gts]).to(device)
+            ok = torch.stack([torch.from_numpy(v) for _, v in gts]).to(device)
+            ident = torch.nn.functional.affine_grid(torch.eye(2, 3, device=device)[None].expand(len(drv), -1, -1),
+                                                    list(drv.shape), align_corners=False)
+            acc.setdefault("flow_epe_px", []).append(flow_loss(res["flow"], gt, ok).item())
+            acc.setdefault("base_flow_epe_px", []).append(flow_loss(ident, gt, ok).item())
         acc.setdefault("dense_vs_generator_l1", []).append(
             ((dense[:, :3] - out[:, :3]).abs() * 127.5).mean().item())
         for name, pred in (("model", out), ("base", src.expand_as(drv)), ("dense", dense)):

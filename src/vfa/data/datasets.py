@@ -339,14 +339,21 @@ class PairDataset(torch.utils.data.Dataset):
     Item ``i`` -> dict ``source (4,S,S)``, ``driving (4,S,S)`` float32 in [-1, 1], ``has_depth``
     bool tensor, ``clip`` index (int), ``frames`` (2,) int64. Length = clips x ``pairs_per_clip``.
     The same flip and color jitter apply to both frames of a pair.
+
+    ``flow_targets=True`` adds ``flow (S,S,2)`` float32, the exact backward flow driving -> source
+    in ``grid_sample`` coordinates, and ``flow_valid (S,S)`` bool (:mod:`vfa.data.correspondence`)
+    for clips with ground-truth geometry (synthetic layout clips, not face-cropped); other clips
+    get ``flow_valid`` all False.
     """
 
     def __init__(self, root, size: int, data_format: str = "auto", split: str | None = "train",
                  depth_scale: float = 1000.0, crop_face: bool | None = None,
                  remove_background: bool | None = None, pairs_per_clip: int = 16,
                  max_frame_gap: int | None = None, augment: bool = True, flip_p: float = 0.5,
-                 jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0):
+                 jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0, flow_targets: bool = False):
         self.size = int(size)
+        self.flow_targets = bool(flow_targets)
+        self._flows: dict[int, object] = {}
         self.depth_scale = float(depth_scale)
         self.crop_face = crop_face
         self.remove_background = remove_background
@@ -453,8 +460,35 @@ class PairDataset(torch.utils.data.Dataset):
             fg = (pair[:, 3:] > bg + 1e-3).to(pair.dtype) if has_depth else None
             pair[:, :3] = color_jitter(pair[:, :3], fg, *jit)
             src, drv = pair[0], pair[1]
-        return {"source": src, "driving": drv, "has_depth": torch.tensor(has_depth),
+        item = {"source": src, "driving": drv, "has_depth": torch.tensor(has_depth),
                 "clip": k, "frames": torch.tensor([i, j])}
+        if self.flow_targets:
+            flow, valid = self._flow(k, i, j)
+            if self.augment and flip:
+                from vfa.data.correspondence import flip_flow
+
+                flow, valid = flip_flow(flow, valid)
+            item["flow"], item["flow_valid"] = torch.from_numpy(flow), torch.from_numpy(valid)
+        return item
+
+    def _flow(self, k: int, i: int, j: int):
+        """Ground-truth flow of pair (source ``i``, driving ``j``) of clip ``k``, or an all-invalid one."""
+        S = self.size
+        flows = self._flows.get(k, False)
+        if flows is False:
+            flows = None
+            clip = self.clips[k]
+            crop = self.crop_face if self.crop_face is not None else (clip.kind != "layout")
+            if clip.kind == "layout" and not crop and clip.ref.gt_path.is_file():
+                from vfa.data import layout
+                from vfa.data.correspondence import ClipFlows
+
+                meta = layout.read_meta(clip.ref)
+                flows = ClipFlows(clip.ref.gt_path, (meta["width"], meta["height"]), S)
+            self._flows[k] = flows
+        if flows is None:
+            return np.zeros((S, S, 2), np.float32), np.zeros((S, S), bool)
+        return flows(i, j)
 
 
 class FixedPairDataset(torch.utils.data.Dataset):

@@ -69,6 +69,8 @@ class TrainConfig:
     lambda_sm: float = 200.0
     lambda_sp: float = 50.0
     lambda_warp: float = 0.0  # L1 of the warped source against the driving frame (not in the paper)
+    lambda_flow: float = 0.0  # flow EPE (px) against ground-truth correspondences (synthetic data
+    #                           only; not in the paper); both stages
     sp_window: int = 5
     vgg_weights: str | None = None
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)
@@ -126,6 +128,7 @@ class TrainConfig:
              f"sp_window should be an odd number >= 1, got {self.sp_window}")
         need(self.max_frame_gap is None or self.max_frame_gap >= 1,
              f"max_frame_gap should be >= 1 or null, got {self.max_frame_gap}")
+        need(self.lambda_flow >= 0, f"lambda_flow should be >= 0, got {self.lambda_flow}")
         need(self.stage != "flow" or self.init, "stage 'flow' needs init: a trained generator "
                                                 "checkpoint to distil from")
         self.model_config()

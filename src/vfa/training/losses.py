@@ -83,17 +83,53 @@ def structure_loss(pred: torch.Tensor, target: torch.Tensor, window: int = 5,
     return d if per_sample else d.mean()
 
 
+def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Supervised flow term (not in the paper): mean end-point error in pixels of the full image.
+
+    Args:
+        flows: list of predicted backward flows ``(B,r,r,2)`` (``grid_sample`` coordinates), any
+            resolutions dividing ``H`` (the pyramid levels, coarse to fine), or one tensor.
+        gt_flow: ``(B,H,W,2)`` ground-truth flow (:mod:`vfa.data.correspondence`).
+        valid: ``(B,H,W)`` bool, where the ground truth is defined.
+
+    At each level the ground truth is block-averaged over its valid pixels
+    (:func:`vfa.data.correspondence.downsample_flow`); the error at a pixel is
+    ``|f - f_gt|_2 * W / 2`` (grid units to full-resolution pixels). Levels are averaged with equal
+    weight over the levels that have a valid pixel; no valid pixel anywhere gives 0.
+    """
+    from vfa.data.correspondence import downsample_flow
+
+    if isinstance(flows, torch.Tensor):
+        flows = [flows]
+    W = gt_flow.shape[2]
+    gt_flow = gt_flow.to(flows[-1].dtype)
+    total = gt_flow.new_zeros(())
+    n = 0
+    for f in flows:
+        g, m = downsample_flow(gt_flow, valid, f.shape[1])
+        if not bool(m.any()):
+            continue
+        d = (f.float() - g.float()) * (W / 2)
+        epe = torch.sqrt((d * d).sum(-1) + _GRAD_EPS)
+        total = total + epe[m].mean()
+        n += 1
+    return total / max(n, 1)
+
+
 @dataclass(frozen=True)
 class LossWeights:
     """``L = vgg * L_vgg + rec * L_rec + sm * L_sm + sp * L_sp`` (paper: 1, 200, 200, 50),
     plus ``warp * L1(warped source, driving)`` when ``warp > 0`` (not in the paper; off by default):
-    a direct signal for the final flow, which the paper's losses reach only through the decoder."""
+    a direct signal for the final flow, which the paper's losses reach only through the decoder;
+    plus ``flow * flow_loss`` when ``flow > 0`` (not in the paper; off by default): the pyramid's
+    flows against ground-truth correspondences, which only synthetic data has."""
 
     vgg: float = 1.0
     rec: float = 200.0
     sm: float = 200.0
     sp: float = 50.0
     warp: float = 0.0
+    flow: float = 0.0
 
 
 class AnimatorLoss(nn.Module):
@@ -114,7 +150,8 @@ class AnimatorLoss(nn.Module):
         self.sp_window = sp_window
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor, has_depth: torch.Tensor | None = None,
-                warped: torch.Tensor | None = None):
+                warped: torch.Tensor | None = None, flows=None, gt_flow: torch.Tensor | None = None,
+                flow_valid: torch.Tensor | None = None):
         if pred.shape != target.shape or pred.shape[1] != 4:
             raise ValueError(f"expected (B,4,H,W) pred and target, got {tuple(pred.shape)} "
                              f"and {tuple(target.shape)}")
@@ -148,6 +185,13 @@ class AnimatorLoss(nn.Module):
             warp = ((3 * w_rgb + hd * w_dep) / (3 + hd)).mean()
             total = total + w.warp * warp
             terms["warp"] = warp.detach()
+        if w.flow != 0:
+            if flows is None or gt_flow is None or flow_valid is None:
+                raise ValueError("LossWeights.flow > 0 needs the predicted flows and the "
+                                 "ground-truth flow with its valid mask (PairDataset(flow_targets=True))")
+            fl = flow_loss(flows, gt_flow, flow_valid)
+            total = total + w.flow * fl
+            terms["flow"] = fl.detach()
         terms["total"] = total.detach()
         return total, terms
 
@@ -157,16 +201,19 @@ class DistillLoss(nn.Module):
 
     ``forward(student (B,C,H,W), teacher (B,C,H,W)) -> (total, terms)`` with
     ``total = rec * L1 + vgg * L_vgg`` (RGB channels for ``L_vgg``); the teacher is detached.
+    With ``flow_weight > 0`` the student's flow also meets the ground truth (:func:`flow_loss`).
     """
 
     def __init__(self, rec_weight: float = 200.0, vgg_weight: float = 1.0,
-                 perceptual: nn.Module | None = None):
+                 perceptual: nn.Module | None = None, flow_weight: float = 0.0):
         super().__init__()
         self.rec_weight = rec_weight
         self.vgg_weight = vgg_weight
         self.perceptual = perceptual
+        self.flow_weight = flow_weight
 
-    def forward(self, student: torch.Tensor, teacher: torch.Tensor):
+    def forward(self, student: torch.Tensor, teacher: torch.Tensor, flow: torch.Tensor | None = None,
+                gt_flow: torch.Tensor | None = None, flow_valid: torch.Tensor | None = None):
         teacher = teacher.detach().float()
         student = student.float()
         rec = rec_loss(student, teacher)
@@ -175,4 +222,12 @@ class DistillLoss(nn.Module):
         if self.perceptual is not None and self.vgg_weight != 0:
             vgg = self.perceptual(student[:, :3], teacher[:, :3])
             total = total + self.vgg_weight * vgg
-        return total, {"rec": rec.detach(), "vgg": vgg.detach(), "total": total.detach()}
+        terms = {"rec": rec.detach(), "vgg": vgg.detach()}
+        if self.flow_weight != 0:
+            if flow is None or gt_flow is None or flow_valid is None:
+                raise ValueError("flow_weight > 0 needs the student's flow and the ground-truth flow")
+            fl = flow_loss(flow, gt_flow, flow_valid)
+            total = total + self.flow_weight * fl
+            terms["flow"] = fl.detach()
+        terms["total"] = total.detach()
+        return total, terms

@@ -268,7 +268,7 @@ class Trainer:
                            remove_background=cfg.remove_background,
                            pairs_per_clip=cfg.pairs_per_clip, max_frame_gap=cfg.max_frame_gap,
                            augment=cfg.augment, flip_p=cfg.flip_p, jitter=cfg.jitter,
-                           seed=cfg.seed)
+                           seed=cfg.seed, flow_targets=cfg.lambda_flow > 0)
 
     def _build_model(self):
         from vfa.animation.model import RGBDAnimator
@@ -305,9 +305,10 @@ class Trainer:
         self.vgg_active = perceptual is not None
         if cfg.stage == "generator":
             loss = AnimatorLoss(LossWeights(cfg.lambda_vgg, cfg.lambda_rec, cfg.lambda_sm,
-                                            cfg.lambda_sp, cfg.lambda_warp), perceptual, cfg.sp_window)
+                                            cfg.lambda_sp, cfg.lambda_warp, cfg.lambda_flow),
+                                perceptual, cfg.sp_window)
         else:
-            loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual)
+            loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual, flow_weight=cfg.lambda_flow)
         return loss.to(self.device)
 
     def describe(self) -> str:
@@ -451,11 +452,18 @@ class Trainer:
         src = batch["source"].to(self.device, non_blocking=True)
         drv = batch["driving"].to(self.device, non_blocking=True)
         hd = batch["has_depth"].to(self.device)
+        gt = {}
+        if self.cfg.lambda_flow > 0:
+            if "flow" not in batch:
+                raise InputError("lambda_flow > 0 needs ground-truth flows: a dataset made with "
+                                 "flow_targets=True (synthetic clips with gt/<clip>.npz)")
+            gt = {"gt_flow": batch["flow"].to(self.device), "flow_valid": batch["flow_valid"].to(self.device)}
         with self.autocast():
             if self.cfg.stage == "generator":
                 net = self.ddp if self.ddp is not None else self.model
                 out = net(src, drv)
-                loss, terms = self.loss_fn(out["rgbd"], drv, hd, warped=out["warped"])
+                loss, terms = self.loss_fn(out["rgbd"], drv, hd, warped=out["warped"],
+                                           flows=out["flows"], **gt)
                 output = out["rgbd"]
             else:
                 with torch.no_grad():
@@ -463,7 +471,7 @@ class Trainer:
                 fg = self.ddp if self.ddp is not None else self.model.flow_generator
                 student = fg(teacher["source"], teacher["flow_logits"].detach(),
                              teacher["latent"].detach())
-                loss, terms = self.loss_fn(student["rgbd"], teacher["rgbd"])
+                loss, terms = self.loss_fn(student["rgbd"], teacher["rgbd"], flow=student["flow"], **gt)
                 output = student["rgbd"]
         return loss, terms, (src, drv, output)
 

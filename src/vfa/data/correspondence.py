@@ -1,0 +1,166 @@
+"""Ground-truth flow between two frames of a clip whose geometry is known (synthetic clips).
+
+The animation network predicts a *backward* flow: for each pixel of the driving frame, where to
+sample the source frame (``grid_sample`` coordinates, ``align_corners=False``). With the mesh of
+both frames (same faces, vertices per frame) that flow is exact:
+
+1. cast the camera's pixel rays at the driving mesh: each hit pixel lands on a triangle at
+   barycentrics ``b``;
+2. the same ``(triangle, b)`` on the source mesh is the same surface point; project it with the
+   camera -> source pixel ``(u, v)`` and depth ``z``;
+3. the pixel is *valid* when that point is visible in the source frame: the source mesh's own
+   depth at the nearest source pixel is within ``depth_tol_m`` of ``z`` (an open mouth's inside,
+   hidden behind closed lips in the source, fails this test).
+
+Pixels that miss the driving mesh are not valid (background: no correspondence to learn).
+
+Used by :class:`vfa.data.datasets.PairDataset` (``flow_targets=True``) for the optional
+supervised flow term ``lambda_flow`` (not in the paper; needs ground truth, so only synthetic
+data has it). :func:`flip_flow` mirrors a flow with its images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["correspondence_flow", "frame_hits", "ClipFlows", "flip_flow", "downsample_flow"]
+
+
+def frame_hits(vertices: np.ndarray, faces: np.ndarray, camera):
+    """Ray-cast ``camera``'s pixels at a mesh: ``tri (H*W,)`` (-1 = miss), ``bary (H*W,3)``,
+    camera depth ``z (H*W,)`` (inf on a miss)."""
+    from vfa.geometry.mesh import Mesh
+    from vfa.geometry.render import Renderer
+
+    mesh = Mesh(vertices=np.asarray(vertices, np.float64), faces=faces)
+    origins, dirs = camera.rays()
+    tri, bary, _ = Renderer(mesh).cast(origins, dirs)
+    z = np.full(len(tri), np.inf)
+    hit = tri >= 0
+    pts = np.einsum("nk,nkd->nd", bary[hit], mesh.vertices[faces[tri[hit]]])
+    z[hit] = camera.world_to_camera(pts)[:, 2]
+    return tri, bary, z
+
+
+def correspondence_flow(vertices_source: np.ndarray, vertices_driving: np.ndarray, faces: np.ndarray,
+                        camera, depth_tol_m: float = 0.003, hits_source=None,
+                        hits_driving=None) -> tuple[np.ndarray, np.ndarray]:
+    """Exact backward flow driving -> source and where it is defined.
+
+    Args:
+        vertices_source: ``(V, 3)`` world positions in the source frame.
+        vertices_driving: ``(V, 3)`` world positions in the driving frame (same ``faces``).
+        faces: ``(F, 3)`` int vertex indices.
+        camera: :class:`vfa.geometry.camera.Camera` that rendered both frames (``H x W``).
+        depth_tol_m: visibility tolerance in metres for the source-side depth test.
+        hits_source, hits_driving: the frames' ray casts if already made (:func:`frame_hits`).
+
+    Returns:
+        ``flow (H, W, 2) float32`` grid coordinates into the source (identity where not valid)
+        and ``valid (H, W) bool``.
+    """
+    from vfa.geometry.camera import pixel_to_grid
+
+    faces = np.asarray(faces, dtype=np.int64)
+    Vs = np.asarray(vertices_source, np.float64)
+    H, W = camera.height, camera.width
+    tri_d, bary_d, _ = hits_driving or frame_hits(vertices_driving, faces, camera)
+    _, _, z_src_img = hits_source or frame_hits(Vs, faces, camera)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    uv = np.stack([u.ravel(), v.ravel()], axis=-1)
+    valid = tri_d >= 0
+    idx = np.nonzero(valid)[0]
+    X = np.einsum("nk,nkd->nd", bary_d[idx], Vs[faces[tri_d[idx]]])
+    p = camera.project(X)
+    ui, vi = np.rint(p[:, 0]).astype(np.int64), np.rint(p[:, 1]).astype(np.int64)
+    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    seen = np.zeros(len(idx), dtype=bool)
+    zs = z_src_img[np.clip(vi, 0, H - 1) * W + np.clip(ui, 0, W - 1)]
+    seen[inside] = np.abs(zs[inside] - p[inside, 2]) <= depth_tol_m
+    uv[idx[seen]] = p[seen, :2]
+    valid[:] = False
+    valid[idx[seen]] = True
+    flow = pixel_to_grid(uv, W, H).reshape(H, W, 2).astype(np.float32)
+    return flow, valid.reshape(H, W)
+
+
+class ClipFlows:
+    """Ground-truth flows between frames of one synthetic clip (``gt/<clip>.npz``), at ``size``.
+
+    ``ClipFlows(gt_path, native_size, size)(i, j) -> (flow (S,S,2) float32, valid (S,S) bool)``:
+    driving frame ``j``, source frame ``i``. Ray casts are cached per frame (about 330 kB per
+    frame at 128 px), so after the first epoch a pair costs two small numpy passes.
+    """
+
+    def __init__(self, gt_path, native_size: tuple[int, int], size: int, depth_tol_m: float = 0.003,
+                 max_cached_frames: int = 512):
+        from vfa.geometry.camera import Camera
+
+        with np.load(gt_path) as g:
+            missing = [k for k in ("vertices", "faces", "camera_K", "camera_R", "camera_t") if k not in g]
+            if missing:
+                raise ValueError(f"{gt_path}: ground truth lacks {missing}")
+            self.vertices = g["vertices"]
+            self.faces = g["faces"].astype(np.int64)
+            w, h = native_size
+            cam = Camera(g["camera_K"], int(w), int(h), R=g["camera_R"], t=g["camera_t"])
+        self.camera = cam if (w, h) == (size, size) else cam.resized(size, size)
+        self.depth_tol_m = float(depth_tol_m)
+        self.max_cached_frames = int(max_cached_frames)
+        self._cache: dict[int, tuple] = {}
+
+    def hits(self, frame: int):
+        h = self._cache.get(frame)
+        if h is None:
+            h = frame_hits(self.vertices[frame], self.faces, self.camera)
+            if len(self._cache) >= self.max_cached_frames:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[frame] = h
+        return h
+
+    def __call__(self, source: int, driving: int):
+        return correspondence_flow(self.vertices[source], self.vertices[driving], self.faces, self.camera,
+                                   self.depth_tol_m, hits_source=self.hits(source),
+                                   hits_driving=self.hits(driving))
+
+
+def flip_flow(flow, valid):
+    """The flow of horizontally mirrored images: ``(..., H, W, 2)``, ``(..., H, W)`` -> same shapes.
+
+    Pixel ``x`` of the mirrored driving frame is pixel ``W-1-x`` of the original, and a source
+    location ``g_x`` (grid coordinates, ``align_corners=False``) mirrors to ``-g_x``.
+    Works on numpy arrays and torch tensors.
+    """
+    if isinstance(flow, np.ndarray):
+        f = flow[..., ::-1, :].copy()
+        f[..., 0] *= -1
+        return f, valid[..., ::-1].copy()
+    f = flow.flip(-2).clone()
+    f[..., 0] = -f[..., 0]
+    return f, valid.flip(-1)
+
+
+def downsample_flow(flow, valid, size: int, min_valid: float = 0.75):
+    """Area-average a ground-truth flow to ``size x size`` using valid pixels only.
+
+    Args:
+        flow: ``(B, H, W, 2)`` tensor, grid coordinates (resolution independent).
+        valid: ``(B, H, W)`` bool tensor.
+        size: output side ``r`` (``H`` and ``W`` multiples of it).
+        min_valid: an output pixel is valid when at least this fraction of its block is.
+
+    Returns ``flow (B, r, r, 2)`` and ``valid (B, r, r)`` bool.
+    """
+    import torch.nn.functional as F
+
+    B, H, W, _ = flow.shape
+    if H == size and W == size:
+        return flow, valid
+    if H % size or W % size:
+        raise ValueError(f"flow of {H}x{W} cannot be block-averaged to {size}x{size}")
+    k = (H // size, W // size)
+    m = valid.to(flow.dtype)[:, None]
+    num = F.avg_pool2d(flow.permute(0, 3, 1, 2) * m, k)
+    den = F.avg_pool2d(m, k)
+    out = (num / den.clamp(min=1e-6)).permute(0, 2, 3, 1)
+    return out, den[:, 0] >= min_valid

@@ -1,0 +1,244 @@
+"""Ground-truth flows (vfa.data.correspondence), the supervised flow term and its training path."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vfa.data.correspondence import correspondence_flow, downsample_flow, flip_flow
+from vfa.geometry.camera import Camera, grid_to_pixel, look_at, pixel_to_grid
+from vfa.training.losses import flow_loss
+
+
+def _camera(size=24, fov=40.0, eye=(0.0, 0.0, 1.0)):
+    R, t = look_at(eye, (0.0, 0.0, 0.0))
+    return Camera.from_fov(fov, size, size, R=R, t=t)
+
+
+def _sphere(radius=0.25, subdivisions=2):
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
+
+
+def _reference_flow(Vs, Vd, faces, cam, tol):
+    """Pixel by pixel with trimesh's own ray caster: the obviously-right version."""
+    import trimesh
+
+    md = trimesh.Trimesh(Vd, faces, process=False)
+    ms = trimesh.Trimesh(Vs, faces, process=False)
+    origins, dirs = cam.rays()
+    H, W = cam.height, cam.width
+    flow = np.zeros((H, W, 2))
+    valid = np.zeros((H, W), bool)
+    for p in range(H * W):
+        v, u = divmod(p, W)
+        flow[v, u] = (u, v)
+        loc, _, tri = md.ray.intersects_location(origins[p:p + 1], dirs[p:p + 1], multiple_hits=False)
+        if len(tri) == 0:
+            continue
+        b = trimesh.triangles.points_to_barycentric(Vd[faces[tri]], loc)[0]
+        X = b @ Vs[faces[tri[0]]]
+        u_s, v_s, z = cam.project(X[None])[0]
+        ui, vi = int(np.rint(u_s)), int(np.rint(v_s))
+        if not (0 <= ui < W and 0 <= vi < H):
+            continue
+        q = vi * W + ui
+        loc2, _, tri2 = ms.ray.intersects_location(origins[q:q + 1], dirs[q:q + 1], multiple_hits=False)
+        if len(tri2) == 0:
+            continue
+        z_seen = cam.world_to_camera(loc2)[0, 2]
+        if abs(z_seen - z) <= tol:
+            flow[v, u] = (u_s, v_s)
+            valid[v, u] = True
+    return pixel_to_grid(flow, W, H), valid
+
+
+def test_flow_matches_pixel_loop_reference():
+    V, faces = _sphere()
+    Vd = V + np.array([0.03, -0.02, 0.0])  # the driving frame: moved right and down
+    Vd[:, 0] += 0.1 * V[:, 1]  # and sheared, so the flow is not constant
+    cam = _camera()
+    flow, valid = correspondence_flow(V, Vd, faces, cam, depth_tol_m=0.01)
+    ref, ref_valid = _reference_flow(V, Vd, faces, cam, tol=0.01)
+    agree = valid == ref_valid
+    assert agree.mean() > 0.98  # a pixel or two on the silhouette may round differently
+    both = valid & ref_valid
+    assert both.sum() > 100
+    np.testing.assert_allclose(flow[both], ref[both], atol=1e-4)
+    identity = pixel_to_grid(np.stack(np.meshgrid(np.arange(24), np.arange(24)), -1).astype(float), 24, 24)
+    np.testing.assert_allclose(flow[~valid], identity[~valid], atol=1e-6)  # samples itself
+
+
+def test_flow_of_a_translated_plane_is_the_projected_shift():
+    import trimesh
+
+    plane = trimesh.creation.box(extents=(0.5, 0.5, 0.01))
+    V, faces = np.asarray(plane.vertices, float), np.asarray(plane.faces, np.int64)
+    cam = _camera(size=32)
+    dx = 0.02
+    flow, valid = correspondence_flow(V, V + [dx, 0, 0], faces, cam)
+    px = grid_to_pixel(flow, 32, 32)
+    v, u = np.mgrid[0:32, 0:32]
+    z = 1.0 - 0.005  # the box's front face
+    shift = cam.K[0, 0] * dx / z  # the source point is dx to the left of the driving one
+    inner = valid.copy()
+    inner[:, :2] = inner[:, -2:] = False
+    np.testing.assert_allclose(px[inner][:, 0], u[inner] - shift, atol=1e-6)
+    np.testing.assert_allclose(px[inner][:, 1], v[inner], atol=1e-6)
+
+
+def test_occluded_points_are_not_valid():
+    """A small square behind a big one in the source, beside it in the driving frame."""
+    import trimesh
+
+    front = trimesh.creation.box(extents=(0.4, 0.4, 0.01))
+    back = trimesh.creation.box(extents=(0.16, 0.16, 0.01))
+    back.apply_translation((0, 0, -0.2))
+    nf = len(front.vertices)
+    V = np.concatenate([front.vertices, back.vertices])
+    faces = np.concatenate([front.faces, back.faces + nf]).astype(np.int64)
+    Vd = V.copy()
+    Vd[nf:, 0] += 0.35  # the back square slides out from behind
+    cam = _camera(size=48, fov=50)
+    flow, valid = correspondence_flow(V, Vd, faces, cam)
+    from vfa.geometry.render import Renderer
+    from vfa.geometry.mesh import Mesh
+
+    r = Renderer(Mesh(vertices=Vd, faces=faces)).render(cam, shading="none")
+    on_back = np.isin(r.tri_id, np.arange(len(front.faces), len(faces)))
+    on_front = np.isin(r.tri_id, np.arange(len(front.faces)))
+    assert on_back.sum() > 20 and not valid[on_back].any()  # hidden in the source
+    assert valid[on_front].mean() > 0.95  # the front square is seen in both
+
+
+def test_flip_flow_commutes_with_warping():
+    g = torch.Generator().manual_seed(0)
+    src = torch.rand(2, 3, 16, 20, generator=g)
+    flow = torch.rand(2, 16, 20, 2, generator=g) * 1.6 - 0.8
+    valid = torch.rand(2, 16, 20, generator=g) > 0.5
+    warped = F.grid_sample(src, flow, align_corners=False)
+    ff, fv = flip_flow(flow, valid)
+    warped_flipped = F.grid_sample(src.flip(-1), ff, align_corners=False)
+    torch.testing.assert_close(warped_flipped, warped.flip(-1), atol=1e-5, rtol=0)
+    assert torch.equal(fv, valid.flip(-1))
+    nf, nv = flip_flow(flow.numpy(), valid.numpy())  # numpy path agrees
+    np.testing.assert_allclose(nf, ff.numpy())
+    np.testing.assert_array_equal(nv, fv.numpy())
+
+
+def test_downsample_flow_matches_block_loop():
+    g = torch.Generator().manual_seed(1)
+    flow = torch.randn(2, 8, 8, 2, generator=g)
+    valid = torch.rand(2, 8, 8, generator=g) > 0.3
+    out, ok = downsample_flow(flow, valid, 2, min_valid=0.5)
+    for b in range(2):
+        for i in range(2):
+            for j in range(2):
+                blk = (b, slice(4 * i, 4 * i + 4), slice(4 * j, 4 * j + 4))
+                m = valid[blk]
+                assert bool(ok[b, i, j]) == bool(m.float().mean() >= 0.5)
+                if m.any():
+                    torch.testing.assert_close(out[b, i, j], flow[blk][m].mean(0))
+    with pytest.raises(ValueError, match="block-averaged"):
+        downsample_flow(flow, valid, 3)
+
+
+def test_flow_loss_is_end_point_error_in_full_resolution_pixels():
+    H = W = 16
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    gt_px = np.stack([u, v], -1)
+    gt = torch.tensor(pixel_to_grid(gt_px, W, H), dtype=torch.float32)[None]
+    valid = torch.ones(1, H, W, dtype=torch.bool)
+    pred = torch.tensor(pixel_to_grid(gt_px + [3.0, 4.0], W, H), dtype=torch.float32)[None]
+    assert flow_loss([pred], gt, valid).item() == pytest.approx(5.0, abs=1e-4)
+    assert flow_loss(gt, gt, valid).item() == pytest.approx(0.0, abs=1e-4)
+    # a coarse level of a 3,4 px shift is still 5 px of the full image
+    coarse = F.avg_pool2d(pred.permute(0, 3, 1, 2), 4).permute(0, 2, 3, 1)
+    assert flow_loss([coarse, pred], gt, valid).item() == pytest.approx(5.0, abs=1e-3)
+    # only valid pixels count; no valid pixel gives 0
+    part = valid.clone()
+    part[:, :, 8:] = False
+    wrong = pred.clone()
+    wrong[:, :, 8:] += 1.0
+    assert flow_loss([wrong], gt, part).item() == pytest.approx(5.0, abs=1e-4)
+    assert flow_loss([pred], gt, torch.zeros_like(valid)).item() == 0.0
+    # reference loop
+    g = torch.Generator().manual_seed(2)
+    p = torch.randn(2, H, W, 2, generator=g) * 0.1
+    m = torch.rand(2, H, W, generator=g) > 0.4
+    ref = np.mean([np.hypot(*((p[b, i, j] - gt[0, i, j]).numpy() * W / 2))
+                   for b in range(2) for i in range(H) for j in range(W) if m[b, i, j]])
+    assert flow_loss(p, gt.expand(2, -1, -1, -1), m).item() == pytest.approx(ref, rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    from vfa.data.synthetic.clips import synthesize
+
+    root = tmp_path_factory.mktemp("flowworld")
+    # 3 fps: 8 frames span 2.7 s of talking and head motion, so pairs move by 1-4 px
+    synthesize(root, people=1, clips_per_person=1, frames=8, size=64, seed=5, test_people=0,
+               n_vertices=2000, progress=False, fps=3.0)
+    return root
+
+
+def test_dataset_flow_targets_warp_source_onto_driving(tiny_world):
+    from vfa.data.datasets import PairDataset
+
+    items = {}
+    for flip_p in (0.0, 1.0):
+        ds = PairDataset(tiny_world, 64, pairs_per_clip=6, flow_targets=True, flip_p=flip_p,
+                         jitter=(0, 0, 0, 0), seed=1)
+        items[flip_p] = [ds[k] for k in range(len(ds))]
+        for item in items[flip_p]:
+            m = item["flow_valid"]
+            assert item["flow"].shape == (64, 64, 2) and m.dtype == torch.bool
+            assert m.float().mean() > 0.2  # the face covers much of the crop
+
+            def err(flow):
+                warped = F.grid_sample(item["source"][None], flow[None], align_corners=False)[0]
+                return (warped - item["driving"]).abs()[:3, m].mean()
+
+            unflipped, _ = flip_flow(item["flow"], m)  # the flow of the other mirror image
+            e_id = (item["source"] - item["driving"]).abs()[:3, m].mean()
+            assert err(item["flow"]) < 0.06  # shading and video coding only (RGB in [-1, 1])
+            assert err(item["flow"]) < 0.5 * e_id
+            assert err(item["flow"]) < err(unflipped)
+    for a, b in zip(items[0.0], items[1.0]):  # the same pairs, mirrored
+        torch.testing.assert_close(b["source"], a["source"].flip(-1))
+        assert torch.equal(b["flow_valid"], a["flow_valid"].flip(-1))
+
+
+def test_dataset_without_ground_truth_gives_no_valid_flow(tmp_path, tiny_world):
+    import shutil
+
+    from vfa.data.datasets import PairDataset
+
+    root = tmp_path / "nogt"
+    shutil.copytree(tiny_world, root)
+    for p in root.glob("*/*/gt/*.npz"):
+        p.unlink()
+    item = PairDataset(root, 64, pairs_per_clip=1, flow_targets=True)[0]
+    assert not item["flow_valid"].any()
+
+
+def test_trainer_flow_term(tmp_path, tiny_world):
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    cfg = TrainConfig(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_flow=2.0,
+                      lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4)
+    res = Trainer(cfg, out_dir=tmp_path / "runs").run()
+    logged = [l for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines() if "loss/flow" in l]
+    assert logged and float(json.loads(logged[-1])["loss/flow"]) > 0
+    with pytest.raises(InputError, match="lambda_flow"):
+        TrainConfig(lambda_flow=-1.0).validate()
+
+
+
