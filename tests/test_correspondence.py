@@ -239,6 +239,21 @@ def test_trainer_flow_term(tmp_path, tiny_world):
     assert logged and float(json.loads(logged[-1])["loss/flow"]) > 0
     with pytest.raises(InputError, match="lambda_flow"):
         TrainConfig(lambda_flow=-1.0).validate()
+    with pytest.raises(InputError, match="rec_depth_weight"):
+        TrainConfig(rec_depth_weight=-1.0).validate()
+
+
+def test_trainer_flow_term_needs_ground_truth(tmp_path):
+    from vfa.data.datasets import FixedPairDataset
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    x = torch.zeros(4, 64, 64)
+    cfg = TrainConfig(model="tiny-64", steps=1, batch_size=1, lambda_flow=1.0, lambda_vgg=0.0,
+                      image_every=0)
+    with pytest.raises(InputError, match="ground-truth flows"):
+        Trainer(cfg, out_dir=tmp_path, dataset=FixedPairDataset(x, x, length=1)).run()
 
 
 

@@ -243,3 +243,24 @@ def test_warp_term_off_by_default_and_an_l1_of_the_warped_source_when_on():
     assert float(on) == pytest.approx(float(base) + 7.0 * sum(per) / 2, rel=1e-5)
     with pytest.raises(ValueError, match="warped source"):
         L.AnimatorLoss(L.LossWeights(warp=1.0))(pred, target, has_depth)
+
+
+def test_rec_depth_weight_reweighs_the_depth_channel_only():
+    g = torch.Generator().manual_seed(6)
+    pred, target = (torch.rand(2, 4, 10, 10, generator=g) * 2 - 1 for _ in range(2))
+    has_depth = torch.tensor([True, False])
+    _, t1 = L.AnimatorLoss()(pred, target, has_depth)
+    _, t5 = L.AnimatorLoss(L.LossWeights(rec_depth=5.0))(pred, target, has_depth)
+    d = (pred - target).abs()
+    rgb, dep = d[:, :3].mean((1, 2, 3)), d[:, 3].mean((1, 2))
+    # with depth: (3 rgb + w dep) / (3 + w); without: rgb only, whatever w is
+    assert float(t1["rec"]) == pytest.approx(float(((3 * rgb[0] + dep[0]) / 4 + rgb[1]) / 2), rel=1e-5)
+    assert float(t5["rec"]) == pytest.approx(float(((3 * rgb[0] + 5 * dep[0]) / 8 + rgb[1]) / 2), rel=1e-5)
+
+
+def test_flow_term_needs_its_inputs():
+    pred = target = torch.zeros(1, 4, 8, 8)
+    with pytest.raises(ValueError, match="ground-truth flow"):
+        L.AnimatorLoss(L.LossWeights(flow=1.0))(pred, target)
+    with pytest.raises(ValueError, match="ground-truth flow"):
+        L.DistillLoss(flow_weight=1.0)(pred, target)

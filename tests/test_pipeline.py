@@ -93,6 +93,26 @@ def test_frames_without_face_hold_last_pose(world, tmp_path):
     assert "2 without a face" in proc.stdout
 
 
+def test_trainer_checkpoint_drives_animate_like_its_model_file(world, tmp_path):
+    """`--checkpoint runs/<run>/checkpoints/step-*.pt` (what `vfa train` leaves) works as is."""
+    import torch
+
+    from vfa.animation.persist import load_model
+
+    model = load_model(world["ckpt"])
+    pt = tmp_path / "step-00000010.pt"
+    torch.save({"format": "vfa-train-checkpoint", "step": 10, "model": model.state_dict(),
+                "model_config": model.config.to_dict()}, pt)
+    outs = {}
+    for name, ck in (("file", world["ckpt"]), ("pt", pt)):
+        out = tmp_path / name
+        proc = _vfa("animate", "--avatar", world["avatar"], "--driving", world["clip"], "--out", out,
+                    "--checkpoint", ck, "--no-preview")
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        outs[name] = np.load(out / "animation.npz")["positions"]
+    np.testing.assert_array_equal(outs["pt"], outs["file"])
+
+
 @pytest.mark.parametrize("case", ["driving_type", "driving_missing", "checkpoint_missing",
                                   "checkpoint_garbage", "avatar_no_face", "driving_no_face"])
 def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):

@@ -202,8 +202,10 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
                              "(train one with `vfa train`, or use --motion landmarks)")
         if not Path(ckpt).exists():
             raise InputError("no such checkpoint", ckpt)
-        try:
-            animator = Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size)
+        try:  # a save_model file/directory, a trainer checkpoint step-*.pt, or LIA's vox.pt
+            from vfa.training.trainer import load_model_weights
+
+            animator = Animator(load_model_weights(ckpt), device=opts.device, batch_size=opts.batch_size)
         except InputError:
             raise
         except Exception as err:  # a broken or foreign file

@@ -69,6 +69,7 @@ class TrainConfig:
     lambda_sm: float = 200.0
     lambda_sp: float = 50.0
     lambda_warp: float = 0.0  # L1 of the warped source against the driving frame (not in the paper)
+    rec_depth_weight: float = 1.0  # depth channel's weight in L_rec vs one RGB channel (paper: 1)
     lambda_flow: float = 0.0  # flow EPE (px) against ground-truth correspondences (synthetic data
     #                           only; not in the paper); both stages
     sp_window: int = 5
@@ -128,6 +129,7 @@ class TrainConfig:
              f"sp_window should be an odd number >= 1, got {self.sp_window}")
         need(self.max_frame_gap is None or self.max_frame_gap >= 1,
              f"max_frame_gap should be >= 1 or null, got {self.max_frame_gap}")
+        need(self.rec_depth_weight >= 0, f"rec_depth_weight should be >= 0, got {self.rec_depth_weight}")
         need(self.lambda_flow >= 0, f"lambda_flow should be >= 0, got {self.lambda_flow}")
         need(self.stage != "flow" or self.init, "stage 'flow' needs init: a trained generator "
                                                 "checkpoint to distil from")

@@ -122,7 +122,9 @@ class LossWeights:
     plus ``warp * L1(warped source, driving)`` when ``warp > 0`` (not in the paper; off by default):
     a direct signal for the final flow, which the paper's losses reach only through the decoder;
     plus ``flow * flow_loss`` when ``flow > 0`` (not in the paper; off by default): the pyramid's
-    flows against ground-truth correspondences, which only synthetic data has."""
+    flows against ground-truth correspondences, which only synthetic data has. ``rec_depth``
+    weighs the depth channel inside ``L_rec`` against each RGB channel (1 = the paper's plain L1
+    over the four channels)."""
 
     vgg: float = 1.0
     rec: float = 200.0
@@ -130,6 +132,7 @@ class LossWeights:
     sp: float = 50.0
     warp: float = 0.0
     flow: float = 0.0
+    rec_depth: float = 1.0
 
 
 class AnimatorLoss(nn.Module):
@@ -165,7 +168,8 @@ class AnimatorLoss(nn.Module):
         w = self.weights
         rgb_l1 = rec_loss(pred[:, :3], target[:, :3], per_sample=True)
         dep_l1 = rec_loss(pred[:, 3:], target[:, 3:], per_sample=True)
-        rec = ((3 * rgb_l1 + hd * dep_l1) / (3 + hd)).mean()
+        wd = w.rec_depth * hd
+        rec = ((3 * rgb_l1 + wd * dep_l1) / (3 + wd)).mean()
         n_depth = hd.sum().clamp(min=1)
         sm = (smooth_loss(pred[:, 3:], target[:, 3:], per_sample=True) * hd).sum() / n_depth
         sp = (structure_loss(pred[:, 3:], target[:, 3:], self.sp_window, per_sample=True)

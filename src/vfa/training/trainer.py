@@ -305,7 +305,8 @@ class Trainer:
         self.vgg_active = perceptual is not None
         if cfg.stage == "generator":
             loss = AnimatorLoss(LossWeights(cfg.lambda_vgg, cfg.lambda_rec, cfg.lambda_sm,
-                                            cfg.lambda_sp, cfg.lambda_warp, cfg.lambda_flow),
+                                            cfg.lambda_sp, cfg.lambda_warp, cfg.lambda_flow,
+                                            cfg.rec_depth_weight),
                                 perceptual, cfg.sp_window)
         else:
             loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual, flow_weight=cfg.lambda_flow)
