@@ -172,6 +172,16 @@ def test_lip_press_closes_the_parted_lips_and_blink_closes_the_eye():
         assert np.linalg.norm(closed[up] - c) == pytest.approx(np.linalg.norm(rest[up] - c), rel=1e-9)
 
 
+def test_blink_interval_sets_how_often_the_eyes_close():
+    def blinks(cfg):
+        b = talking_trajectory(600, seed=3, config=cfg)[0][:, EXPRESSIONS.index("blink_left")]
+        return int(((b[1:] > 0.5) & (b[:-1] <= 0.5)).sum())  # closings in 20 s
+
+    default, frequent = blinks(TrajectoryConfig()), blinks(TrajectoryConfig(blink_interval_s=(0.5, 1.0)))
+    assert 2 <= default <= 11  # every 2-6 s
+    assert 18 <= frequent <= 41  # every 0.5-1 s (a blink itself lasts up to 0.22 s)
+
+
 def test_talking_trajectory_is_seeded_smooth_and_speech_like():
     fps = 30.0
     e1, p1 = talking_trajectory(300, seed=7)

@@ -193,6 +193,8 @@ def test_mediapipe_detection_rate_over_a_larger_world(tmp_path):
     (["--size", "255"], "must be even"),
     (["--size", "abc"], "expected an integer"),
     (["--people", "2", "--test-people", "3"], "cannot exceed"),
+    (["--blink-every", "3", "1"], "--blink-every needs"),
+    (["--blink-every", "0.1", "1"], "--blink-every needs"),
 ])
 def test_cli_rejects_out_of_range_arguments(tmp_path, args, message):
     proc = subprocess.run([sys.executable, "-m", "vfa.cli", "synth", "--out", str(tmp_path / "o"), *args],

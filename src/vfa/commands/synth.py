@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fps", type=_fps, default=30.0, help="frame rate (default 30)")
     p.add_argument("--vertices", type=_int_in(468, 200000), default=10000,
                    help="face surface density, about this many vertices (default 10000)")
+    p.add_argument("--blink-every", type=float, nargs=2, metavar=("MIN_S", "MAX_S"), default=None,
+                   help="seconds between blinks, drawn uniformly (default 2 6; shorter gives "
+                        "training data more blinks)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -57,9 +60,14 @@ def run(args: argparse.Namespace) -> int:
     test_people = default_test_people(args.people) if args.test_people is None else args.test_people
     if test_people > args.people:
         raise InputError(f"--test-people ({test_people}) cannot exceed --people ({args.people})")
+    if args.blink_every is not None:
+        lo, hi = args.blink_every
+        if not 0.2 <= lo <= hi:
+            raise InputError(f"--blink-every needs 0.2 <= MIN_S <= MAX_S seconds, got {lo} {hi}")
     res = synthesize(args.out, args.people, args.clips_per_person, args.frames, size=args.size,
                      seed=args.seed, test_people=test_people, fps=args.fps,
-                     n_vertices=args.vertices, progress=not args.quiet)
+                     n_vertices=args.vertices, progress=not args.quiet,
+                     blink_interval_s=args.blink_every)
     print(f"vfa synth: {res['written']} clips written, {res['skipped']} already complete, "
           f"{res['clips']} in all, under {args.out}")
     return 0

@@ -16,7 +16,7 @@ Identities are split: train and test persons are different identities (separate 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +74,7 @@ def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, 
     verts = np.empty((n_frames, head.n_vertices, 3), dtype=np.float32)
     extra = {"synthetic": {
         "world_version": WORLD_VERSION, "seed": int(seed), "trajectory_seed": int(spec.trajectory_seed),
+        "trajectory": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "identity": ident.to_dict(), "n_face_vertices": int(head.n_face_vertices),
         "n_vertices": int(head.n_vertices), "camera": cam.to_dict(),
         "expression_names": list(EXPRESSIONS), "pose_names": list(POSE_NAMES),
@@ -96,8 +97,10 @@ def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, 
 
 def synthesize(out, people: int, clips_per_person: int, frames: int, size: int = 256, seed: int = 0,
                test_people: int | None = None, fps: float = 30.0, n_vertices: int = DEFAULT_VERTICES,
-               progress: bool = True) -> dict:
+               progress: bool = True, blink_interval_s: tuple | None = None) -> dict:
     """Write a whole synthetic world under ``out``; clips already complete are skipped (resume).
+
+    ``blink_interval_s``: ``(min, max)`` seconds between blinks (default: the world's 2-6 s).
 
     Returns counts ``{"written": n, "skipped": n, "clips": n}``.
     """
@@ -115,7 +118,9 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
         if ClipRef(Path(out), spec.split, spec.person, spec.clip).exists():
             skipped += 1
             continue
-        write_clip(out, spec, seed, frames, size=size, fps=fps, n_vertices=n_vertices)
+        cfg = TrajectoryConfig(fps=fps) if blink_interval_s is None else TrajectoryConfig(
+            fps=fps, blink_interval_s=tuple(float(b) for b in blink_interval_s))
+        write_clip(out, spec, seed, frames, size=size, fps=fps, n_vertices=n_vertices, config=cfg)
         written += 1
     return {"written": written, "skipped": skipped, "clips": len(specs)}
 

@@ -314,6 +314,7 @@ class TrajectoryConfig:
     txy_m: float = 0.01
     tz_m: float = 0.03
     speech_fraction: float = 0.75
+    blink_interval_s: tuple = (2.0, 6.0)  # seconds between blinks, drawn uniformly
 
 
 def _smooth_noise(rng, n: int, fps: float, hz: float, std: float) -> np.ndarray:
@@ -393,7 +394,7 @@ def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = Traj
         amp = rng.uniform(0.85, 1.0)
         e["blink_right"] += amp * _pulse(t, b, d, 0.35)
         e["blink_left"] += amp * _pulse(t, b + rng.uniform(-0.01, 0.01), d, 0.35)
-        b += rng.uniform(2.0, 6.0)
+        b += rng.uniform(*config.blink_interval_s)
     for k in ("blink_right", "blink_left"):
         e[k] = np.clip(e[k], 0, 1)
     expr = np.stack([e[k] for k in EXPRESSIONS], axis=1)
