@@ -2,6 +2,7 @@
 
     python benchmarks/train_default.py gen   --data runs/synth128            # vfa synth
     python benchmarks/train_default.py train --data runs/synth128 --out runs/default --steps 3000
+    python benchmarks/train_default.py train ... --init <model> --set lambda_flow=10 [--set ...]
     python benchmarks/train_default.py eval  --data runs/synth128 --model runs/default/<run>/...
 
 ``train`` resumes the newest run under ``--out`` when there is one (so it can be stopped and
@@ -56,6 +57,7 @@ def cmd_train(a):
                       image_every=a.ckpt_every, pairs_per_clip=16, seed=a.seed,
                       num_workers=a.workers, keep_checkpoints=40, desc=f"small-128-synth-{a.stage}",
                       lr_schedule=a.schedule, lr_decay_start=a.decay_start)
+    cfg = cfg.apply_overrides(a.set or [])
     tr = Trainer(cfg, out_dir=out, resume=runs[-1] if runs else None)
     res = tr.run()
     print(json.dumps({"run_dir": str(res["run_dir"]), "step": res["step"],
@@ -149,10 +151,12 @@ def main(argv=None):
     t.add_argument("--ckpt-every", type=int, default=200)
     t.add_argument("--workers", type=int, default=0)
     t.add_argument("--stage", choices=["generator", "flow"], default="generator")
-    t.add_argument("--init", help="stage flow: the trained generator (checkpoint or model file)")
+    t.add_argument("--init", help="start weights (stage flow: the trained generator), checkpoint or model file")
     t.add_argument("--schedule", choices=["constant", "cosine"], default="constant")
     t.add_argument("--decay-start", type=int, default=0, help="cosine: first decaying step")
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="any training option, e.g. lambda_flow=10 rec_depth_weight=8 (repeatable)")
     e = sub.add_parser("eval")
     e.add_argument("--data", default="runs/synth128")
     e.add_argument("--model", help="checkpoint or model.safetensors")
