@@ -214,6 +214,22 @@ def test_dataset_flow_targets_warp_source_onto_driving(tiny_world):
         assert torch.equal(b["flow_valid"], a["flow_valid"].flip(-1))
 
 
+def test_dataset_flow_targets_follow_a_resized_crop(tiny_world):
+    """A 64 px clip read at 32 px: the flow is made with the resized camera and still matches."""
+    from vfa.data.datasets import PairDataset
+
+    ds = PairDataset(tiny_world, 32, pairs_per_clip=6, flow_targets=True, flip_p=0.0,
+                     jitter=(0, 0, 0, 0), seed=1)
+    for k in range(len(ds)):
+        item = ds[k]
+        m = item["flow_valid"]
+        assert item["flow"].shape == (32, 32, 2) and m.float().mean() > 0.2
+        warped = F.grid_sample(item["source"][None], item["flow"][None], align_corners=False)[0]
+        e_flow = (warped - item["driving"]).abs()[:3, m].mean()
+        e_id = (item["source"] - item["driving"]).abs()[:3, m].mean()
+        assert e_flow < 0.6 * e_id
+
+
 def test_dataset_without_ground_truth_gives_no_valid_flow(tmp_path, tiny_world):
     import shutil
 
