@@ -257,6 +257,8 @@ def test_trainer_flow_term(tmp_path, tiny_world):
         TrainConfig(lambda_flow=-1.0).validate()
     with pytest.raises(InputError, match="rec_depth_weight"):
         TrainConfig(rec_depth_weight=-1.0).validate()
+    with pytest.raises(InputError, match="flow_motion_weight"):
+        TrainConfig(flow_motion_weight=-1.0).validate()
 
 
 def test_trainer_flow_term_needs_ground_truth(tmp_path):
@@ -273,3 +275,28 @@ def test_trainer_flow_term_needs_ground_truth(tmp_path):
 
 
 
+
+
+def test_flow_loss_motion_weight_matches_weighted_loop():
+    from vfa.animation.layers import identity_grid
+
+    H = W = 8
+    g = torch.Generator().manual_seed(3)
+    gt = identity_grid(H, W) + torch.randn(1, H, W, 2, generator=g) * 0.2
+    pred = gt + torch.randn(1, H, W, 2, generator=g) * 0.1
+    m = torch.rand(1, H, W, generator=g) > 0.3
+    num = den = 0.0
+    for i in range(H):
+        for j in range(W):
+            if m[0, i, j]:
+                w = 1 + 3.0 * float(((gt[0, i, j] - identity_grid(H, W)[0, i, j]) * W / 2).norm())
+                num += w * float(((pred[0, i, j] - gt[0, i, j]) * W / 2).norm())
+                den += w
+    assert flow_loss(pred, gt, m, motion_weight=3.0).item() == pytest.approx(num / den, rel=1e-5)
+    # moving pixels count more: an error only where nothing moves weighs less than unweighted
+    still = gt.clone()
+    still[0, :4] = identity_grid(H, W)[0, :4]
+    err = still.clone()
+    err[0, :4] += 0.1
+    full = torch.ones(1, H, W, dtype=torch.bool)
+    assert flow_loss(err, still, full, motion_weight=3.0) < flow_loss(err, still, full)

@@ -72,6 +72,7 @@ class TrainConfig:
     rec_depth_weight: float = 1.0  # depth channel's weight in L_rec vs one RGB channel (paper: 1)
     lambda_flow: float = 0.0  # flow EPE (px) against ground-truth correspondences (synthetic data
     #                           only; not in the paper); both stages
+    flow_motion_weight: float = 0.0  # lambda_flow: per-pixel weight 1 + this * |true motion, px|
     sp_window: int = 5
     vgg_weights: str | None = None
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)
@@ -130,6 +131,7 @@ class TrainConfig:
         need(self.max_frame_gap is None or self.max_frame_gap >= 1,
              f"max_frame_gap should be >= 1 or null, got {self.max_frame_gap}")
         need(self.rec_depth_weight >= 0, f"rec_depth_weight should be >= 0, got {self.rec_depth_weight}")
+        need(self.flow_motion_weight >= 0, f"flow_motion_weight should be >= 0, got {self.flow_motion_weight}")
         need(self.lambda_flow >= 0, f"lambda_flow should be >= 0, got {self.lambda_flow}")
         need(self.stage != "flow" or self.init, "stage 'flow' needs init: a trained generator "
                                                 "checkpoint to distil from")

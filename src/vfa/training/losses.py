@@ -83,7 +83,7 @@ def structure_loss(pred: torch.Tensor, target: torch.Tensor, window: int = 5,
     return d if per_sample else d.mean()
 
 
-def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: float = 0.0) -> torch.Tensor:
     """Supervised flow term (not in the paper): mean end-point error in pixels of the full image.
 
     Args:
@@ -96,6 +96,10 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor) -> torch.Tensor
     (:func:`vfa.data.correspondence.downsample_flow`); the error at a pixel is
     ``|f - f_gt|_2 * W / 2`` (grid units to full-resolution pixels). Levels are averaged with equal
     weight over the levels that have a valid pixel; no valid pixel anywhere gives 0.
+
+    ``motion_weight`` ``c > 0`` weighs each pixel by ``1 + c * |f_gt - identity|`` (ground-truth
+    motion in full-resolution pixels), so small moving parts (eyelids, lips) count for more than
+    the still rest of the face; the mean is then weighted.
     """
     from vfa.data.correspondence import downsample_flow
 
@@ -111,7 +115,15 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor) -> torch.Tensor
             continue
         d = (f.float() - g.float()) * (W / 2)
         epe = torch.sqrt((d * d).sum(-1) + _GRAD_EPS)
-        total = total + epe[m].mean()
+        if motion_weight:
+            from vfa.animation.layers import identity_grid
+
+            r = f.shape[1]
+            motion = ((g.float() - identity_grid(r, f.shape[2], g.device, torch.float32)) * (W / 2)).norm(dim=-1)
+            w = 1 + motion_weight * motion
+            total = total + (epe * w)[m].sum() / w[m].sum()
+        else:
+            total = total + epe[m].mean()
         n += 1
     return total / max(n, 1)
 
@@ -133,6 +145,7 @@ class LossWeights:
     warp: float = 0.0
     flow: float = 0.0
     rec_depth: float = 1.0
+    flow_motion: float = 0.0
 
 
 class AnimatorLoss(nn.Module):
@@ -193,7 +206,7 @@ class AnimatorLoss(nn.Module):
             if flows is None or gt_flow is None or flow_valid is None:
                 raise ValueError("LossWeights.flow > 0 needs the predicted flows and the "
                                  "ground-truth flow with its valid mask (PairDataset(flow_targets=True))")
-            fl = flow_loss(flows, gt_flow, flow_valid)
+            fl = flow_loss(flows, gt_flow, flow_valid, w.flow_motion)
             total = total + w.flow * fl
             terms["flow"] = fl.detach()
         terms["total"] = total.detach()
@@ -209,8 +222,10 @@ class DistillLoss(nn.Module):
     """
 
     def __init__(self, rec_weight: float = 200.0, vgg_weight: float = 1.0,
-                 perceptual: nn.Module | None = None, flow_weight: float = 0.0):
+                 perceptual: nn.Module | None = None, flow_weight: float = 0.0,
+                 flow_motion_weight: float = 0.0):
         super().__init__()
+        self.flow_motion_weight = flow_motion_weight
         self.rec_weight = rec_weight
         self.vgg_weight = vgg_weight
         self.perceptual = perceptual
@@ -230,7 +245,7 @@ class DistillLoss(nn.Module):
         if self.flow_weight != 0:
             if flow is None or gt_flow is None or flow_valid is None:
                 raise ValueError("flow_weight > 0 needs the student's flow and the ground-truth flow")
-            fl = flow_loss(flow, gt_flow, flow_valid)
+            fl = flow_loss(flow, gt_flow, flow_valid, self.flow_motion_weight)
             total = total + self.flow_weight * fl
             terms["flow"] = fl.detach()
         terms["total"] = total.detach()

@@ -306,10 +306,11 @@ class Trainer:
         if cfg.stage == "generator":
             loss = AnimatorLoss(LossWeights(cfg.lambda_vgg, cfg.lambda_rec, cfg.lambda_sm,
                                             cfg.lambda_sp, cfg.lambda_warp, cfg.lambda_flow,
-                                            cfg.rec_depth_weight),
+                                            cfg.rec_depth_weight, cfg.flow_motion_weight),
                                 perceptual, cfg.sp_window)
         else:
-            loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual, flow_weight=cfg.lambda_flow)
+            loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual, flow_weight=cfg.lambda_flow,
+                               flow_motion_weight=cfg.flow_motion_weight)
         return loss.to(self.device)
 
     def describe(self) -> str:
