@@ -76,6 +76,7 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4, device="cpu
     refs = layout.list_clips(data, split)
     if not refs:
         raise SystemExit(f"no {split} clips under {data}")
+    from vfa.animation.layers import identity_grid
     from vfa.data.correspondence import ClipFlows
     from vfa.training.losses import flow_loss
 
@@ -97,8 +98,7 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4, device="cpu
             gts = [flows(0, j) for j in idx[1:]]
             gt = torch.stack([torch.from_numpy(f) for f, _ in gts]).to(device)
             ok = torch.stack([torch.from_numpy(v) for _, v in gts]).to(device)
-            ident = torch.nn.functional.affine_grid(torch.eye(2, 3, device=device)[None].expand(len(drv), -1, -1),
-                                                    list(drv.shape), align_corners=False)
+            ident = identity_grid(size, size, device).expand(len(drv), -1, -1, -1)
             acc.setdefault("flow_epe_px", []).append(flow_loss(res["flow"], gt, ok).item())
             acc.setdefault("base_flow_epe_px", []).append(flow_loss(ident, gt, ok).item())
         acc.setdefault("dense_vs_generator_l1", []).append(

@@ -68,17 +68,15 @@ def correspondence_flow(vertices_source: np.ndarray, vertices_driving: np.ndarra
     _, _, z_src_img = hits_source or frame_hits(Vs, faces, camera)
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     uv = np.stack([u.ravel(), v.ravel()], axis=-1)
-    valid = tri_d >= 0
-    idx = np.nonzero(valid)[0]
+    idx = np.nonzero(tri_d >= 0)[0]
     X = np.einsum("nk,nkd->nd", bary_d[idx], Vs[faces[tri_d[idx]]])
     p = camera.project(X)
     ui, vi = np.rint(p[:, 0]).astype(np.int64), np.rint(p[:, 1]).astype(np.int64)
     inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    seen = np.zeros(len(idx), dtype=bool)
     zs = z_src_img[np.clip(vi, 0, H - 1) * W + np.clip(ui, 0, W - 1)]
-    seen[inside] = np.abs(zs[inside] - p[inside, 2]) <= depth_tol_m
+    seen = inside & (np.abs(zs - p[:, 2]) <= depth_tol_m)
     uv[idx[seen]] = p[seen, :2]
-    valid[:] = False
+    valid = np.zeros(H * W, dtype=bool)
     valid[idx[seen]] = True
     flow = pixel_to_grid(uv, W, H).reshape(H, W, 2).astype(np.float32)
     return flow, valid.reshape(H, W)

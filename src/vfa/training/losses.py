@@ -101,6 +101,7 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: 
     motion in full-resolution pixels), so small moving parts (eyelids, lips) count for more than
     the still rest of the face; the mean is then weighted.
     """
+    from vfa.animation.layers import identity_grid
     from vfa.data.correspondence import downsample_flow
 
     if isinstance(flows, torch.Tensor):
@@ -116,10 +117,8 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: 
         d = (f.float() - g.float()) * (W / 2)
         epe = torch.sqrt((d * d).sum(-1) + _GRAD_EPS)
         if motion_weight:
-            from vfa.animation.layers import identity_grid
-
-            r = f.shape[1]
-            motion = ((g.float() - identity_grid(r, f.shape[2], g.device, torch.float32)) * (W / 2)).norm(dim=-1)
+            still = identity_grid(f.shape[1], f.shape[2], g.device, torch.float32)
+            motion = ((g.float() - still) * (W / 2)).norm(dim=-1)
             w = 1 + motion_weight * motion
             total = total + (epe * w)[m].sum() / w[m].sum()
         else:
