@@ -176,17 +176,6 @@ def test_flow_loss_is_end_point_error_in_full_resolution_pixels():
     assert flow_loss(p, gt.expand(2, -1, -1, -1), m).item() == pytest.approx(ref, rel=1e-5)
 
 
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory):
-    from vfa.data.synthetic.clips import synthesize
-
-    root = tmp_path_factory.mktemp("flowworld")
-    # 3 fps: 8 frames span 2.7 s of talking and head motion, so pairs move by 1-4 px
-    synthesize(root, people=1, clips_per_person=1, frames=8, size=64, seed=5, test_people=0,
-               n_vertices=2000, progress=False, fps=3.0)
-    return root
-
-
 def test_dataset_flow_targets_warp_source_onto_driving(tiny_world):
     from vfa.data.datasets import PairDataset
 

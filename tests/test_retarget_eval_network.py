@@ -25,13 +25,19 @@ def test_retarget_eval_network_report(tmp_path, capsys):
     assert rep["network"]["driving"]["split"] == "test"
     e = rep["avatars"]["remeshed"]
     T = rep["network"]["driving"]["frames"]
-    assert T == 2 + 1 + 5
+    assert T == 2 + 1 + 5 + 3  # talking, neutral, mouth opening, blink
+    assert rep["network"]["driving"]["blink_frames"] == [8, 9, 10]
+    assert e["eyelid_vertices"] > 0
     for m in ("network", "landmarks_clip", "oracle_clip", "rest"):
         assert set(e[m]["all"]) == {"mean_mm", "p95_mm", "mean_pct_face", "p95_pct_face"}
         assert np.isfinite(e[m]["all"]["mean_mm"])
         assert e[m]["upper_lip_open"]["mean_mm"] >= 0
-        assert len(e[m]["per_frame_mean_mm"]) == T
+        assert len(e[m]["per_frame_mean_mm"]) == T - 3  # the blink is scored on its own
+        assert np.isfinite(e[m]["eyelids_blink"]["transfer"])
     assert e["rest"]["neutral_frame_mm"] == 0.0  # the first frame is the rest pose
+    assert e["rest"]["eyelids_blink"]["transfer"] == 0.0
+    assert e["rest"]["eyelids_blink"]["true_motion_mm"] > 1.0
+    assert e["oracle_clip"]["eyelids_blink"]["transfer"] > 0.3  # the exact flow closes the lids
     assert (out / "network_vs_landmarks.png").stat().st_size > 0
     assert "network" in capsys.readouterr().out
 
@@ -53,3 +59,21 @@ def test_network_checkpoint_from_trainer_pt(tmp_path):
     a = Animator.from_pretrained(usable)
     sd = a.model.state_dict()
     assert all(torch.equal(sd[k], v) for k, v in m.state_dict().items())
+
+
+def test_eyelid_scores_numbers():
+    from vfa.evaluation.retarget_eval import eyelid_scores
+
+    rng = np.random.default_rng(0)
+    gt = np.zeros((4, 6, 3))
+    gt[1:] = rng.normal(size=(3, 6, 3)) * 1e-3
+    lids, frames = np.array([1, 3, 4]), np.array([2, 3])
+    full = eyelid_scores(gt, gt, lids, frames)
+    assert full["transfer"] == pytest.approx(1.0) and full["mean_mm"] == 0.0
+    still = eyelid_scores(np.broadcast_to(gt[:1], gt.shape), gt, lids, frames)
+    assert still["transfer"] == 0.0
+    g = gt[frames][:, lids]
+    assert still["mean_mm"] == pytest.approx(np.linalg.norm(g, axis=-1).mean() * 1e3)
+    assert still["true_motion_mm"] == pytest.approx(still["mean_mm"])
+    half = eyelid_scores(gt * 0.5 + 0.01, gt, lids, frames)  # a constant offset does not count
+    assert half["transfer"] == pytest.approx(0.5)

@@ -136,7 +136,9 @@ class RGBDAnimator(nn.Module):
             * ``warped (B,C_img,H,W)`` the source image backward-warped by ``flow``;
             * ``flow_logits (B,3,H,W)`` final-level logits (input of the dense flow generator),
               ``betas`` list of depth-dictionary magnitudes ``(B,M,r,r)``, ``latent (B,latent_dim)``
-              ``z_{S->D}``, ``source (B,C_img,H,W)`` (broadcast source).
+              ``z_{S->D}``, ``source (B,C_img,H,W)`` (broadcast source), ``alpha_source
+              (B|1,motion_dim)`` / ``alpha_driving (B,motion_dim)`` the motion magnitudes ``A_S``
+              (of ``source_ref`` when given) and ``A_D``.
         """
         cfg = self.config
         _check_frames("source", source, cfg)
@@ -155,7 +157,9 @@ class RGBDAnimator(nn.Module):
         elif source_ref is not None:
             raise ValueError("source_ref is only used in relative mode (with driving_ref)")
         latent = self.compose_latent(z_s, alpha_d, alpha_r, alpha_s)
-        return self.decode(source, feats, latent)
+        out = self.decode(source, feats, latent)
+        out["alpha_source"], out["alpha_driving"] = alpha_s, alpha_d
+        return out
 
     def dense_flow(self, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,
                    source_ref: Tensor | None = None) -> dict[str, Any]:

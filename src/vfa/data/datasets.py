@@ -344,16 +344,24 @@ class PairDataset(torch.utils.data.Dataset):
     in ``grid_sample`` coordinates, and ``flow_valid (S,S)`` bool (:mod:`vfa.data.correspondence`)
     for clips with ground-truth geometry (synthetic layout clips, not face-cropped); other clips
     get ``flow_valid`` all False.
+
+    ``motion_targets=True`` adds ``motion (2,K)`` float32, the ground-truth motion codes of the
+    source and driving frames (:func:`vfa.data.synthetic.expressions.motion_code`: expression
+    parameters and scaled pose, mirrored with a flipped pair), and ``motion_valid`` bool (False,
+    codes zero, for clips without ``gt/<clip>.npz``).
     """
 
     def __init__(self, root, size: int, data_format: str = "auto", split: str | None = "train",
                  depth_scale: float = 1000.0, crop_face: bool | None = None,
                  remove_background: bool | None = None, pairs_per_clip: int = 16,
                  max_frame_gap: int | None = None, augment: bool = True, flip_p: float = 0.5,
-                 jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0, flow_targets: bool = False):
+                 jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0, flow_targets: bool = False,
+                 motion_targets: bool = False):
         self.size = int(size)
         self.flow_targets = bool(flow_targets)
+        self.motion_targets = bool(motion_targets)
         self._flows: dict[int, object] = {}
+        self._codes: dict[int, object] = {}
         self.depth_scale = float(depth_scale)
         self.crop_face = crop_face
         self.remove_background = remove_background
@@ -469,7 +477,32 @@ class PairDataset(torch.utils.data.Dataset):
 
                 flow, valid = flip_flow(flow, valid)
             item["flow"], item["flow_valid"] = torch.from_numpy(flow), torch.from_numpy(valid)
+        if self.motion_targets:
+            codes = self._motion_codes(k, self.augment and flip)
+            if codes is None:
+                from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
+
+                item["motion"] = torch.zeros(2, len(MOTION_CODE_NAMES))
+                item["motion_valid"] = torch.tensor(False)
+            else:
+                item["motion"] = torch.from_numpy(codes[[i, j]])
+                item["motion_valid"] = torch.tensor(True)
         return item
+
+    def _motion_codes(self, k: int, mirror: bool):
+        """Motion codes ``(T,K)`` of every frame of clip ``k`` (mirrored for flipped pairs), or None."""
+        if k not in self._codes:
+            codes = None
+            clip = self.clips[k]
+            if clip.kind == "layout" and clip.ref.gt_path.is_file():
+                from vfa.data.synthetic.expressions import motion_code
+
+                with np.load(clip.ref.gt_path) as gt:
+                    expr, pose = gt["expression"], gt["pose"]
+                codes = (motion_code(expr, pose), motion_code(expr, pose, mirror=True))
+            self._codes[k] = codes
+        codes = self._codes[k]
+        return None if codes is None else codes[int(mirror)]
 
     def _flow(self, k: int, i: int, j: int):
         """Ground-truth flow of pair (source ``i``, driving ``j``) of clip ``k``, or an all-invalid one."""

@@ -134,6 +134,37 @@ def _sequence(n_frames: int, seed: int):
     return expr, pose
 
 
+#: blink frames appended to the network evaluation's clip (both eyes, head still, mouth closed)
+BLINK_FRAMES = (0.5, 1.0, 0.5)
+
+
+def _with_blink(expr: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(expr, pose)`` followed by a blink (:data:`BLINK_FRAMES`); returns them and the blink's frames."""
+    from vfa.data.synthetic.expressions import EXPRESSIONS
+
+    blink = np.zeros((len(BLINK_FRAMES), expr.shape[1]))
+    for name in ("blink_right", "blink_left"):
+        blink[:, EXPRESSIONS.index(name)] = BLINK_FRAMES
+    frames = np.arange(len(expr), len(expr) + len(blink))
+    return (np.concatenate([expr, blink]), np.concatenate([pose, np.zeros((len(blink), pose.shape[1]))]),
+            frames)
+
+
+def eyelid_scores(P: np.ndarray, gt: np.ndarray, lids: np.ndarray, frames: np.ndarray) -> dict:
+    """How much of a blink a prediction carries, on the eyelid vertices ``lids`` in ``frames``.
+
+    ``P``, ``gt``: ``(T, V, 3)`` with a neutral frame 0 and the blink frames at the same pose.
+    Returns ``mean_mm`` (vertex error), ``transfer`` = sum of ``(P_t - P_0) . (g_t - g_0)`` over
+    sum of ``|g_t - g_0|^2`` (1: the whole eyelid motion, 0: none, along the true direction) and
+    ``true_motion_mm`` (mean ``|g_t - g_0|``).
+    """
+    g = gt[frames][:, lids] - gt[:1, lids]
+    m = P[frames][:, lids] - P[:1, lids]
+    return {"mean_mm": float(np.linalg.norm(P[frames][:, lids] - gt[frames][:, lids], axis=-1).mean() * 1e3),
+            "transfer": float((m * g).sum() / max((g * g).sum(), 1e-18)),
+            "true_motion_mm": float(np.linalg.norm(g, axis=-1).mean() * 1e3)}
+
+
 def _heat_colors(err_m: np.ndarray, vmax_m: float = 0.003) -> np.ndarray:
     import matplotlib
 
@@ -332,9 +363,16 @@ def write_driving_clip(root, head, expr: np.ndarray, pose: np.ndarray, size: int
 
 
 def _score(P: np.ndarray, gt: np.ndarray, face: np.ndarray, upper: np.ndarray, open_frames: np.ndarray,
-           fw: float) -> dict:
+           fw: float, blink: tuple | None = None) -> dict:
     """Summaries of predicted ``(T, V, 3)`` against ``gt``: all face vertices, upper lip in the
-    open-mouth frames, the neutral first frame, and the per-frame mean (mm)."""
+    open-mouth frames, the neutral first frame, and the per-frame mean (mm). ``blink = (lids,
+    frames)``: those frames are scored only by :func:`eyelid_scores` (key ``eyelids_blink``)."""
+    eyelids = None
+    if blink is not None:
+        lids, frames = blink
+        eyelids = eyelid_scores(P, gt, lids, frames)
+        keep = np.setdiff1d(np.arange(len(P)), frames)
+        P, gt = P[keep], gt[keep]
     err = vertex_errors(P[:, face], gt[:, face])
     out = {"all": summarize(err, fw),
            "upper_lip_open": summarize(vertex_errors(P[open_frames][:, upper], gt[open_frames][:, upper]), fw)
@@ -348,6 +386,8 @@ def _score(P: np.ndarray, gt: np.ndarray, face: np.ndarray, upper: np.ndarray, o
     if len(open_frames) and len(upper):
         out["offset_removed"]["upper_lip_open"] = summarize(
             vertex_errors(Pm[open_frames][:, upper], gt[open_frames][:, upper]), fw)
+    if eyelids is not None:
+        out["eyelids_blink"] = eyelids
     return out
 
 
@@ -470,6 +510,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
     expr, pose = _sequence(n_frames, seed)
     jaw = expr[:, EXPRESSIONS.index("jaw_open")]
     open_frames = np.nonzero(jaw >= 0.3)[0]
+    expr, pose, blink_frames = _with_blink(expr, pose)
     driver = build_head(sample_identity(world_seed, "test", test_identity))
     variants = {"expr_only": np.zeros_like(pose)}
     if with_pose:
@@ -479,6 +520,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
               "driving": {"identity": driver.identity.name, "photo": driver.identity.photo,
                           "world_seed": int(world_seed), "split": "test", "size": int(size),
                           "frames": int(len(expr)), "open_frames": int(len(open_frames)),
+                          "blink_frames": blink_frames.tolist(),
                           "trajectory_seed": int(seed), "clips": {v: str(c.root) for v, c in clips.items()}},
               "variants": list(variants), "avatars": {}}
     log(f"network: {info['path']} (step {info['step']}, {size} px); driving {driver.identity.name} "
@@ -499,8 +541,14 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
             setup = setup_avatar(obj, size, AnimateOptions())  # as vfa animate rigs it, for the oracle
             for variant, vpose in variants.items():
                 gt = av.animate(expr, vpose if variant == "with_pose" else None)
-                res = {"rest": _score(np.broadcast_to(gt[0], gt.shape), gt, face, upper, open_frames, fw),
-                       "oracle_clip": _score(_oracle_through_setup(setup, gt), gt, face, upper, open_frames, fw)}
+                # eyelids: the face vertices the closed blink moves by more than 1 mm
+                closed = blink_frames[int(np.argmax(BLINK_FRAMES))]
+                lids = face[np.linalg.norm(gt[closed, face] - gt[0, face], axis=-1) > 1e-3]
+                blink = (lids, blink_frames)
+                entry["eyelid_vertices"] = int(len(lids))
+                res = {"rest": _score(np.broadcast_to(gt[0], gt.shape), gt, face, upper, open_frames, fw, blink),
+                       "oracle_clip": _score(_oracle_through_setup(setup, gt), gt, face, upper, open_frames, fw,
+                                             blink)}
                 for method, motion in (("network", "vfa"), ("landmarks_clip", "landmarks")):
                     want_frames = figure and kind == kinds[0] and variant == "expr_only" and motion == "vfa"
                     opts = AnimateOptions(checkpoint=str(usable), motion=motion, preview=want_frames,
@@ -518,7 +566,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                         P = np.asarray(z["positions"], dtype=np.float64)
                     if P.shape != gt.shape:
                         raise RuntimeError(f"{kind}: animate wrote {P.shape}, ground truth is {gt.shape}")
-                    r = _score(P, gt, face, upper, open_frames, fw)
+                    r = _score(P, gt, face, upper, open_frames, fw, blink)
                     r["frames_without_face"] = summary["frames_without_face"]
                     r["timings_s"] = summary["timings_s"]
                     r["retarget_stats"] = summary["retarget"]
@@ -544,9 +592,9 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                 line += f" | {m}: mean {ex[m]['all']['mean_mm']:.2f} p95 {ex[m]['all']['p95_mm']:.2f} mm"
         log(line)
         if figure and preds_fig:
-            T = len(expr)
+            T = int(blink_frames[0])  # the frames before the blink: talking, then the mouth opening
             talk = 1 + int(np.argmax(np.linalg.norm(gt_fig[1:T - 5, face] - gt_fig[0, face], axis=-1).mean(1)))
-            frames = sorted({talk, (1 + T - 5) // 2, T - 3, T - 1})
+            frames = sorted({talk, (1 + T - 5) // 2, T - 3, T - 1, int(blink_frames[np.argmax(BLINK_FRAMES)])})
             name = "network_vs_landmarks.png" if kind == kinds[0] else f"network_vs_landmarks_{kind}.png"
             _network_figure(out_dir / name, driver, expr, variants["expr_only"], av, gt_fig,
                             {k.replace("landmarks_clip", "landmarks"): v for k, v in preds_fig.items()},
@@ -557,9 +605,10 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
 
 
 def _table(report: dict) -> str:
-    """Compact table: per avatar kind, mean / p95 over the face and the upper lip (open mouth), mm."""
+    """Compact table: per avatar kind, mean / p95 over the face and the upper lip (open mouth), mm;
+    ``blink``: the fraction of the eyelids' blink motion carried (:func:`eyelid_scores`)."""
     lines = [f"{'avatar':14s} {'variant':10s} {'method':26s} {'mean':>7s} {'p95':>7s} {'lip-open':>8s} "
-             f"{'neutral':>7s} {'-offset':>7s}"]
+             f"{'neutral':>7s} {'-offset':>7s} {'blink':>6s}"]
 
     def row(kind, variant, name, r):
         if not r or "all" not in r:
@@ -570,7 +619,8 @@ def _table(report: dict) -> str:
         lines.append(f"{kind:14s} {variant:10s} {name:26s} {r['all']['mean_mm']:7.2f} {r['all']['p95_mm']:7.2f} "
                      f"{lip.get('mean_mm', float('nan')):8.2f} "
                      + (f"{neutral:7.2f}" if neutral is not None else f"{'':7s}")
-                     + (f" {r['offset_removed']['all']['mean_mm']:7.2f}" if "offset_removed" in r else ""))
+                     + (f" {r['offset_removed']['all']['mean_mm']:7.2f}" if "offset_removed" in r else f" {'':7s}")
+                     + (f" {r['eyelids_blink']['transfer']:6.2f}" if "eyelids_blink" in r else ""))
 
     for kind, e in report["avatars"].items():
         for m, label in (("geodesic", "oracle flow (geodesic)"), ("geodesic_rigid", "oracle flow (rigid)"),

@@ -73,6 +73,9 @@ class TrainConfig:
     lambda_flow: float = 0.0  # flow EPE (px) against ground-truth correspondences (synthetic data
     #                           only; not in the paper); both stages
     flow_motion_weight: float = 0.0  # lambda_flow: per-pixel weight 1 + this * |true motion, px|
+    lambda_motion: float = 0.0  # motion magnitudes A[:, :K] against ground-truth expression/pose
+    #                             codes (synthetic data only; not in the paper)
+    motion_code_scale: float = 4.0  # lambda_motion: magnitude per unit of code
     sp_window: int = 5
     vgg_weights: str | None = None
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)
@@ -133,6 +136,10 @@ class TrainConfig:
         need(self.rec_depth_weight >= 0, f"rec_depth_weight should be >= 0, got {self.rec_depth_weight}")
         need(self.flow_motion_weight >= 0, f"flow_motion_weight should be >= 0, got {self.flow_motion_weight}")
         need(self.lambda_flow >= 0, f"lambda_flow should be >= 0, got {self.lambda_flow}")
+        need(self.lambda_motion >= 0, f"lambda_motion should be >= 0, got {self.lambda_motion}")
+        need(self.motion_code_scale > 0, f"motion_code_scale should be > 0, got {self.motion_code_scale}")
+        need(self.lambda_motion == 0 or self.stage == "generator", "lambda_motion trains the encoder: "
+                                                              "stage 'generator' only")
         need(self.stage != "flow" or self.init, "stage 'flow' needs init: a trained generator "
                                                 "checkpoint to distil from")
         self.model_config()

@@ -127,6 +127,36 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: 
     return total / max(n, 1)
 
 
+def motion_code_loss(alpha: torch.Tensor, code: torch.Tensor, valid: torch.Tensor | None = None,
+                     scale: float = 4.0) -> torch.Tensor:
+    """Mean squared error of the first ``K`` motion magnitudes against ``scale`` x ground-truth codes.
+
+    Not in the paper (off by default): with synthetic data the motion of every frame is known
+    (:func:`vfa.data.synthetic.expressions.motion_code`), and tying ``A[:, k]`` to it makes the
+    motion latent carry small motions such as blinks, which the image losses alone let it drop.
+
+    Args:
+        alpha: motion magnitudes ``A (B,motion_dim)``, ``motion_dim >= K``.
+        code: ground-truth codes ``(B,K)``.
+        valid: ``(B,)`` bool, samples with ground truth (None: all).
+        scale: magnitude per unit of code.
+
+    Returns:
+        scalar: mean over valid samples and the K entries (0 when none is valid).
+    """
+    if alpha.ndim != 2 or code.ndim != 2 or alpha.shape[0] != code.shape[0]:
+        raise ValueError(f"expected alpha (B,M) and code (B,K), got {tuple(alpha.shape)} and {tuple(code.shape)}")
+    k = code.shape[1]
+    if alpha.shape[1] < k:
+        raise ValueError(f"motion codes have {k} entries but the model has only {alpha.shape[1]} "
+                         f"motion directions (motion_dim)")
+    err = ((alpha[:, :k].float() - scale * code.to(alpha.device).float()) ** 2).mean(dim=1)
+    if valid is None:
+        return err.mean()
+    v = valid.to(err.device, torch.bool).view(-1)
+    return err[v].mean() if bool(v.any()) else err.sum() * 0
+
+
 @dataclass(frozen=True)
 class LossWeights:
     """``L = vgg * L_vgg + rec * L_rec + sm * L_sm + sp * L_sp`` (paper: 1, 200, 200, 50),

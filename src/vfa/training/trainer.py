@@ -268,7 +268,8 @@ class Trainer:
                            remove_background=cfg.remove_background,
                            pairs_per_clip=cfg.pairs_per_clip, max_frame_gap=cfg.max_frame_gap,
                            augment=cfg.augment, flip_p=cfg.flip_p, jitter=cfg.jitter,
-                           seed=cfg.seed, flow_targets=cfg.lambda_flow > 0)
+                           seed=cfg.seed, flow_targets=cfg.lambda_flow > 0,
+                           motion_targets=cfg.lambda_motion > 0)
 
     def _build_model(self):
         from vfa.animation.model import RGBDAnimator
@@ -323,6 +324,13 @@ class Trainer:
         """Build everything; returns a summary dict. With ``dry_run`` nothing is written."""
         cfg = self.cfg
         self.model_config = cfg.model_config()
+        if cfg.lambda_motion > 0:
+            from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
+
+            if self.model_config.motion_dim < len(MOTION_CODE_NAMES):
+                raise InputError(f"config: lambda_motion needs motion_dim >= {len(MOTION_CODE_NAMES)} "
+                                 f"(one direction per motion code entry), the model has "
+                                 f"{self.model_config.motion_dim}")
         self._setup_device()
         self._setup_dist()
         self.dataset = self._build_dataset()
@@ -460,12 +468,17 @@ class Trainer:
                 raise InputError("lambda_flow > 0 needs ground-truth flows: a dataset made with "
                                  "flow_targets=True (synthetic clips with gt/<clip>.npz)")
             gt = {"gt_flow": batch["flow"].to(self.device), "flow_valid": batch["flow_valid"].to(self.device)}
+        if self.cfg.lambda_motion > 0 and "motion" not in batch:
+            raise InputError("lambda_motion > 0 needs ground-truth motion codes: a dataset made with "
+                             "motion_targets=True (synthetic clips with gt/<clip>.npz)")
         with self.autocast():
             if self.cfg.stage == "generator":
                 net = self.ddp if self.ddp is not None else self.model
                 out = net(src, drv)
                 loss, terms = self.loss_fn(out["rgbd"], drv, hd, warped=out["warped"],
                                            flows=out["flows"], **gt)
+                if self.cfg.lambda_motion > 0:
+                    loss, terms = self._add_motion_loss(loss, terms, out, batch)
                 output = out["rgbd"]
             else:
                 with torch.no_grad():
@@ -476,6 +489,19 @@ class Trainer:
                 loss, terms = self.loss_fn(student["rgbd"], teacher["rgbd"], flow=student["flow"], **gt)
                 output = student["rgbd"]
         return loss, terms, (src, drv, output)
+
+    def _add_motion_loss(self, loss, terms, out, batch):
+        """``loss + lambda_motion * motion_code_loss`` over the source and driving magnitudes."""
+        from vfa.training.losses import motion_code_loss
+
+        code = batch["motion"].to(self.device)
+        valid = batch["motion_valid"].to(self.device)
+        alpha = torch.cat([out["alpha_source"].expand(code.shape[0], -1), out["alpha_driving"]])
+        ml = motion_code_loss(alpha, torch.cat([code[:, 0], code[:, 1]]), torch.cat([valid, valid]),
+                              self.cfg.motion_code_scale)
+        terms = dict(terms, motion=ml.detach())
+        terms["total"] = terms["total"] + self.cfg.lambda_motion * terms["motion"]
+        return loss + self.cfg.lambda_motion * ml, terms
 
     def _on_signal(self, signum, frame):
         if self._stop_signal is not None:  # second signal: stop hard

@@ -23,15 +23,16 @@ Typical use::
 
 from vfa.data.synthetic.avatars import AVATAR_KINDS, Avatar, make_avatar
 from vfa.data.synthetic.clips import plan_clips, synthesize, write_clip
-from vfa.data.synthetic.expressions import (EXPRESSION_RANGE, EXPRESSIONS, POSE_NAMES,
-                                            ExpressionRig, TrajectoryConfig, talking_trajectory)
+from vfa.data.synthetic.expressions import (EXPRESSION_RANGE, EXPRESSIONS, MOTION_CODE_NAMES,
+                                            POSE_NAMES, ExpressionRig, TrajectoryConfig,
+                                            motion_code, talking_trajectory)
 from vfa.data.synthetic.identity import Identity, sample_identity
 from vfa.data.synthetic.template import FaceTemplate, face_template
 from vfa.data.synthetic.world import SyntheticHead, build_head, template_head
 
 __all__ = [
     "AVATAR_KINDS", "Avatar", "make_avatar", "plan_clips", "synthesize", "write_clip",
-    "EXPRESSION_RANGE", "EXPRESSIONS", "POSE_NAMES", "ExpressionRig", "TrajectoryConfig",
+    "EXPRESSION_RANGE", "EXPRESSIONS", "MOTION_CODE_NAMES", "POSE_NAMES", "motion_code", "ExpressionRig", "TrajectoryConfig",
     "talking_trajectory", "Identity", "sample_identity", "FaceTemplate", "face_template",
     "SyntheticHead", "build_head", "template_head",
 ]

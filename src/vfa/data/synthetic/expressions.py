@@ -317,6 +317,34 @@ class TrajectoryConfig:
     blink_interval_s: tuple = (2.0, 6.0)  # seconds between blinks, drawn uniformly
 
 
+#: Names of the entries of :func:`motion_code`: every expression, then the pose.
+MOTION_CODE_NAMES = EXPRESSIONS + POSE_NAMES
+#: Pose units of :func:`motion_code`: the default trajectory's ranges (degrees, metres).
+POSE_CODE_UNITS = (14.0, 7.0, 5.0, 0.01, 0.01, 0.03)
+
+
+def motion_code(expr, pose, mirror: bool = False) -> np.ndarray:
+    """The ground-truth motion of frames as one vector per frame, for supervising motion codes.
+
+    ``expr (..., E)`` as is (parameters of order 1) and ``pose (..., 6)`` divided by
+    :data:`POSE_CODE_UNITS`, concatenated: ``(..., E + 6)`` float32 in the order of
+    :data:`MOTION_CODE_NAMES`. ``mirror=True`` gives the code of the horizontally flipped image
+    (the head mirrored in its x = 0 plane): the blinks swap sides and yaw, roll and tx change sign.
+    """
+    expr = np.asarray(expr, dtype=np.float64)
+    pose = np.asarray(pose, dtype=np.float64)
+    if expr.shape[-1] != len(EXPRESSIONS) or pose.shape[-1] != len(POSE_NAMES):
+        raise ValueError(f"expected expr (..., {len(EXPRESSIONS)}) and pose (..., {len(POSE_NAMES)}), "
+                         f"got {expr.shape} and {pose.shape}")
+    pose = pose / np.asarray(POSE_CODE_UNITS)
+    if mirror:
+        r, l = EXPRESSIONS.index("blink_right"), EXPRESSIONS.index("blink_left")
+        expr = expr.copy()
+        expr[..., [r, l]] = expr[..., [l, r]]
+        pose = pose * np.array([-1.0, 1.0, -1.0, -1.0, 1.0, 1.0])
+    return np.concatenate([expr, pose], axis=-1).astype(np.float32)
+
+
 def _smooth_noise(rng, n: int, fps: float, hz: float, std: float) -> np.ndarray:
     """Gaussian-filtered white noise ``(n,)``, correlation time ~ 1/hz, unit std scaled."""
     from scipy.ndimage import gaussian_filter1d

@@ -1,0 +1,148 @@
+"""Ground-truth motion codes (synthetic data) and the motion-code term that supervises A."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vfa.data.synthetic.expressions import (EXPRESSIONS, MOTION_CODE_NAMES, POSE_CODE_UNITS,
+                                            motion_code)
+
+
+def test_motion_code_layout_and_units():
+    e = np.arange(len(EXPRESSIONS), dtype=np.float64) / 10
+    p = np.array([14.0, -3.5, 2.5, 0.01, -0.005, 0.03])
+    c = motion_code(e, p)
+    assert c.shape == (len(MOTION_CODE_NAMES),) and c.dtype == np.float32
+    np.testing.assert_allclose(c[:len(EXPRESSIONS)], e, rtol=1e-6)
+    np.testing.assert_allclose(c[len(EXPRESSIONS):], [1.0, -0.5, 0.5, 1.0, -0.5, 1.0], rtol=1e-6)
+    # batched the same as one by one
+    E, P = np.stack([e, 2 * e]), np.stack([p, -p])
+    np.testing.assert_allclose(motion_code(E, P)[1], motion_code(2 * e, -p))
+    m = motion_code(e, p, mirror=True)
+    r, l = EXPRESSIONS.index("blink_right"), EXPRESSIONS.index("blink_left")
+    assert m[r] == pytest.approx(c[l]) and m[l] == pytest.approx(c[r])
+    np.testing.assert_allclose(m[len(EXPRESSIONS):], [-1.0, -0.5, -0.5, -1.0, -0.5, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(motion_code(e, p, mirror=True), motion_code(E, P, mirror=True)[0])
+    with pytest.raises(ValueError, match="expected expr"):
+        motion_code(e[:3], p)
+
+
+def test_mirrored_code_is_the_mirrored_head():
+    """The template head is left-right symmetric: the head posed by the mirrored code is the
+    mirror image of the head posed by the code (nearest-point distance over the vertices)."""
+    from scipy.spatial import cKDTree
+
+    from vfa.data.synthetic.world import template_head
+
+    h = template_head(n_vertices=2000)
+    e = np.zeros(len(EXPRESSIONS))
+    e[EXPRESSIONS.index("blink_right")] = 1.0
+    e[EXPRESSIONS.index("smile")] = 0.5
+    p = np.array([10.0, 3.0, 4.0, 0.008, 0.004, 0.01])
+    code = motion_code(e, p, mirror=True)
+    e2, p2 = code[:len(EXPRESSIONS)], code[len(EXPRESSIONS):] * np.asarray(POSE_CODE_UNITS)
+    mirrored = h.vertices(e, p) * np.array([-1.0, 1.0, 1.0])
+
+    def dist(a, b):
+        return cKDTree(b).query(a)[0].mean()
+
+    asym = dist(h.vertices() * np.array([-1.0, 1.0, 1.0]), h.vertices())  # the template's own
+    assert dist(mirrored, h.vertices(e2, p2)) < asym + 2e-4
+    assert dist(mirrored, h.vertices(e, p)) > 4 * asym  # not mirroring the code is far off
+
+
+def test_dataset_motion_targets(tiny_world):
+    from vfa.data.datasets import PairDataset
+
+    gt = np.load(next(Path(tiny_world).glob("*/*/gt/*.npz")))
+    items = {}
+    for flip_p in (0.0, 1.0):
+        ds = PairDataset(tiny_world, 64, pairs_per_clip=4, motion_targets=True, flip_p=flip_p, seed=2)
+        items[flip_p] = [ds[k] for k in range(len(ds))]
+    for a, b in zip(items[0.0], items[1.0]):
+        i, j = a["frames"].tolist()
+        assert a["motion"].shape == (2, len(MOTION_CODE_NAMES)) and bool(a["motion_valid"])
+        np.testing.assert_allclose(a["motion"].numpy(), motion_code(gt["expression"][[i, j]], gt["pose"][[i, j]]))
+        np.testing.assert_allclose(b["motion"].numpy(),
+                                   motion_code(gt["expression"][[i, j]], gt["pose"][[i, j]], mirror=True))
+
+
+def test_dataset_without_ground_truth_gives_no_valid_codes(tmp_path, tiny_world):
+    import shutil
+
+    from vfa.data.datasets import PairDataset
+
+    root = tmp_path / "nogt"
+    shutil.copytree(tiny_world, root)
+    for p in root.glob("*/*/gt/*.npz"):
+        p.unlink()
+    item = PairDataset(root, 64, pairs_per_clip=1, motion_targets=True)[0]
+    assert not bool(item["motion_valid"]) and not item["motion"].any()
+
+
+def test_motion_code_loss_numbers():
+    from vfa.training.losses import motion_code_loss
+
+    g = torch.Generator().manual_seed(0)
+    alpha = torch.randn(3, 20, generator=g)
+    code = torch.randn(3, 15, generator=g)
+    ref = np.mean([(float(alpha[b, k]) - 4.0 * float(code[b, k])) ** 2 for b in range(3) for k in range(15)])
+    assert motion_code_loss(alpha, code).item() == pytest.approx(ref, rel=1e-5)
+    valid = torch.tensor([True, False, True])
+    ref2 = np.mean([(float(alpha[b, k]) - 2.0 * float(code[b, k])) ** 2 for b in (0, 2) for k in range(15)])
+    assert motion_code_loss(alpha, code, valid, scale=2.0).item() == pytest.approx(ref2, rel=1e-5)
+    alpha.requires_grad_(True)
+    none = motion_code_loss(alpha, code, torch.zeros(3, dtype=torch.bool))
+    none.backward()
+    assert none.item() == 0 and alpha.grad.abs().sum() == 0
+    with pytest.raises(ValueError, match="motion directions"):
+        motion_code_loss(torch.zeros(3, 8), code)
+
+
+def test_model_returns_motion_magnitudes():
+    from vfa.animation.model import RGBDAnimator
+
+    m = RGBDAnimator("tiny-64").eval()
+    x = torch.rand(2, 4, 64, 64) * 2 - 1
+    with torch.no_grad():
+        out = m(x, x.flip(0))
+        torch.testing.assert_close(out["alpha_driving"], m.encode(x.flip(0))[2])
+        torch.testing.assert_close(out["alpha_source"], m.encode(x)[2])
+
+
+def test_trainer_motion_term(tmp_path, tiny_world):
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    kw = dict(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_motion=1.0,
+              lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4)
+    with pytest.raises(InputError, match="motion_dim >= 15"):
+        Trainer(TrainConfig(**kw), out_dir=tmp_path / "small").run()
+    cfg = TrainConfig(**kw, model_overrides={"motion_dim": 16})
+    res = Trainer(cfg, out_dir=tmp_path / "runs").run()
+    logged = [json.loads(l) for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines()
+              if "loss/motion" in l]
+    assert logged and all(r["loss/motion"] > 0 for r in logged)
+    with pytest.raises(InputError, match="lambda_motion"):
+        TrainConfig(lambda_motion=-1.0).validate()
+    with pytest.raises(InputError, match="motion_code_scale"):
+        TrainConfig(motion_code_scale=0.0).validate()
+    with pytest.raises(InputError, match="stage 'generator' only"):
+        TrainConfig(lambda_motion=1.0, stage="flow", init="x.pt").validate()
+
+
+def test_trainer_motion_term_needs_ground_truth(tmp_path):
+    from vfa.data.datasets import FixedPairDataset
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    x = torch.zeros(4, 64, 64)
+    cfg = TrainConfig(model="tiny-64", steps=1, batch_size=1, lambda_motion=1.0, lambda_vgg=0.0,
+                      image_every=0, model_overrides={"motion_dim": 16})
+    with pytest.raises(InputError, match="ground-truth motion codes"):
+        Trainer(cfg, out_dir=tmp_path, dataset=FixedPairDataset(x, x, length=1)).run()
