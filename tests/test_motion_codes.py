@@ -83,23 +83,41 @@ def test_dataset_without_ground_truth_gives_no_valid_codes(tmp_path, tiny_world)
     assert not bool(item["motion_valid"]) and not item["motion"].any()
 
 
-def test_motion_code_loss_numbers():
-    from vfa.training.losses import motion_code_loss
+def test_motion_code_probe_numbers():
+    from vfa.training.losses import MotionCodeProbe
 
     g = torch.Generator().manual_seed(0)
+    probe = MotionCodeProbe(20, 15, scale=4.0, code_std=torch.linspace(0.1, 1.0, 15))
+    with torch.no_grad():
+        probe.bias.copy_(torch.randn(15, generator=g))
     alpha = torch.randn(3, 20, generator=g)
     code = torch.randn(3, 15, generator=g)
-    ref = np.mean([(float(alpha[b, k]) - 4.0 * float(code[b, k])) ** 2 for b in range(3) for k in range(15)])
-    assert motion_code_loss(alpha, code).item() == pytest.approx(ref, rel=1e-5)
+    W = probe.weight.detach().numpy().astype(np.float64)
+    U = W / np.linalg.norm(W, axis=1, keepdims=True)
+    pred = alpha.numpy() @ U.T / 4.0 + probe.bias.detach().numpy()
+    np.testing.assert_allclose(probe(alpha).detach().numpy(), pred, rtol=1e-5, atol=1e-6)
+    std = probe.code_std.numpy()
+    ref = np.mean([((pred[b, k] - float(code[b, k])) / std[k]) ** 2 for b in range(3) for k in range(15)])
+    assert probe.loss(alpha, code).item() == pytest.approx(ref, rel=1e-5)
     valid = torch.tensor([True, False, True])
-    ref2 = np.mean([(float(alpha[b, k]) - 2.0 * float(code[b, k])) ** 2 for b in (0, 2) for k in range(15)])
-    assert motion_code_loss(alpha, code, valid, scale=2.0).item() == pytest.approx(ref2, rel=1e-5)
+    ref2 = np.mean([((pred[b, k] - float(code[b, k])) / std[k]) ** 2 for b in (0, 2) for k in range(15)])
+    assert probe.loss(alpha, code, valid).item() == pytest.approx(ref2, rel=1e-5)
+    # the read-out cannot grow: moving alpha by `scale` along a row moves that code by exactly 1
+    step = torch.from_numpy(U[4]).float() * 4.0
+    d = probe(alpha + step) - probe(alpha)
+    assert d[:, 4].tolist() == pytest.approx([1.0] * 3, rel=1e-5)
+    with torch.no_grad():
+        probe.weight.mul_(100.0)
+    torch.testing.assert_close(probe(alpha + step) - probe(alpha), d)
+    # no valid sample: zero loss, zero gradients
     alpha.requires_grad_(True)
-    none = motion_code_loss(alpha, code, torch.zeros(3, dtype=torch.bool))
+    none = probe.loss(alpha, code, torch.zeros(3, dtype=torch.bool))
     none.backward()
     assert none.item() == 0 and alpha.grad.abs().sum() == 0
-    with pytest.raises(ValueError, match="motion directions"):
-        motion_code_loss(torch.zeros(3, 8), code)
+    with pytest.raises(ValueError, match="maps 20 magnitudes"):
+        probe.loss(torch.zeros(3, 8), code)
+    with pytest.raises(ValueError, match="code_std"):
+        MotionCodeProbe(20, 15, code_std=torch.zeros(15))
 
 
 def test_model_returns_motion_magnitudes():
@@ -118,19 +136,34 @@ def test_trainer_motion_term(tmp_path, tiny_world):
     from vfa.training.config import TrainConfig
     from vfa.training.trainer import Trainer
 
-    kw = dict(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_motion=1.0,
-              lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4)
-    with pytest.raises(InputError, match="motion_dim >= 15"):
-        Trainer(TrainConfig(**kw), out_dir=tmp_path / "small").run()
-    cfg = TrainConfig(**kw, model_overrides={"motion_dim": 16})
-    res = Trainer(cfg, out_dir=tmp_path / "runs").run()
+    cfg = TrainConfig(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_motion=1.0,
+                      lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4, ckpt_every=1)
+    tr = Trainer(cfg, out_dir=tmp_path / "runs")
+    res = tr.run()
     logged = [json.loads(l) for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines()
               if "loss/motion" in l]
     assert logged and all(r["loss/motion"] > 0 for r in logged)
+    # the read-out: its spread measured on the clip, its own lr, and in the checkpoint
+    gt = np.load(next(Path(tiny_world).glob("*/*/gt/*.npz")))
+    std = motion_code(gt["expression"], gt["pose"]).std(0).clip(min=0.05)
+    np.testing.assert_allclose(tr.motion_probe.code_std.numpy(), std, rtol=1e-5)
+    assert [g["lr"] for g in tr.optimizer.param_groups] == pytest.approx([cfg.lr, 10 * cfg.lr])
+    ckpt = torch.load(res["checkpoint"], weights_only=False)
+    torch.testing.assert_close(ckpt["motion_probe"]["weight"], tr.motion_probe.weight.detach())
+    # exact resume carries the read-out on
+    cfg3 = TrainConfig(**{**cfg.to_dict(), "steps": 3})
+    tr3 = Trainer(cfg3, out_dir=tmp_path / "runs", resume=res["checkpoint"])
+    tr3.setup()
+    torch.testing.assert_close(tr3.motion_probe.weight, tr.motion_probe.weight)
+    with pytest.raises(InputError, match="trained with lambda_motion"):
+        Trainer(TrainConfig(**{**cfg.to_dict(), "lambda_motion": 0.0}), out_dir=tmp_path / "runs",
+                resume=res["checkpoint"]).setup()
     with pytest.raises(InputError, match="lambda_motion"):
         TrainConfig(lambda_motion=-1.0).validate()
     with pytest.raises(InputError, match="motion_code_scale"):
         TrainConfig(motion_code_scale=0.0).validate()
+    with pytest.raises(InputError, match="motion_probe_lr_mul"):
+        TrainConfig(motion_probe_lr_mul=0.0).validate()
     with pytest.raises(InputError, match="stage 'generator' only"):
         TrainConfig(lambda_motion=1.0, stage="flow", init="x.pt").validate()
 
@@ -143,6 +176,26 @@ def test_trainer_motion_term_needs_ground_truth(tmp_path):
 
     x = torch.zeros(4, 64, 64)
     cfg = TrainConfig(model="tiny-64", steps=1, batch_size=1, lambda_motion=1.0, lambda_vgg=0.0,
-                      image_every=0, model_overrides={"motion_dim": 16})
+                      image_every=0)
     with pytest.raises(InputError, match="ground-truth motion codes"):
         Trainer(cfg, out_dir=tmp_path, dataset=FixedPairDataset(x, x, length=1)).run()
+
+
+def test_trainer_encoder_lr_mul(tmp_path, tiny_world):
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    cfg = TrainConfig(model="tiny-64", data=str(tiny_world), steps=1, batch_size=2, encoder_lr_mul=3.0,
+                      lambda_vgg=0.0, image_every=0, pairs_per_clip=4)
+    tr = Trainer(cfg, out_dir=tmp_path / "runs")
+    tr.run()
+    rest, enc = tr.optimizer.param_groups
+    assert {id(q) for q in enc["params"]} == {id(q) for q in tr.model.encoder.parameters()}
+    assert not {id(q) for q in rest["params"]} & {id(q) for q in enc["params"]}
+    assert rest["lr"] == pytest.approx(cfg.lr) and enc["lr"] == pytest.approx(3 * cfg.lr)
+    plain = Trainer(TrainConfig(**{**cfg.to_dict(), "encoder_lr_mul": 1.0}), out_dir=tmp_path / "plain")
+    plain.setup(dry_run=True)
+    assert len(plain.optimizer.param_groups) == 1  # the layout older checkpoints resume into
+    with pytest.raises(InputError, match="encoder_lr_mul"):
+        TrainConfig(encoder_lr_mul=0.0).validate()

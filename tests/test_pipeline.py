@@ -69,6 +69,31 @@ def test_animate_writes_every_output_in_user_order(world, tmp_path):
     assert not list(out.glob(".*")), "scratch files left behind"
 
 
+def test_eyes_option(world, tmp_path):
+    """--eyes landmarks (default) adds MediaPipe's eyelid motion on the eyelid controllers;
+    --eyes network is the flow alone; anything else is a clear error."""
+    from vfa.errors import InputError
+    from vfa.pipeline import AnimateOptions, animate
+
+    res = {}
+    for eyes in ("landmarks", "network"):
+        out = tmp_path / eyes
+        res[eyes] = animate(world["avatar"], world["clip"], out,
+                            AnimateOptions(checkpoint=str(world["ckpt"]), eyes=eyes, preview=False), progress=False)
+        res[eyes]["positions"] = np.load(out / "animation.npz")["positions"]
+    on, off = res["landmarks"], res["network"]
+    assert off["eyes"] is None and off["options"]["eyes"] == "network"
+    assert on["eyes"]["eyelid_controllers"] > 0 and on["eyes"]["frames"] == on["frames_network"]
+    np.testing.assert_array_equal(on["positions"][0], off["positions"][0])  # the reference frame
+    assert np.abs(on["positions"] - off["positions"]).max() > 0  # the lids of later frames differ
+    with pytest.raises(InputError, match="--eyes must be"):
+        animate(world["avatar"], world["clip"], tmp_path / "bad", AnimateOptions(eyes="closed"))
+    assert not (tmp_path / "bad").exists()
+    proc = _vfa("animate", "--avatar", world["avatar"], "--driving", world["clip"], "--out", tmp_path / "cli",
+                "--eyes", "both")
+    assert proc.returncode == 2 and "--eyes" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_frames_without_face_hold_last_pose(world, tmp_path):
     """Frames 2-3 blacked out: counted, and their output equals the frame before."""
     from vfa.data.layout import ClipWriter, iter_clip, list_clips

@@ -9,8 +9,8 @@ import trimesh
 from vfa.errors import InputError
 from vfa.geometry.camera import frame_mesh
 from vfa.geometry.mesh import Mesh
-from vfa.retarget.controllers import (Controllers, _crowding, controllers_from_file, find_controllers,
-                                      lip_landmarks)
+from vfa.retarget.controllers import (LOWER_LIDS, UPPER_LIDS, Controllers, _crowding, controllers_from_file,
+                                      eyelid_landmarks, find_controllers, lip_landmarks)
 
 
 @pytest.fixture(scope="module")
@@ -33,13 +33,18 @@ def test_controllers_on_synthetic_head(head):
     face = ctrl.landmark < 468
     d = np.linalg.norm(ctrl.points[face] - mesh.vertices[ctrl.landmark[face]], axis=1)
     assert np.median(d) < 0.004  # MediaPipe on a render of its own template: a few mm
-    # crowding: no two kept controllers closer than 10 px unless on different lips
+    # crowding: no two kept controllers closer than 10 px unless on different lips or lids
     uv = cam.project(ctrl.points)[:, :2]
     D = np.linalg.norm(uv[:, None] - uv[None], axis=2) + np.eye(len(uv)) * 1e9
     lips = np.isin(ctrl.landmark, lip_landmarks())
+    lids = np.isin(ctrl.landmark, eyelid_landmarks())
     close = D < 10 - 1e-6
-    assert not close[~lips][:, ~lips].any()
+    assert not close[~(lips | lids)][:, ~(lips | lids)].any()
     assert lips.sum() >= 8  # both lips keep controllers
+    upper, lower = np.isin(ctrl.landmark, UPPER_LIDS), np.isin(ctrl.landmark, LOWER_LIDS)
+    assert upper.sum() >= 4 and lower.sum() >= 4  # both lids of both eyes
+    # and they sit on the lid skin, not on the eyeball behind the margin
+    assert (mesh.faces[ctrl.tri[upper | lower]] < h.n_face_vertices).all()
 
 
 def test_crowding_keeps_both_lips_of_a_closed_mouth():
@@ -48,6 +53,13 @@ def test_crowding_keeps_both_lips_of_a_closed_mouth():
     ids = np.array([13, 14, 1])
     kept = _crowding(uv, [0, 1, 2], ids, 10.0)
     assert kept == [0, 1]
+
+
+def test_crowding_keeps_both_lids_of_an_eye():
+    # upper-lid 159 and lower-lid 145 are 3 px apart (an eye nearly closed); iris 468 between them
+    uv = np.array([[100.0, 100.0], [100.0, 103.0], [100.0, 101.5], [104.0, 100.0]])
+    ids = np.array([159, 145, 468, 158])
+    assert _crowding(uv, [0, 1, 2, 3], ids, 10.0) == [0, 1]  # 158: same lid as 159, 4 px away
 
 
 def test_no_face_is_a_clear_error():

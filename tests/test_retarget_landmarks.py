@@ -86,3 +86,60 @@ def test_needs_mediapipe_controllers(setup):
     rt = MeshRetargeter(mesh, cam, controllers=controllers_from_points(mesh, ctrl.points[:20]), cache_dir=None)
     with pytest.raises(ValueError, match="MediaPipe"):
         LandmarkRetargeter(rt, detector=lambda img: None)
+
+
+def test_eyelid_offsets_keep_the_lids_and_drop_the_head(setup):
+    """A head translation moves every landmark; on top, the upper lid 159 moves down 2 mm. The
+    eyelid offsets carry it on 159 (measured where lid controllers sit: 70 % of the way from the
+    margin landmark to its skin neighbour 27, which stays) and nearly nothing on the other lids
+    (the head motion cancels against the eye corners), with no component along the camera axis."""
+    from vfa.retarget.controllers import EYE_CORNERS, LID_INSET, eyelid_landmarks
+    from vfa.retarget.landmarks import EyelidDriver
+
+    mesh, cam, ctrl, rt = setup
+    head = np.array([0.004, -0.003, 0.0])
+    lid = np.zeros((len(ctrl), 3))
+    lid[159] = (0.0, -0.002, 0.0)  # world y is up: the lid closes
+    shifts = {0: np.zeros(3), 1: head + lid}
+    eyes = EyelidDriver(rt, detector=scripted_detector(ctrl, cam, shifts), region=0.0)
+    assert eyes.mask.sum() == len(eyelid_landmarks()) and eyes.stats["eyelid_controllers"] == eyes.mask.sum()
+    off0, m0 = eyes.offsets(frame(0))
+    assert np.abs(off0).max() == 0 and m0.sum() == eyes.mask.sum()
+    off, mask = eyes.offsets(frame(1))
+    np.testing.assert_allclose(off[159], (1 - LID_INSET) * lid[159], atol=2e-4)
+    others = mask.copy()
+    others[159] = False
+    assert np.abs(off[others]).max() < 2e-4 and not off[~mask].any()
+    cam_axis = off @ cam.R.T  # back to camera axes
+    np.testing.assert_allclose(cam_axis[:, 2], 0.0, atol=1e-12)
+    assert eyes.offsets(frame(255)) is None and eyes.stats["frames_without_face"] == 1
+    # region=1: also every controller within one eye width of an eye's centre (avatar render pixels)
+    wide = EyelidDriver(rt, detector=scripted_detector(ctrl, cam, shifts), region=1.0)
+    uv = cam.project(ctrl.points)[:, :2]
+    near = np.zeros(len(ctrl), bool)
+    for a, b in EYE_CORNERS:
+        near |= np.linalg.norm(uv - (uv[a] + uv[b]) / 2, axis=1) < np.linalg.norm(uv[a] - uv[b])
+    np.testing.assert_array_equal(wide.mask, near | eyes.mask)
+    assert wide.mask.sum() > eyes.mask.sum()
+
+
+def test_offsets_move_their_controllers_in_the_blend(setup):
+    """deform_cleaned with offsets = the flow's deformation plus the blend of those offsets."""
+    from vfa.geometry.skinning import blend
+
+    mesh, cam, ctrl, rt = setup
+    flow, depth = oracle_flow(mesh.vertices, mesh, cam)
+    rt.reset()
+    still = rt.deform_cleaned(flow, depth)
+    off = np.zeros((len(ctrl), 3))
+    mask = np.zeros(len(ctrl), bool)
+    mask[[159, 145]] = True
+    off[159], off[145] = (0.0, -0.002, 0.0), (0.001, 0.0, 0.0)
+    rt.reset()
+    moved = rt.deform_cleaned(flow, depth, offsets=(off, mask))
+    valid = rt.trackable.copy()
+    ref, _ = blend(mesh.vertices, rt.skin, np.where(valid[:, None], off, 0.0), valid)
+    np.testing.assert_allclose(moved - still, ref - mesh.vertices, atol=1e-6)
+    assert np.abs(moved - still).max() > 1e-3
+    with pytest.raises(ValueError, match="offsets should be"):
+        rt.deform_cleaned(flow, depth, offsets=(off[:3], mask))

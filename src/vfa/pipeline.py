@@ -44,6 +44,7 @@ class AnimateOptions:
 
     checkpoint: str | None = None
     motion: str = "vfa"  # 'vfa' (network flow + depth) or 'landmarks' (baseline)
+    eyes: str = "landmarks"  # --motion vfa: eyelids also from MediaPipe ('landmarks') or the flow alone ('network')
     weights: str = "geodesic"  # or 'euclidean' (the paper's ablation)
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
     yaw_deg: float = 0.0
@@ -186,6 +187,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
     opts = AnimateOptions() if opts is None else opts
     if opts.motion not in ("vfa", "landmarks"):
         raise InputError(f"--motion must be 'vfa' or 'landmarks', got {opts.motion!r}")
+    if opts.eyes not in ("landmarks", "network"):
+        raise InputError(f"--eyes must be 'landmarks' or 'network', got {opts.eyes!r}")
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("exists and is not a directory", out_dir)
     stream = open_rgbd(driving)
@@ -227,6 +230,18 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         except ValueError as err:
             raise InputError(f"--motion landmarks: {err}", avatar) from None
 
+    eyes = None
+    if animator is not None and opts.eyes == "landmarks" and (retargeter.controllers.landmark >= 0).any():
+        from vfa.retarget.landmarks import EyelidDriver
+
+        try:
+            eyes = EyelidDriver(retargeter)
+        except ValueError as err:  # no face on the avatar's render for its scale: the flow alone
+            warnings.warn(f"--eyes landmarks is off for this avatar ({err})", UserWarning)
+        else:
+            if not eyes.mask.any():
+                eyes = None
+
     source_t = None
     if animator is not None:
         source_t = to_tensor(setup.source_color, setup.source_depth, setup.depth_norm)[None]
@@ -259,7 +274,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
             video = stack.enter_context(VideoWriter(preview_path, fps=fps)) if opts.preview else None
             bar = stack.enter_context(tqdm(total=cap, unit="frame", desc="animate", disable=not progress,
                                            dynamic_ncols=True))
-            pending: list = []  # (frame tensor, preprocessed color) waiting for a network batch
+            pending: list = []  # (frame tensor, color, depth, K) of the crop, waiting for a network batch
 
             def emit(clean_positions, drv_color, anim_color, anim_depth):
                 nonlocal last, last_clean
@@ -297,9 +312,10 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
                 if opts.rebase and counts["network_frames"] == len(pending):
                     # pending[0] is the reference frame: move the avatar by the change from it
                     counts["controllers_after_rebase"] = retargeter.rebase(flow_np[0], rgbd_np[0, 3])
-                for i, (_, drv_color) in enumerate(pending):
+                for i, (_, drv_color, drv_depth, drv_K) in enumerate(pending):
                     t = time.perf_counter()
-                    clean = retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3])
+                    off = None if eyes is None else eyes.offsets(drv_color, drv_depth, drv_K)
+                    clean = retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3], offsets=off)
                     timings["retarget_s"] += time.perf_counter() - t
                     color = ((rgbd_np[i, :3].transpose(1, 2, 0) + 1) * 127.5).clip(0, 255).astype(np.uint8)
                     emit(clean, drv_color, color, _depth_to_rgb(rgbd_np[i, 3]))
@@ -334,7 +350,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
                     x = to_tensor(color, depth, pre.depth_norm)
                     if ref_t is None:
                         ref_t = x[None]
-                    pending.append((x, color))
+                    pending.append((x, color, depth, K_crop))
                     if len(pending) >= opts.batch_size:
                         flush()
                 t_read = time.perf_counter()
@@ -370,6 +386,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         "frames_per_second": round(counts["frames"] / max(total_s, 1e-9), 3),
         "timings_s": {k: round(v, 3) for k, v in {**setup.timings, **timings}.items()},
         "retarget": {k: int(v) for k, v in retargeter.stats.items()},
+        "eyes": None if eyes is None else eyes.stats,
         "controllers": len(retargeter.controllers),
         "vertices": V_src,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},

@@ -20,6 +20,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--motion", choices=["vfa", "landmarks"], default="vfa",
                    help="vfa: the network's dense flow and depth (the paper); landmarks: MediaPipe "
                         "landmarks relative to the first frame (baseline)")
+    p.add_argument("--eyes", choices=["landmarks", "network"], default="landmarks",
+                   help="--motion vfa: landmarks (default) adds MediaPipe's eyelid motion, relative to "
+                        "the eye corners, to the network's on the eyelid controllers (not in the paper: "
+                        "the bundled network does not carry blinks); network: the flow alone")
     p.add_argument("--weights", choices=["geodesic", "euclidean"], default="geodesic",
                    help="controller weights (euclidean is the paper's ablation)")
     p.add_argument("--controllers", default=None,
@@ -46,7 +50,7 @@ def add_common(p: argparse.ArgumentParser) -> None:
 def options_from(args):
     from vfa.pipeline import AnimateOptions
 
-    return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, weights=args.weights,
+    return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
                           front=args.front, max_frames=args.max_frames,
                           glb_max_frames=args.glb_max_frames, batch_size=args.batch_size,

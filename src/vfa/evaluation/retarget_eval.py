@@ -481,11 +481,13 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
     """The trained network against the landmark baseline, end to end, on the synthetic world.
 
     A held-out (``test`` split) identity of world ``world_seed`` performs :func:`_sequence`
-    (neutral first frame, talking, mouth opening wide), rendered at the network's size with its
+    (neutral first frame, talking, mouth opening wide) and then a blink (:data:`BLINK_FRAMES`,
+    scored on its own by :func:`eyelid_scores`), rendered at the network's size with its
     face-crop camera and written as a dataset-layout clip (``out_dir/driving``). Each avatar
     (:func:`eval_avatar`, exported as ``.obj`` in its own vertex order) is animated by that clip
     through :func:`vfa.pipeline.animate` itself -- ``--motion vfa`` with ``checkpoint`` (relative
-    driving, the first frame as ``D_0``) and ``--motion landmarks`` -- and scored against the
+    driving, the first frame as ``D_0``) as ``network`` (the default ``--eyes landmarks``) and
+    ``network_flow_only`` (``--eyes network``), and ``--motion landmarks`` -- and scored against the
     avatar performing the same trajectory (:meth:`Avatar.animate`): expression only (pose zero,
     the main figure) and, with ``with_pose``, expression and head pose. ``rest`` is the avatar not
     moving at all (what a method must beat to help).
@@ -549,11 +551,12 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                 res = {"rest": _score(np.broadcast_to(gt[0], gt.shape), gt, face, upper, open_frames, fw, blink),
                        "oracle_clip": _score(_oracle_through_setup(setup, gt), gt, face, upper, open_frames, fw,
                                              blink)}
-                for method, motion in (("network", "vfa"), ("landmarks_clip", "landmarks")):
-                    want_frames = figure and kind == kinds[0] and variant == "expr_only" and motion == "vfa"
-                    opts = AnimateOptions(checkpoint=str(usable), motion=motion, preview=want_frames,
+                for method, motion, eyes in (("network", "vfa", "landmarks"), ("network_flow_only", "vfa", "network"),
+                                             ("landmarks_clip", "landmarks", "network")):
+                    want_frames = figure and kind == kinds[0] and variant == "expr_only" and method == "network"
+                    opts = AnimateOptions(checkpoint=str(usable), motion=motion, eyes=eyes, preview=want_frames,
                                           device=device, batch_size=batch_size)
-                    run_dir = Path(tmp) / f"{variant}-{motion}"
+                    run_dir = Path(tmp) / f"{variant}-{method}"
                     try:
                         with warnings.catch_warnings():
                             warnings.simplefilter("ignore", RuntimeWarning)
@@ -576,7 +579,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                     if "controllers_after_rebase" in summary:
                         r["controllers_after_rebase"] = summary["controllers_after_rebase"]
                     res[method] = r
-                    if variant == "expr_only":
+                    if variant == "expr_only" and method != "network_flow_only":
                         preds_fig[method] = P
                     if want_frames:  # the network's animated frames, from the preview's 2nd panel
                         net_frames = _preview_panels(run_dir / "preview.mp4", 1)
@@ -587,7 +590,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
         report["avatars"][kind] = entry
         ex = entry["expr_only"]
         line = f"{kind:14s} V={head.n_vertices:6d}"
-        for m in ("network", "landmarks_clip", "rest"):
+        for m in ("network", "network_flow_only", "landmarks_clip", "rest"):
             if "all" in ex.get(m, {}):
                 line += f" | {m}: mean {ex[m]['all']['mean_mm']:.2f} p95 {ex[m]['all']['p95_mm']:.2f} mm"
         log(line)
@@ -628,7 +631,8 @@ def _table(report: dict) -> str:
             if m in e:
                 row(kind, "own+pose", label, e[m])
         for variant, r in (("expr_only", e), ("with_pose", e.get("with_pose", {}))):
-            for m, label in (("network", "network"), ("landmarks_clip", "landmarks (clip)"),
+            for m, label in (("network", "network (eyes: landmarks)"), ("network_flow_only", "network (flow only)"),
+                             ("landmarks_clip", "landmarks (clip)"),
                              ("oracle_clip", "oracle flow (animate rig)"), ("rest", "rest (no motion)")):
                 if m in r:
                     row(kind, variant, label, r[m])

@@ -159,7 +159,7 @@ def find_controllers(
             lm = detect_landmarks(r.color)
         if lm is None:
             raise InputError(NO_FACE_HELP, mesh.path)
-        uv_det = lm[:, :2]
+        uv_det = lid_points(lm[:, :2])  # lid controllers on the lid skin, not the eyeball
         ids = np.arange(len(lm))
     else:
         uv = np.asarray(landmarks_px, dtype=np.float64).reshape(-1, 2)
@@ -187,13 +187,14 @@ def find_controllers(
     report["depth_discontinuity"] = int(bad_depth.sum())
     keep = hit & ~jump
     pts = np.einsum("kc,kcd->kd", bary, mesh.vertices[mesh.faces[np.maximum(tri, 0)]])
-    # crowding, in the camera's pixels; lips first, irises next, then the rest
+    # crowding, in the camera's pixels; lips and eyelids first, irises next, then the rest
     uv_cam = camera.project(pts)[:, :2]
     prio = np.zeros(len(uv_det))
     if landmarks_px is None:
         prio[:] = 2
         prio[_iris_landmarks()[_iris_landmarks() < len(prio)]] = 1
         prio[lip_landmarks()[lip_landmarks() < len(prio)]] = 0
+        prio[eyelid_landmarks()[eyelid_landmarks() < len(prio)]] = 0
     order = [i for i in np.lexsort((np.arange(len(prio)), prio)) if keep[i]]
     kept = _crowding(uv_cam, order, ids, min_spacing_px)
     report["crowded"] = int(keep.sum()) - len(kept)
@@ -209,16 +210,43 @@ def find_controllers(
 _UPPER_LIP = (61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291,
               78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308)
 _LOWER_LIP = (146, 91, 181, 84, 17, 314, 405, 321, 375, 95, 88, 178, 87, 14, 317, 402, 318, 324)
+# eyelids (FaceMesh eye contours without the corners), and each eye's corners
+UPPER_LIDS = (246, 161, 160, 159, 158, 157, 173, 466, 388, 387, 386, 385, 384, 398)
+LOWER_LIDS = (7, 163, 144, 145, 153, 154, 155, 249, 390, 373, 374, 380, 381, 382)
+EYE_CORNERS = ((33, 133), (263, 362))  # image-left eye (the person's right), image-right eye
+# each lid-margin landmark's neighbour on the lid skin (FaceMesh rings Upper1 / Lower1), and how far
+# towards it a lid controller sits: right on the margin a ray often hits the eyeball behind the lid
+# (measured on the synthetic heads: most margin controllers did not move in a blink)
+LID_SKIN = dict(zip(UPPER_LIDS + LOWER_LIDS,
+                    (247, 30, 29, 27, 28, 56, 190, 467, 260, 259, 257, 258, 286, 414,
+                     25, 110, 24, 23, 22, 26, 112, 255, 339, 254, 253, 252, 256, 341)))
+LID_INSET = 0.3
+
+
+def lid_points(uv: np.ndarray) -> np.ndarray:
+    """Landmarks ``(478|468, D)`` with each lid-margin landmark moved :data:`LID_INSET` of the way
+    towards its :data:`LID_SKIN` neighbour (a copy): where lid controllers sit and are measured."""
+    out = np.array(uv, dtype=np.float64, copy=True)
+    a = np.array(list(LID_SKIN))
+    b = np.array(list(LID_SKIN.values()))
+    out[a] = (1 - LID_INSET) * out[a] + LID_INSET * out[b]
+    return out
+
+
+def eyelid_landmarks() -> np.ndarray:
+    """MediaPipe landmark ids on the upper and lower eyelids (corners excluded)."""
+    return np.array(sorted(UPPER_LIDS + LOWER_LIDS), dtype=np.int64)
 
 
 def _crowding(uv: np.ndarray, order, ids: np.ndarray, min_spacing_px: float) -> list[int]:
     """Greedy crowding filter in priority ``order``: keep a landmark when no kept one lies within
-    ``min_spacing_px``. A lip landmark is only compared with kept landmarks of its own lip, so a
-    closed mouth keeps controllers on both lips (the point of geodesic weights)."""
+    ``min_spacing_px``. A lip (eyelid) landmark is only compared with kept landmarks of its own
+    lip (lid) and of the rest of the face, so a closed mouth keeps controllers on both lips (the
+    point of geodesic weights) and an eye on both lids."""
     if min_spacing_px <= 0:
         return list(order)
-    group = np.zeros(len(uv), dtype=np.int64)  # 0 = face, 1 = upper lip, 2 = lower lip
-    for g, members in ((1, _UPPER_LIP), (2, _LOWER_LIP)):
+    group = np.zeros(len(uv), dtype=np.int64)  # 0 = face, 1/2 = upper/lower lip, 3/4 = upper/lower lids
+    for g, members in ((1, _UPPER_LIP), (2, _LOWER_LIP), (3, UPPER_LIDS), (4, LOWER_LIDS)):
         group[np.isin(ids, members)] = g
     kept: list[int] = []
     for i in order:

@@ -216,8 +216,12 @@ class MeshRetargeter:
         dev = np.linalg.norm(np.nan_to_num(t) - med, axis=1)
         return valid & enough & (dev > self.outlier_m)
 
-    def deform_cleaned(self, flow, animated_depth) -> np.ndarray:
-        """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``."""
+    def deform_cleaned(self, flow, animated_depth, offsets=None) -> np.ndarray:
+        """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``.
+
+        ``offsets = (offset (K, 3) world metres, mask (K,) bool)`` adds ``offset`` to the tracked
+        motion of the masked controllers that are tracked in this frame (the eyelid motion of
+        :class:`vfa.retarget.landmarks.EyelidDriver`); None: the flow alone."""
         tr = self.track(flow, animated_depth)
         self.stats["frames"] += 1
         for r, n in tr.counts.items():
@@ -244,6 +248,13 @@ class MeshRetargeter:
                 a = self.temporal_alpha
                 self._filtered = np.where(valid[:, None], a * X + (1 - a) * self._filtered, self._filtered)
             X = np.where(valid[:, None], self._filtered, X)
+        if offsets is not None:
+            off, mask = offsets
+            off = np.asarray(off, dtype=np.float64)
+            if off.shape != X.shape or np.shape(mask) != (len(X),):
+                raise ValueError(f"offsets should be ({len(X)}, 3) with a ({len(X)},) mask, "
+                                 f"got {off.shape} and {np.shape(mask)}")
+            X = X + np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
         t = np.where(valid[:, None], X - self.rest_points, 0.0)
         if self.blend_mode == "rigid":
             moved = np.where(valid[:, None], X, self.rest_points)

@@ -60,6 +60,7 @@ class TrainConfig:
     lr_warmup_steps: int = 0  # linear warm-up from 0
     lr_decay_start: int = 0  # cosine: the step where decay begins
     lr_final_ratio: float = 0.05  # cosine: lr at the last step, as a fraction of lr
+    encoder_lr_mul: float = 1.0  # stage generator: the encoder's lr as a multiple of lr
     grad_clip: float = 0.0  # max grad norm; 0 = off
     precision: str = "auto"  # auto: fp32 on CPU, bf16 on a GPU that supports it, else fp16
     seed: int = 0
@@ -75,7 +76,8 @@ class TrainConfig:
     flow_motion_weight: float = 0.0  # lambda_flow: per-pixel weight 1 + this * |true motion, px|
     lambda_motion: float = 0.0  # motion magnitudes A[:, :K] against ground-truth expression/pose
     #                             codes (synthetic data only; not in the paper)
-    motion_code_scale: float = 4.0  # lambda_motion: magnitude per unit of code
+    motion_code_scale: float = 4.0  # lambda_motion: least change of A per unit of code
+    motion_probe_lr_mul: float = 10.0  # lambda_motion: the read-out's lr as a multiple of lr
     sp_window: int = 5
     vgg_weights: str | None = None
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)
@@ -138,6 +140,8 @@ class TrainConfig:
         need(self.lambda_flow >= 0, f"lambda_flow should be >= 0, got {self.lambda_flow}")
         need(self.lambda_motion >= 0, f"lambda_motion should be >= 0, got {self.lambda_motion}")
         need(self.motion_code_scale > 0, f"motion_code_scale should be > 0, got {self.motion_code_scale}")
+        need(self.encoder_lr_mul > 0, f"encoder_lr_mul should be > 0, got {self.encoder_lr_mul}")
+        need(self.motion_probe_lr_mul > 0, f"motion_probe_lr_mul should be > 0, got {self.motion_probe_lr_mul}")
         need(self.lambda_motion == 0 or self.stage == "generator", "lambda_motion trains the encoder: "
                                                               "stage 'generator' only")
         need(self.stage != "flow" or self.init, "stage 'flow' needs init: a trained generator "

@@ -127,34 +127,56 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: 
     return total / max(n, 1)
 
 
-def motion_code_loss(alpha: torch.Tensor, code: torch.Tensor, valid: torch.Tensor | None = None,
-                     scale: float = 4.0) -> torch.Tensor:
-    """Mean squared error of the first ``K`` motion magnitudes against ``scale`` x ground-truth codes.
+class MotionCodeProbe(nn.Module):
+    """A linear read-out of ground-truth motion codes from the motion magnitudes, and its loss.
 
-    Not in the paper (off by default): with synthetic data the motion of every frame is known
-    (:func:`vfa.data.synthetic.expressions.motion_code`), and tying ``A[:, k]`` to it makes the
-    motion latent carry small motions such as blinks, which the image losses alone let it drop.
+    Not in the paper (off by default; ``TrainConfig.lambda_motion``). With synthetic data the
+    motion of every frame is known (:func:`vfa.data.synthetic.expressions.motion_code`). Asking
+    the motion magnitudes ``A`` to predict it makes the motion latent carry small motions such as
+    blinks, which the image losses alone let it drop. The read-out is
 
-    Args:
-        alpha: motion magnitudes ``A (B,motion_dim)``, ``motion_dim >= K``.
-        code: ground-truth codes ``(B,K)``.
-        valid: ``(B,)`` bool, samples with ground truth (None: all).
-        scale: magnitude per unit of code.
+        ``code_hat = (A @ u^T) / scale + bias``, ``u`` = the rows of ``weight`` scaled to unit length,
 
-    Returns:
-        scalar: mean over valid samples and the K entries (0 when none is valid).
+    so a code change of 1 needs ``A`` to move by at least ``scale`` (the probe cannot make up for
+    a latent that hardly moves by growing its weights). Each entry's error is divided by
+    ``code_std`` (its spread in the training data), so rare small motions weigh as much as head
+    pose. The probe is a training-time module: it lives in the trainer and its checkpoints, not
+    in the model.
+
+    Shapes: ``alpha (B,M)`` (``M = motion_dim``), ``code (B,K)``.
     """
-    if alpha.ndim != 2 or code.ndim != 2 or alpha.shape[0] != code.shape[0]:
-        raise ValueError(f"expected alpha (B,M) and code (B,K), got {tuple(alpha.shape)} and {tuple(code.shape)}")
-    k = code.shape[1]
-    if alpha.shape[1] < k:
-        raise ValueError(f"motion codes have {k} entries but the model has only {alpha.shape[1]} "
-                         f"motion directions (motion_dim)")
-    err = ((alpha[:, :k].float() - scale * code.to(alpha.device).float()) ** 2).mean(dim=1)
-    if valid is None:
-        return err.mean()
-    v = valid.to(err.device, torch.bool).view(-1)
-    return err[v].mean() if bool(v.any()) else err.sum() * 0
+
+    def __init__(self, motion_dim: int, code_dim: int, scale: float = 4.0, code_std=None, seed: int = 0):
+        super().__init__()
+        if scale <= 0:
+            raise ValueError(f"scale should be > 0, got {scale}")
+        g = torch.Generator().manual_seed(seed)
+        self.weight = nn.Parameter(torch.randn(code_dim, motion_dim, generator=g) * 0.05)
+        self.bias = nn.Parameter(torch.zeros(code_dim))
+        std = torch.ones(code_dim) if code_std is None else torch.as_tensor(code_std, dtype=torch.float32)
+        if std.shape != (code_dim,) or not bool((std > 0).all()):
+            raise ValueError(f"code_std should be {code_dim} values > 0, got {tuple(std.shape)}")
+        self.register_buffer("code_std", std.clone())
+        self.scale = float(scale)
+
+    def forward(self, alpha: torch.Tensor) -> torch.Tensor:
+        """Predicted codes ``(B,K)`` from ``alpha (B,M)``."""
+        u = self.weight / self.weight.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        return alpha.float() @ u.t() / self.scale + self.bias
+
+    def loss(self, alpha: torch.Tensor, code: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean over valid samples and the K entries of ``((code_hat - code) / code_std)^2``
+        (0, with zero gradients, when no sample is valid)."""
+        if alpha.ndim != 2 or code.ndim != 2 or alpha.shape[0] != code.shape[0]:
+            raise ValueError(f"expected alpha (B,M) and code (B,K), got {tuple(alpha.shape)} and {tuple(code.shape)}")
+        if alpha.shape[1] != self.weight.shape[1] or code.shape[1] != self.weight.shape[0]:
+            raise ValueError(f"this probe maps {self.weight.shape[1]} magnitudes to {self.weight.shape[0]} "
+                             f"codes, got alpha {tuple(alpha.shape)} and code {tuple(code.shape)}")
+        err = (((self(alpha) - code.to(alpha.device).float()) / self.code_std) ** 2).mean(dim=1)
+        if valid is None:
+            return err.mean()
+        v = valid.to(err.device, torch.bool).view(-1)
+        return err[v].mean() if bool(v.any()) else err.sum() * 0
 
 
 @dataclass(frozen=True)

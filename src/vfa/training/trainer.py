@@ -314,6 +314,23 @@ class Trainer:
                                flow_motion_weight=cfg.flow_motion_weight)
         return loss.to(self.device)
 
+    def _build_motion_probe(self):
+        """The motion-code read-out (:class:`vfa.training.losses.MotionCodeProbe`), its per-entry
+        spread measured on the training clips' ground truth (floor 0.05)."""
+        from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
+        from vfa.training.losses import MotionCodeProbe
+
+        codes = []
+        reader = getattr(self.dataset, "_motion_codes", None)
+        if reader is not None:
+            for k in range(len(self.dataset.clips)):
+                c = reader(k, False)
+                if c is not None:
+                    codes.append(c)
+        std = np.concatenate(codes).std(0).clip(min=0.05) if codes else None
+        return MotionCodeProbe(self.model_config.motion_dim, len(MOTION_CODE_NAMES),
+                               self.cfg.motion_code_scale, std, seed=self.cfg.seed)
+
     def describe(self) -> str:
         cfg = self.cfg
         data = Path(cfg.data).name if cfg.data else "custom"
@@ -324,13 +341,6 @@ class Trainer:
         """Build everything; returns a summary dict. With ``dry_run`` nothing is written."""
         cfg = self.cfg
         self.model_config = cfg.model_config()
-        if cfg.lambda_motion > 0:
-            from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
-
-            if self.model_config.motion_dim < len(MOTION_CODE_NAMES):
-                raise InputError(f"config: lambda_motion needs motion_dim >= {len(MOTION_CODE_NAMES)} "
-                                 f"(one direction per motion code entry), the model has "
-                                 f"{self.model_config.motion_dim}")
         self._setup_device()
         self._setup_dist()
         self.dataset = self._build_dataset()
@@ -342,8 +352,16 @@ class Trainer:
             raise InputError(f"the dataset has {len(self.dataset)} pairs: fewer than one batch "
                              f"of {cfg.batch_size} per process x {self.world} processes; lower "
                              f"batch_size or raise pairs_per_clip")
-        self.optimizer = torch.optim.Adam(self.train_params, lr=cfg.lr, betas=cfg.betas,
-                                          weight_decay=cfg.weight_decay)
+        groups = [{"params": self.train_params, "lr_mul": 1.0}]
+        if cfg.encoder_lr_mul != 1.0 and cfg.stage == "generator":  # one group otherwise: old resumes work
+            enc = {id(q) for q in self.model.encoder.parameters()}
+            groups = [{"params": [q for q in self.train_params if id(q) not in enc], "lr_mul": 1.0},
+                      {"params": [q for q in self.train_params if id(q) in enc], "lr_mul": cfg.encoder_lr_mul}]
+        self.motion_probe = None
+        if cfg.lambda_motion > 0:
+            self.motion_probe = self._build_motion_probe().to(self.device)
+            groups.append({"params": list(self.motion_probe.parameters()), "lr_mul": cfg.motion_probe_lr_mul})
+        self.optimizer = torch.optim.Adam(groups, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
         self.ddp = None
         if self.distributed:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -397,6 +415,14 @@ class Trainer:
             raise InputError("checkpoint model config differs from the configured model",
                              self.resume_path)
         self.model.load_state_dict(ckpt["model"])
+        if self.motion_probe is not None:
+            if ckpt.get("motion_probe") is None:
+                raise InputError("checkpoint was trained without lambda_motion; resume it without, or "
+                                 "start a new run from it with --init", self.resume_path)
+            self.motion_probe.load_state_dict(ckpt["motion_probe"])
+        elif ckpt.get("motion_probe") is not None:
+            raise InputError("checkpoint was trained with lambda_motion > 0; resume it with the same "
+                             "setting", self.resume_path)
         self.optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
@@ -424,6 +450,7 @@ class Trainer:
             "micro_batches": self.micro_done, "world_size": self.world,
             "model_config": self.model_config.to_dict(), "train_config": self.cfg.to_dict(),
             "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "motion_probe": self.motion_probe.state_dict() if self.motion_probe is not None else None,
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
             "rng": states,
         }
@@ -491,14 +518,11 @@ class Trainer:
         return loss, terms, (src, drv, output)
 
     def _add_motion_loss(self, loss, terms, out, batch):
-        """``loss + lambda_motion * motion_code_loss`` over the source and driving magnitudes."""
-        from vfa.training.losses import motion_code_loss
-
+        """``loss + lambda_motion * MotionCodeProbe.loss`` over the source and driving magnitudes."""
         code = batch["motion"].to(self.device)
         valid = batch["motion_valid"].to(self.device)
         alpha = torch.cat([out["alpha_source"].expand(code.shape[0], -1), out["alpha_driving"]])
-        ml = motion_code_loss(alpha, torch.cat([code[:, 0], code[:, 1]]), torch.cat([valid, valid]),
-                              self.cfg.motion_code_scale)
+        ml = self.motion_probe.loss(alpha, torch.cat([code[:, 0], code[:, 1]]), torch.cat([valid, valid]))
         terms = dict(terms, motion=ml.detach())
         terms["total"] = terms["total"] + self.cfg.lambda_motion * terms["motion"]
         return loss + self.cfg.lambda_motion * ml, terms
@@ -561,7 +585,7 @@ class Trainer:
                 self.optimizer.zero_grad(set_to_none=True)
                 lr = cfg.lr_at(self.step)  # a function of the step: resumes exactly
                 for group in self.optimizer.param_groups:
-                    group["lr"] = lr
+                    group["lr"] = lr * group.get("lr_mul", 1.0)
                 sums: dict[str, float] = {}
                 for micro in range(cfg.grad_accum):
                     batch = next(batches)
@@ -577,6 +601,11 @@ class Trainer:
                     self.micro_done += 1
                     for k, v in terms.items():
                         sums[k] = sums.get(k, 0.0) + float(v) / cfg.grad_accum
+                if self.motion_probe is not None and self.distributed:  # not inside DDP: average by hand
+                    for q in self.motion_probe.parameters():
+                        if q.grad is not None:
+                            dist.all_reduce(q.grad)
+                            q.grad /= self.world
                 if cfg.grad_clip > 0:
                     self.scaler.unscale_(self.optimizer)
                     torch.nn.utils.clip_grad_norm_(self.train_params, cfg.grad_clip)
