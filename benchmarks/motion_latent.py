@@ -1,0 +1,103 @@
+"""What the motion latent of a trained network sees: per expression, how far the motion magnitudes move.
+
+    python benchmarks/motion_latent.py MODEL [--data runs/synth128b --split test --pairs 8]
+
+MODEL: a model file/directory or a trainer ``step-*.pt``. Prints, for a held-out synthetic identity
+rendered with each expression at 0.8 (head still) against its neutral face, ``|dz|`` (encoder
+latent) and ``|dA|`` (motion magnitudes, which alone carry the driving motion into the generator).
+A motion the latent does not register cannot reach the flow. With a trainer checkpoint trained with
+``lambda_motion`` and ``--data``, it also prints how well the motion-code read-out
+(:class:`vfa.training.losses.MotionCodeProbe`) predicts each code entry on that split's frames
+(correlation, RMSE in code units).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+
+def expression_response(model, identity: int = 0, world_seed: int = 0, amount: float = 0.8) -> dict:
+    """``{expression: (|dz|, |dA|)}`` for a held-out identity, each expression at ``amount``."""
+    from vfa.data.depthnorm import DepthNorm
+    from vfa.data.preprocess import to_tensor
+    from vfa.data.synthetic.expressions import EXPRESSIONS
+    from vfa.data.synthetic.identity import sample_identity
+    from vfa.data.synthetic.world import build_head
+
+    head = build_head(sample_identity(world_seed, "test", identity))
+    cam = head.camera(model.config.size)
+    pose = np.zeros(6)
+    neutral = head.render(cam, np.zeros(len(EXPRESSIONS)), pose)
+    norm = DepthNorm.from_reference(neutral.depth)
+
+    def encode(expr):
+        r = head.render(cam, expr, pose)
+        with torch.no_grad():
+            z, _, a = model.encode(to_tensor(r.color, r.depth, norm)[None])
+        return z[0], a[0]
+
+    z0, a0 = encode(np.zeros(len(EXPRESSIONS)))
+    out = {}
+    for k, name in enumerate(EXPRESSIONS):
+        e = np.zeros(len(EXPRESSIONS))
+        e[k] = amount
+        z, a = encode(e)
+        out[name] = (float((z - z0).norm()), float((a - a0).norm()))
+    return out
+
+
+def probe_report(ckpt: dict, model, data: str, split: str, pairs: int) -> list[tuple[str, float, float]]:
+    """``[(code name, correlation, rmse)]`` of the checkpoint's motion-code read-out on ``split``."""
+    from vfa.data.datasets import PairDataset
+    from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
+    from vfa.training.losses import MotionCodeProbe
+
+    sd = ckpt["motion_probe"]
+    probe = MotionCodeProbe(sd["weight"].shape[1], sd["weight"].shape[0],
+                            ckpt["train_config"]["motion_code_scale"], sd["code_std"])
+    probe.load_state_dict(sd)
+    ds = PairDataset(data, model.config.size, split=split, pairs_per_clip=pairs, motion_targets=True,
+                     augment=False, seed=3)
+    X = torch.stack([ds[i]["driving"] for i in range(len(ds))])
+    Y = torch.stack([ds[i]["motion"][1] for i in range(len(ds))]).numpy()
+    with torch.no_grad():
+        A = torch.cat([model.encode(X[k:k + 16])[2] for k in range(0, len(X), 16)])
+        P = probe(A).numpy()
+    rows = []
+    for k, name in enumerate(MOTION_CODE_NAMES):
+        c = float(np.corrcoef(P[:, k], Y[:, k])[0, 1]) if Y[:, k].std() > 0 else float("nan")
+        rows.append((name, c, float(np.sqrt(((P[:, k] - Y[:, k]) ** 2).mean()))))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("model")
+    ap.add_argument("--data", default=None, help="synthetic dataset root (for the read-out report)")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--pairs", type=int, default=8, help="pairs per clip for the read-out report")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    from vfa.training.trainer import load_model_weights
+
+    model = load_model_weights(a.model).eval()
+    print(f"{'expression (0.8)':18s} {'|dz|':>7s} {'|dA|':>7s}")
+    for name, (dz, da) in expression_response(model).items():
+        print(f"{name:18s} {dz:7.3f} {da:7.3f}")
+    if a.model.endswith(".pt") and a.data:
+        ckpt = torch.load(a.model, map_location="cpu", weights_only=False)
+        if ckpt.get("motion_probe") is None:
+            print("(no motion-code read-out in this checkpoint: trained without lambda_motion)")
+            return
+        print(f"\nmotion-code read-out on {a.data} split {a.split}:")
+        print(f"{'code':12s} {'corr':>6s} {'rmse':>6s}")
+        for name, c, e in probe_report(ckpt, model, a.data, a.split, a.pairs):
+            print(f"{name:12s} {c:6.2f} {e:6.3f}")
+
+
+if __name__ == "__main__":
+    main()
