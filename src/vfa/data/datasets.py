@@ -478,7 +478,7 @@ class PairDataset(torch.utils.data.Dataset):
                 flow, valid = flip_flow(flow, valid)
             item["flow"], item["flow_valid"] = torch.from_numpy(flow), torch.from_numpy(valid)
         if self.motion_targets:
-            codes = self._motion_codes(k, self.augment and flip)
+            codes = self.motion_codes(k, self.augment and flip)
             if codes is None:
                 from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
 
@@ -489,7 +489,7 @@ class PairDataset(torch.utils.data.Dataset):
                 item["motion_valid"] = torch.tensor(True)
         return item
 
-    def _motion_codes(self, k: int, mirror: bool):
+    def motion_codes(self, k: int, mirror: bool):
         """Motion codes ``(T,K)`` of every frame of clip ``k`` (mirrored for flipped pairs), or None."""
         if k not in self._codes:
             codes = None

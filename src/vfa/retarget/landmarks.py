@@ -15,6 +15,9 @@ avatar looks at its own; the scale is then the avatar's eye-corner distance (met
 driving one (pixels, first frame). MediaPipe's ``z`` is relative to the face, so this RGB-only path
 cannot see the head moving along the camera axis. Either way the driving camera's axes are taken
 to be the avatar camera's.
+
+:class:`EyelidDriver` reuses this measurement for ``vfa animate --eyes landmarks``: only the eye
+region's motion relative to the eye corners, added to the network's (not in the paper).
 """
 
 from __future__ import annotations

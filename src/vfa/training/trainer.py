@@ -321,7 +321,7 @@ class Trainer:
         from vfa.training.losses import MotionCodeProbe
 
         codes = []
-        reader = getattr(self.dataset, "_motion_codes", None)
+        reader = getattr(self.dataset, "motion_codes", None)
         if reader is not None:
             for k in range(len(self.dataset.clips)):
                 c = reader(k, False)
