@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 HELP = "write synthetic RGBD face clips with ground-truth meshes (train/test split by identity)"
 
@@ -50,6 +51,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--blink-every", type=float, nargs=2, metavar=("MIN_S", "MAX_S"), default=None,
                    help="seconds between blinks, drawn uniformly (default 2 6; shorter gives "
                         "training data more blinks)")
+    p.add_argument("--photos", default=None, metavar="DIR",
+                   help="take the identities from the face photos in DIR (quality-filtered, split "
+                        "train/test by person; written to OUT/photos.json); default: the two "
+                        "bundled photos")
+    p.add_argument("--test-fraction", type=float, default=0.2,
+                   help="with --photos: about this fraction of the usable photos is held out (default 0.2)")
+    p.add_argument("--randomize", action="store_true",
+                   help="a random look per clip (framing, field of view, light, colour, sensor-like "
+                        "depth noise and holes) and wider head motion and expressions")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -64,10 +74,40 @@ def run(args: argparse.Namespace) -> int:
         lo, hi = args.blink_every
         if not 0.2 <= lo <= hi:
             raise InputError(f"--blink-every needs 0.2 <= MIN_S <= MAX_S seconds, got {lo} {hi}")
+    photos = None
+    split_file = Path(args.out) / "photos.json"
+    if args.photos is not None and split_file.is_file():
+        from vfa.data.synthetic.photos import PhotoSplit
+
+        # resuming: the world's identities stand on the split it was started with
+        try:
+            photos = PhotoSplit.read(split_file)
+        except (ValueError, KeyError) as e:
+            raise InputError(f"unreadable photo split ({e}); remove it to split anew", split_file) from None
+        print(f"vfa synth: resuming with the photo split in {split_file} "
+              f"({len(photos.train)} train, {len(photos.test)} test photos)")
+    elif args.photos is not None:
+        from vfa.data.synthetic.photos import split_photos
+
+        if not 0.0 < args.test_fraction < 1.0:
+            raise InputError(f"--test-fraction must be between 0 and 1, got {args.test_fraction}")
+        try:
+            photos = split_photos(args.photos, args.test_fraction if test_people else 0.0,
+                                  min_test=1 if test_people else 0, progress=not args.quiet)
+        except FileNotFoundError as e:
+            raise InputError(str(e)) from None
+        if not photos.train:
+            raise InputError(f"{args.photos}: no usable face photo for the train split "
+                             f"({len(photos.checks)} photos checked)")
+        if test_people and not photos.test:
+            raise InputError(f"{args.photos}: too few usable photos to hold any out for the test split "
+                             f"(use --test-people 0)")
+        print(f"vfa synth: {len(photos.train)} train and {len(photos.test)} test photos usable of "
+              f"{len(photos.checks)} (see {args.out}/photos.json)")
     res = synthesize(args.out, args.people, args.clips_per_person, args.frames, size=args.size,
                      seed=args.seed, test_people=test_people, fps=args.fps,
                      n_vertices=args.vertices, progress=not args.quiet,
-                     blink_interval_s=args.blink_every)
+                     blink_interval_s=args.blink_every, photos=photos, randomize=args.randomize)
     print(f"vfa synth: {res['written']} clips written, {res['skipped']} already complete, "
           f"{res['clips']} in all, under {args.out}")
     return 0

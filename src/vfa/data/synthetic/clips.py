@@ -39,38 +39,70 @@ class ClipSpec:
     trajectory_seed: int
 
 
-def plan_clips(seed: int, people: int, clips_per_person: int, test_people: int) -> list[ClipSpec]:
-    """The clips of a world: ``people - test_people`` train identities, ``test_people`` held out."""
+def plan_clips(seed: int, people: int, clips_per_person: int, test_people: int,
+               pools: dict | None = None) -> list[ClipSpec]:
+    """The clips of a world: ``people - test_people`` train identities, ``test_people`` held out.
+    ``pools``: ``{split: photo paths}`` (:meth:`vfa.data.synthetic.photos.PhotoSplit.pool`), or
+    None for the bundled photos."""
     if not 0 <= test_people <= people:
         raise ValueError(f"test_people must be in [0, people={people}], got {test_people}")
     specs = []
     for split, count in (("train", people - test_people), ("test", test_people)):
         for i in range(count):
-            ident = sample_identity(seed, split, i)
+            ident = sample_identity(seed, split, i, (pools or {}).get(split))
             for c in range(clips_per_person):
                 specs.append(ClipSpec(split, ident.name, f"c{c:03d}", i,
                                       stream_seed("trajectory", seed, split, i, c)))
     return specs
 
 
-def render_frames(head, expr: np.ndarray, pose: np.ndarray, camera):
-    """Yield ``(color (H,W,3) uint8, depth (H,W) float32 m, vertices (V,3) float64)`` per frame."""
+def render_frames(head, expr: np.ndarray, pose: np.ndarray, camera, look=None, rng=None):
+    """Yield ``(color (H,W,3) uint8, depth (H,W) float32 m, vertices (V,3) float64)`` per frame.
+    ``look``: a :class:`vfa.data.synthetic.look.ClipLook` (light, colour and sensor depth; its
+    framing is the caller's ``camera``) drawn with ``rng``; None renders exactly."""
+    from vfa.data.synthetic import look as looks
+    from vfa.geometry.render import Light
+
+    light = None if look is None else Light(direction=look.light_direction, ambient=look.ambient,
+                                            diffuse=look.diffuse)
     for e, p in zip(expr, pose):
         v = head.vertices(e, p)
-        res = head.render(camera, vertices=v)
-        yield res.color, res.depth, v
+        res = head.render(camera, vertices=v, light=light)
+        if look is None:
+            yield res.color, res.depth, v
+        else:
+            yield (looks.look_color(res.color, look, res.depth > 0, rng),
+                   looks.sensor_depth(res.depth, camera.K, look, rng), v)
+
+
+#: the trajectory ranges of a randomised world: a seated performer's head turns and moves further,
+#: and expressive events add wide combinations (see :class:`TrajectoryConfig`)
+RANDOM_TRAJECTORY = dict(yaw_deg=24.0, pitch_deg=12.0, roll_deg=8.0, txy_m=0.015, tz_m=0.05,
+                         expressive_per_s=0.5)
 
 
 def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, fps: float = 30.0,
-               n_vertices: int = DEFAULT_VERTICES, config: TrajectoryConfig | None = None):
-    """Render and write one clip atomically; returns its :class:`vfa.data.layout.ClipRef`."""
-    from vfa.data.layout import ClipWriter
+               n_vertices: int = DEFAULT_VERTICES, config: TrajectoryConfig | None = None,
+               pools: dict | None = None, randomize: bool = False):
+    """Render and write one clip atomically; returns its :class:`vfa.data.layout.ClipRef`.
 
-    ident = sample_identity(seed, spec.split, spec.identity_index)
+    ``pools``: the world's photo pools (see :func:`plan_clips`); ``randomize``: draw the clip's
+    :class:`~vfa.data.synthetic.look.ClipLook` (framing, light, colour, sensor depth) from its
+    own seed stream."""
+    from vfa.data.layout import ClipWriter
+    from vfa.data.synthetic.look import sample_look
+
+    ident = sample_identity(seed, spec.split, spec.identity_index, (pools or {}).get(spec.split))
     head = build_head(ident, n_vertices)
     cfg = TrajectoryConfig(fps=fps) if config is None else config
     expr, pose = talking_trajectory(n_frames, spec.trajectory_seed, cfg)
-    cam = head.camera(size)
+    look = rng = None
+    if randomize:
+        rng = np.random.default_rng(stream_seed("look", seed, spec.split, spec.person, spec.clip))
+        look = sample_look(rng)
+        cam = head.camera(size, fill=look.fill, fov_deg=look.fov_deg)
+    else:
+        cam = head.camera(size)
     verts = np.empty((n_frames, head.n_vertices, 3), dtype=np.float32)
     extra = {"synthetic": {
         "world_version": WORLD_VERSION, "seed": int(seed), "trajectory_seed": int(spec.trajectory_seed),
@@ -79,8 +111,10 @@ def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, 
         "n_vertices": int(head.n_vertices), "camera": cam.to_dict(),
         "expression_names": list(EXPRESSIONS), "pose_names": list(POSE_NAMES),
     }}
+    if look is not None:
+        extra["synthetic"]["look"] = look.to_dict()
     with ClipWriter(root, spec.split, spec.person, spec.clip, fps=fps, K=cam.K, extra_meta=extra) as w:
-        for t, (color, depth, v) in enumerate(render_frames(head, expr, pose, cam)):
+        for t, (color, depth, v) in enumerate(render_frames(head, expr, pose, cam, look, rng)):
             w.write(color, depth)
             verts[t] = v
         w.write_gt(
@@ -97,10 +131,16 @@ def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, 
 
 def synthesize(out, people: int, clips_per_person: int, frames: int, size: int = 256, seed: int = 0,
                test_people: int | None = None, fps: float = 30.0, n_vertices: int = DEFAULT_VERTICES,
-               progress: bool = True, blink_interval_s: tuple | None = None) -> dict:
+               progress: bool = True, blink_interval_s: tuple | None = None, photos=None,
+               randomize: bool = False) -> dict:
     """Write a whole synthetic world under ``out``; clips already complete are skipped (resume).
 
     ``blink_interval_s``: ``(min, max)`` seconds between blinks (default: the world's 2-6 s).
+    ``photos``: a :class:`~vfa.data.synthetic.photos.PhotoSplit` whose photos give the identities
+    (its split is written to ``out/photos.json`` unless one is there; train identities cycle through the train
+    photos, test identities through the test photos); None: the two bundled photos.
+    ``randomize``: a random look per clip (:mod:`vfa.data.synthetic.look`) and the wider
+    trajectories of :data:`RANDOM_TRAJECTORY`.
 
     Returns counts ``{"written": n, "skipped": n, "clips": n}``.
     """
@@ -110,7 +150,16 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
 
     if test_people is None:
         test_people = default_test_people(people)
-    specs = plan_clips(seed, people, clips_per_person, test_people)
+    pools = None
+    if photos is not None:
+        pools = {split: photos.pool(split) for split in ("train", "test")}
+        for split, n in (("train", people - test_people), ("test", test_people)):
+            if n and not pools[split]:
+                raise ValueError(f"no usable photo for the {split} split")
+        if not (Path(out) / "photos.json").exists():  # a resumed world keeps its record
+            photos.write(Path(out) / "photos.json")
+    specs = plan_clips(seed, people, clips_per_person, test_people, pools)
+    extra_traj = RANDOM_TRAJECTORY if randomize else {}
     written = skipped = 0
     bar = tqdm(specs, desc="vfa synth", unit="clip", disable=not progress)
     for spec in bar:
@@ -118,9 +167,11 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
         if ClipRef(Path(out), spec.split, spec.person, spec.clip).exists():
             skipped += 1
             continue
-        cfg = TrajectoryConfig(fps=fps) if blink_interval_s is None else TrajectoryConfig(
-            fps=fps, blink_interval_s=tuple(float(b) for b in blink_interval_s))
-        write_clip(out, spec, seed, frames, size=size, fps=fps, n_vertices=n_vertices, config=cfg)
+        blinks = {} if blink_interval_s is None else {
+            "blink_interval_s": tuple(float(b) for b in blink_interval_s)}
+        cfg = TrajectoryConfig(fps=fps, **extra_traj, **blinks)
+        write_clip(out, spec, seed, frames, size=size, fps=fps, n_vertices=n_vertices, config=cfg,
+                   pools=pools, randomize=randomize)
         written += 1
     return {"written": written, "skipped": skipped, "clips": len(specs)}
 

@@ -315,6 +315,10 @@ class TrajectoryConfig:
     tz_m: float = 0.03
     speech_fraction: float = 0.75
     blink_interval_s: tuple = (2.0, 6.0)  # seconds between blinks, drawn uniformly
+    #: expressive events per second (0 = none): 1-3 random expressions rise together to a random
+    #: strength and fall, wide and rare combinations beyond talking; a blink event is both eyes
+    #: or a wink of one (the rig's only one-sided motion: its other expressions are symmetric)
+    expressive_per_s: float = 0.0
 
 
 #: Names of the entries of :func:`motion_code`: every expression, then the pose.
@@ -365,6 +369,29 @@ def _pulse(t: np.ndarray, t0: float, dur: float, rise: float = 0.4) -> np.ndarra
     y = np.where(x < rise, up, down)
     y = np.where((x < 0) | (x > 1), 0.0, y)
     return 0.5 - 0.5 * np.cos(np.pi * y)
+
+
+def _expressive_events(e: dict, t: np.ndarray, dur: float, rng, rate: float) -> None:
+    """Add :attr:`TrajectoryConfig.expressive_per_s` events to the expression curves ``e`` in place
+    and clip every curve to :data:`EXPRESSION_RANGE`."""
+    names = [k for k in EXPRESSIONS if k != "blink_left"]  # 'blink_right' stands for a wink/blink
+    for _ in range(rng.poisson(dur * rate)):
+        t0, length = rng.uniform(-0.3, dur), rng.uniform(0.5, 1.6)
+        for k in rng.choice(names, size=int(rng.integers(1, 4)), replace=False):
+            amp = rng.uniform(0.4, 1.0)
+            if k == "brow":
+                amp *= rng.choice([-1.0, 1.0])
+            bump = amp * _pulse(t, t0 + rng.uniform(0, 0.15), length, rng.uniform(0.2, 0.5))
+            if k == "blink_right":  # a blink, or a wink of either eye
+                side = rng.random()
+                e["blink_right"] += bump * (1.0 if side < 0.66 else 0.0)
+                e["blink_left"] += bump * (1.0 if side < 0.33 or side >= 0.66 else 0.0)
+            else:
+                e[k] += bump
+    for k, (lo, hi) in EXPRESSION_RANGE.items():
+        e[k] = np.clip(e[k], lo, hi)
+    e["lip_press"] *= 1 - e["jaw_open"]
+    e["cheek_puff"] *= 1 - e["jaw_open"]
 
 
 def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = TrajectoryConfig()):
@@ -438,4 +465,7 @@ def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = Traj
     lim = np.array([config.yaw_deg, config.pitch_deg, config.roll_deg, config.txy_m, config.txy_m,
                     config.tz_m]) * 1.6
     pose = lim * np.tanh(pose / lim)
+    if config.expressive_per_s > 0:  # drawn last: the rest of the trajectory stays as without them
+        _expressive_events(e, t, dur, rng, config.expressive_per_s)
+        expr = np.stack([e[k] for k in EXPRESSIONS], axis=1)
     return expr, pose

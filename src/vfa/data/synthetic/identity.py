@@ -41,17 +41,30 @@ class Identity:
     light_direction: tuple[float, float, float]  # camera space, towards the light
     ambient: float
     diffuse: float
+    mix_photo: str = ""  # the photo whose shape ``shape_mix`` blends towards ("" = the other bundled one)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def sample_identity(seed: int, split: str, index: int) -> Identity:
-    """Identity ``index`` of ``split`` ('train' or 'test') for the world ``seed``."""
+def sample_identity(seed: int, split: str, index: int, photos: tuple[str, ...] | None = None) -> Identity:
+    """Identity ``index`` of ``split`` ('train' or 'test') for the world ``seed``.
+
+    ``photos``: the split's photo pool (paths; see :mod:`vfa.data.synthetic.photos`): identity
+    ``i`` takes photo ``i mod len(photos)`` and blends its shape towards another photo of the same
+    pool. None: the two bundled photos (:data:`PHOTOS`), the test split starting on the other one.
+    """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     rng = np.random.default_rng(stream_seed("identity", seed, split, index))
-    photo = PHOTOS[(index + (1 if split == "test" else 0)) % len(PHOTOS)]
+    if photos:
+        photos = tuple(photos)
+        photo = photos[index % len(photos)]
+        others = [p for p in photos if p != photo]
+        mix_photo = others[int(rng.integers(len(others)))] if others else photo
+    else:
+        photo = PHOTOS[(index + (1 if split == "test" else 0)) % len(PHOTOS)]
+        mix_photo = ""
     t = face_template(photo)
     lo, hi = t.vertices.min(0), t.vertices.max(0)
     bumps = []
@@ -81,13 +94,14 @@ def sample_identity(seed: int, split: str, index: int) -> Identity:
         light_direction=tuple((light / np.linalg.norm(light)).tolist()),
         ambient=float(rng.uniform(0.3, 0.5)),
         diffuse=float(rng.uniform(0.5, 0.7)),
+        mix_photo=mix_photo,
     )
 
 
 def identity_shape(identity: Identity) -> np.ndarray:
     """Rest template vertices ``(468, 3)`` of ``identity`` (head frame, metres)."""
     own = face_template(identity.photo)
-    other = face_template([p for p in PHOTOS if p != identity.photo][0])
+    other = face_template(identity.mix_photo or [p for p in PHOTOS if p != identity.photo][0])
     v = (1 - identity.shape_mix) * own.vertices + identity.shape_mix * other.vertices
     v = v * np.asarray(identity.scale_xyz)
     mirror = np.array([-1.0, 1.0, 1.0])

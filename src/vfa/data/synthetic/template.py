@@ -36,8 +36,29 @@ _FOREHEAD, _CHIN, _NOSE_TIP = 10, 152, 1
 _ASSET = "face_landmarks.npz"
 
 
+#: Photos read from files are scaled down to at most this many pixels on their longer side (the
+#: face texture needs no more; MediaPipe sees the same scaled image, so UVs and texture agree).
+MAX_PHOTO_SIDE = 1024
+
+
+def is_bundled(name: str) -> bool:
+    """Whether ``name`` is one of the bundled photos (:data:`PHOTOS`) rather than a file path."""
+    return name in PHOTOS
+
+
 def load_photo(name: str) -> np.ndarray:
-    """The photo ``name`` (one of :data:`PHOTOS`) as ``(H, W, 3) uint8`` RGB."""
+    """The photo ``name`` as ``(H, W, 3) uint8`` RGB: one of :data:`PHOTOS`, or a path to an
+    image file (EXIF orientation applied, scaled to :data:`MAX_PHOTO_SIDE` at most)."""
+    if not is_bundled(name):
+        from PIL import Image, ImageOps
+
+        with Image.open(name) as im:
+            im = ImageOps.exif_transpose(im).convert("RGB")
+            scale = MAX_PHOTO_SIDE / max(im.size)
+            if scale < 1:
+                im = im.resize((max(1, round(im.width * scale)), max(1, round(im.height * scale))),
+                               Image.LANCZOS)
+            return np.asarray(im).copy()
     if name == "astronaut":
         import skimage.data
 
@@ -83,9 +104,16 @@ def compute_photo_landmarks(path: str | Path | None = None) -> dict[str, np.ndar
 
 @functools.lru_cache(maxsize=None)
 def photo_landmarks(name: str) -> np.ndarray:
-    """Stored MediaPipe landmarks ``(478, 3)`` of photo ``name`` in the photo frame."""
-    if name not in PHOTOS:
-        raise ValueError(f"unknown photo {name!r}; expected one of {PHOTOS}")
+    """MediaPipe landmarks ``(478, 3)`` of photo ``name`` in the photo frame: stored for the
+    bundled photos, detected (once per process) for a photo file; ``ValueError`` when MediaPipe
+    finds no face in it."""
+    if not is_bundled(name):
+        if not Path(name).is_file():
+            raise ValueError(f"unknown photo {name!r}: neither one of {PHOTOS} nor a file")
+        lm = detect_landmarks(load_photo(name))
+        if lm is None:
+            raise ValueError(f"{name}: MediaPipe finds no face in this photo")
+        return lm
     try:
         with resources.as_file(resources.files("vfa") / "assets" / _ASSET) as p:
             with np.load(p) as data:

@@ -81,12 +81,13 @@ class SyntheticHead:
         v = self.vertices(expr, pose) if vertices is None else np.asarray(vertices, dtype=np.float64)
         return Mesh(vertices=v, faces=self.faces, corner_uv=self.corner_uv, texture=self.texture)
 
-    def camera(self, size: int = 256, fill: float = CROP_FILL):
-        """The fixed face-crop camera (``size`` x ``size``) looking at the rest face along -z."""
+    def camera(self, size: int = 256, fill: float = CROP_FILL, fov_deg: float = 20.0):
+        """The fixed face-crop camera (``size`` x ``size``, ``fov_deg`` wide) looking at the rest
+        face along -z, the face filling ``fill`` of the image."""
         from vfa.geometry.camera import frame_mesh
 
         return frame_mesh(self.rest_face, width=size, height=size, front=(0.0, 0.0, 1.0),
-                          fill=fill)
+                          fill=fill, fov_deg=fov_deg)
 
     def light(self):
         from vfa.geometry.render import Light
@@ -94,12 +95,13 @@ class SyntheticHead:
         idn = self.identity
         return Light(direction=tuple(idn.light_direction), ambient=idn.ambient, diffuse=idn.diffuse)
 
-    def render(self, camera, expr=None, pose=None, vertices=None):
+    def render(self, camera, expr=None, pose=None, vertices=None, light=None):
         """Render a frame: :class:`vfa.geometry.render.RenderResult` with the identity's colour
-        balance applied to ``color`` (background black, depth 0 there)."""
+        balance applied to ``color`` (background black, depth 0 there). ``light``: a
+        :class:`vfa.geometry.render.Light` instead of the identity's."""
         from vfa.geometry.render import Renderer
 
-        res = Renderer(self.mesh(expr, pose, vertices)).render(camera, light=self.light())
+        res = Renderer(self.mesh(expr, pose, vertices)).render(camera, light=light or self.light())
         res.color = color_balance(res.color, self.identity)
         return res
 
@@ -147,8 +149,15 @@ def _iris_centres(tpl, shape: np.ndarray) -> np.ndarray:
 
 
 def template_head(photo: str = "astronaut", n_vertices: int = DEFAULT_VERTICES) -> SyntheticHead:
-    """The neutral head of a photo: its own shape and colours, no identity variation."""
-    ident = Identity(name=f"template_{photo}", photo=photo, shape_mix=0.0, scale_xyz=(1.0, 1.0, 1.0),
+    """The neutral head of a photo (a bundled name or a photo file): its own shape and colours, no
+    identity variation."""
+    from pathlib import Path
+
+    from vfa.data.synthetic.template import is_bundled
+
+    label = photo if is_bundled(photo) else "".join(c if c.isalnum() or c in "-_" else "_"
+                                                      for c in Path(photo).stem)
+    ident = Identity(name=f"template_{label}", photo=photo, shape_mix=0.0, scale_xyz=(1.0, 1.0, 1.0),
                      bumps=(), skin_gain=(1.0, 1.0, 1.0), white_balance=(1.0, 1.0, 1.0), gamma=1.0,
                      iris_rgb=(90, 60, 40), light_direction=(-0.3, -0.45, -1.0), ambient=0.4,
                      diffuse=0.6)
