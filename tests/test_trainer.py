@@ -301,3 +301,17 @@ def test_lr_schedule_warmup_and_cosine():
     assert all(a > b for a, b in zip(lrs[4:], lrs[5:]))  # strictly decreasing after the start
     assert lrs[7] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * 3 / 6)))
     assert TrainConfig(lr=2e-4).lr_at(123) == 2e-4
+
+
+def test_time_budget_stops_as_done_and_resumes(tmp_path, layout_data, capsys):
+    """``max_minutes``: training stops at the budget with a checkpoint and the model file, and
+    ``--resume`` goes on from there."""
+    cfg = tiny_cfg(steps=10000, data=str(layout_data), ckpt_every=100000, max_minutes=0.02)
+    t0 = time.time()
+    res = Trainer(cfg, out_dir=tmp_path).run()
+    assert time.time() - t0 < 60
+    assert 0 < res["step"] < 10000 and not res["interrupted"]
+    assert (res["run_dir"] / "model.safetensors").exists() and res["checkpoint"] is not None
+    assert "time budget of 0.02 min spent" in capsys.readouterr().err
+    more = Trainer(cfg, out_dir=tmp_path, resume=res["run_dir"]).run()
+    assert more["step"] > res["step"]

@@ -88,6 +88,7 @@ class TrainConfig:
     # bookkeeping
     ckpt_every: int = 1000  # steps between checkpoints (always one at exit)
     keep_checkpoints: int = 3
+    max_minutes: float = 0.0  # wall-clock budget: stop (as done, model file written) after it; 0 = off
     log_every: int = 10  # steps between TensorBoard scalars
     image_every: int = 500  # steps between TensorBoard image grids (0 = off)
     image_count: int = 4

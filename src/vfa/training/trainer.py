@@ -212,6 +212,7 @@ class Trainer:
         self._dataset = dataset
         self._device_arg = device
         self._stop_signal = None
+        self._run_started, self._budget_spent = time.time(), False
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -534,12 +535,19 @@ class Trainer:
         _log(f"signal {signum}: finishing the step and writing a checkpoint "
              f"(send again to stop at once)", self.rank)
 
+    def _out_of_time(self) -> bool:
+        """The config's ``max_minutes`` have passed since :meth:`run` began (0: never)."""
+        m = self.cfg.max_minutes
+        return bool(m) and time.time() - self._run_started > 60.0 * m
+
     def _should_stop(self) -> bool:
-        flag = 1.0 if self._stop_signal is not None else 0.0
+        flag = 1.0 if self._stop_signal is not None else (2.0 if self._out_of_time() else 0.0)
         if self.distributed:
             t = torch.tensor([flag], device=self.device if self.device.type == "cuda" else "cpu")
             dist.all_reduce(t, op=dist.ReduceOp.MAX)
             flag = float(t.item())
+        if flag == 2.0:  # every rank stops at the same step, as at the end of training
+            self._budget_spent = True
         return flag > 0
 
     # -- the loop ----------------------------------------------------------------------------
@@ -570,6 +578,7 @@ class Trainer:
             self.model.eval()
             self.model.flow_generator.train()
         batches = self._batches()
+        self._run_started, self._budget_spent = time.time(), False
         target_step = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
         pbar = tqdm(total=cfg.steps, initial=self.step, disable=self.rank != 0,
                     desc=f"{cfg.stage}", dynamic_ncols=True, file=sys.stderr)
@@ -580,7 +589,7 @@ class Trainer:
         try:
             while self.step < target_step:
                 if self._should_stop():
-                    interrupted = True
+                    interrupted = not self._budget_spent
                     break
                 self.optimizer.zero_grad(set_to_none=True)
                 lr = cfg.lr_at(self.step)  # a function of the step: resumes exactly
@@ -642,12 +651,16 @@ class Trainer:
         # at exit (end, interruption): always a checkpoint of the last finished step
         if self.step > 0:
             ckpt_path = self.save_checkpoint() or ckpt_path
-        if self.rank == 0 and not interrupted and self.step >= cfg.steps:
+        done = not interrupted and (self.step >= cfg.steps or self._budget_spent)
+        if self.rank == 0 and done:
             save_model_file(self.model, self.run_dir / MODEL_FILE, self.step, cfg.stage)
         if writer is not None:
             writer.flush()
             writer.close()
-        if interrupted or self.step < cfg.steps:
+        if self._budget_spent and not interrupted:
+            _log(f"time budget of {cfg.max_minutes:g} min spent at step {self.step}; model in "
+                 f"{self.run_dir / MODEL_FILE} (continue with --resume {self.run_dir})", self.rank)
+        elif interrupted or self.step < cfg.steps:
             _log(f"stopped at step {self.step}; continue with --resume {self.run_dir}", self.rank)
         else:
             _log(f"done: step {self.step}, model in {self.run_dir / MODEL_FILE}", self.rank)
