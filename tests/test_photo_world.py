@@ -293,3 +293,16 @@ def test_synth_photos_cli_resumes_with_its_split(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "resuming with the photo split" in out and "2 clips written" in out
     assert json.loads((tmp_path / "w" / "photos.json").read_text()) == first
+
+
+def test_shards_write_the_world_between_them(tmp_path):
+    from vfa.data.synthetic.clips import synthesize
+
+    kw = dict(people=3, clips_per_person=1, frames=2, size=32, seed=2, test_people=1, n_vertices=2000,
+              progress=False)
+    a = synthesize(tmp_path, shard=(0, 2), **kw)
+    b = synthesize(tmp_path, shard=(1, 2), **kw)
+    assert (a["written"], b["written"]) == (2, 1)
+    assert synthesize(tmp_path, **kw) == {"written": 0, "skipped": 3, "clips": 3}
+    with pytest.raises(ValueError, match="shard"):
+        synthesize(tmp_path, shard=(2, 2), **kw)

@@ -33,6 +33,16 @@ def _fps(text: str) -> float:
     return value
 
 
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected I/N, like 0/4, got {text!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"needs 0 <= I < N, got {text!r}")
+    return i, n
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="dataset root to write (<out>/<split>/<person>/...)")
     p.add_argument("--people", type=_int_in(1, 100000), default=10,
@@ -60,6 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--randomize", action="store_true",
                    help="a random look per clip (framing, field of view, light, colour, sensor-like "
                         "depth noise and holes) and wider head motion and expressions")
+    p.add_argument("--shard", type=_shard, default=(0, 1), metavar="I/N",
+                   help="write only every N-th clip of the plan starting at I (run N processes, "
+                        "I = 0..N-1, to use N cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -107,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
     res = synthesize(args.out, args.people, args.clips_per_person, args.frames, size=args.size,
                      seed=args.seed, test_people=test_people, fps=args.fps,
                      n_vertices=args.vertices, progress=not args.quiet,
-                     blink_interval_s=args.blink_every, photos=photos, randomize=args.randomize)
+                     blink_interval_s=args.blink_every, photos=photos, randomize=args.randomize,
+                     shard=args.shard)
     print(f"vfa synth: {res['written']} clips written, {res['skipped']} already complete, "
           f"{res['clips']} in all, under {args.out}")
     return 0

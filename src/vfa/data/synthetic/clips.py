@@ -132,7 +132,7 @@ def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, 
 def synthesize(out, people: int, clips_per_person: int, frames: int, size: int = 256, seed: int = 0,
                test_people: int | None = None, fps: float = 30.0, n_vertices: int = DEFAULT_VERTICES,
                progress: bool = True, blink_interval_s: tuple | None = None, photos=None,
-               randomize: bool = False) -> dict:
+               randomize: bool = False, shard: tuple[int, int] = (0, 1)) -> dict:
     """Write a whole synthetic world under ``out``; clips already complete are skipped (resume).
 
     ``blink_interval_s``: ``(min, max)`` seconds between blinks (default: the world's 2-6 s).
@@ -141,6 +141,8 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
     photos, test identities through the test photos); None: the two bundled photos.
     ``randomize``: a random look per clip (:mod:`vfa.data.synthetic.look`) and the wider
     trajectories of :data:`RANDOM_TRAJECTORY`.
+    ``shard``: ``(i, n)`` writes only the clips whose index in the world's plan is ``i`` mod ``n``
+    (n processes with i = 0..n-1 write the whole world between them, each clip once).
 
     Returns counts ``{"written": n, "skipped": n, "clips": n}``.
     """
@@ -158,7 +160,10 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
                 raise ValueError(f"no usable photo for the {split} split")
         if not (Path(out) / "photos.json").exists():  # a resumed world keeps its record
             photos.write(Path(out) / "photos.json")
-    specs = plan_clips(seed, people, clips_per_person, test_people, pools)
+    i_shard, n_shard = shard
+    if not 0 <= i_shard < n_shard:
+        raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard}")
+    specs = plan_clips(seed, people, clips_per_person, test_people, pools)[i_shard::n_shard]
     extra_traj = RANDOM_TRAJECTORY if randomize else {}
     written = skipped = 0
     bar = tqdm(specs, desc="vfa synth", unit="clip", disable=not progress)
