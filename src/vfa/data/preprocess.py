@@ -9,9 +9,12 @@ frames (including along the camera axis) survives preprocessing.
 Steps, in order, per frame:
 
 1. **Crop** (optional): a square box around the face found by MediaPipe FaceMesh on the reference
-   frame, ``crop_scale`` (default 1.8) times the landmark box's larger side, centred on it and
-   shifted up by ``crop_shift_y`` (0.1) of the side; parts outside the image are padded black /
-   depth 0. ``K`` follows the crop and resize.
+   frame, ``crop_scale`` (default :data:`CROP_SCALE`) times the landmark box's larger side,
+   centred on it and shifted up by ``crop_shift_y`` (default 0) of the side; parts outside the
+   image are padded black / depth 0. ``K`` follows the crop and resize. The default frames a
+   face as the training clips do (the synthetic world's face crops: the landmark box is 75 % of
+   the crop and centred in it; measured with MediaPipe on its clips), so the network sees at
+   run time the view it was trained on.
 2. **Background removal** (frames with depth): pixels with no depth, nearer than
    ``z_face - front_m`` or farther than ``z_face + behind_m`` become black with depth 0
    (``z_face``: median depth inside the reference face box).
@@ -30,6 +33,8 @@ import numpy as np
 
 from vfa.data.depthnorm import DepthNorm
 
+#: the crop side over the face landmarks' box side that frames a face like a training clip
+CROP_SCALE = 1.34
 _MP_LOCK = threading.Lock()
 _MP_FACE_MESH = None
 
@@ -68,7 +73,7 @@ def detect_face_landmarks(color: np.ndarray) -> np.ndarray | None:
     return np.array([[p.x * w, p.y * h] for p in lm], dtype=np.float64)
 
 
-def face_crop_box(landmarks: np.ndarray, scale: float = 1.8, shift_y: float = 0.1) -> CropBox:
+def face_crop_box(landmarks: np.ndarray, scale: float = CROP_SCALE, shift_y: float = 0.0) -> CropBox:
     """Square box around ``landmarks (N,2)``: ``scale`` x the larger side, centre moved up by
     ``shift_y`` x side (foreheads are under-covered by the landmarks)."""
     lo, hi = landmarks.min(0), landmarks.max(0)
@@ -161,8 +166,8 @@ class ClipPreprocessor:
     size: int
     crop_face: bool = True
     remove_bg: bool = True
-    crop_scale: float = 1.8
-    crop_shift_y: float = 0.1
+    crop_scale: float = CROP_SCALE
+    crop_shift_y: float = 0.0
     front_m: float = 0.5
     behind_m: float = 0.25
     half_range_m: float = 0.15
