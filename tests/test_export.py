@@ -124,6 +124,18 @@ def test_preview_video(tmp_path, mesh_and_frames):
     assert got[0].max() > 100  # the avatar is visible
 
 
+def test_preview_has_moov_before_mdat(tmp_path, mesh_and_frames):
+    """faststart: a browser over a plain HTTP server can seek it (the index comes first)."""
+    from vfa.export.video import mp4_top_level_atoms
+
+    mesh, frames = mesh_and_frames
+    path = tmp_path / "p.mp4"
+    write_preview(path, mesh, frames, frame_mesh(mesh.vertices, 32, 32, front=(0, 0, 1)), fps=10)
+    atoms = mp4_top_level_atoms(path)
+    assert "moov" in atoms and "mdat" in atoms, atoms
+    assert atoms.index("moov") < atoms.index("mdat"), atoms
+
+
 def test_from_source_order_inverts_to_source_order(mesh_and_frames):
     mesh, _ = mesh_and_frames
     X = np.random.default_rng(1).standard_normal((mesh.n_vertices, 3))

@@ -365,7 +365,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if T > n_glb:
             warnings.warn(f"animation.glb holds the first {n_glb} of {T} frames (one morph target per "
                           "frame); animation.pc2 and animation.npz hold all of them", UserWarning)
-        write_glb(out_dir / "animation.glb", mesh, positions.read(0, n_glb), fps=fps)
+        write_glb(out_dir / "animation.glb", mesh, positions.read(0, n_glb), fps=fps, frames_total=T)
         with atomic_path(out_dir / "animation.npz") as tmp:
             write_npz_streaming(tmp, "positions", positions,
                                 faces=_source_faces(mesh), fps=np.float64(fps),
@@ -381,6 +381,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         "frames_network": counts["network_frames"],
         "controllers_after_rebase": counts.get("controllers_after_rebase"),
         "glb_frames": n_glb,
+        "fps": fps,
         "fps_video": fps,
         "seconds": round(total_s, 3),
         "frames_per_second": round(counts["frames"] / max(total_s, 1e-9), 3),

@@ -2,8 +2,17 @@
 
 Layout (little-endian): ``char[12] "POINTCACHE2\\0"``, ``int32 version = 1``, ``int32 numPoints``,
 ``float32 startFrame``, ``float32 sampleRate``, ``int32 numSamples``, then ``numSamples x
-numPoints x 3`` float32 positions. Positions are written in the mesh's own units and axes (in
-Blender, set the modifier's axes to match the import: glTF/OBJ imports are Y-up).
+numPoints x 3`` float32 positions, in the user's vertex order, units and axes (what the avatar
+file holds: no axis conversion).
+
+In Blender (checked with 3.4): import the avatar's **OBJ** with the default axes (``wm.obj_import``,
+forward -Z, up Y) and add a Mesh Cache modifier with this file, **keeping the modifier's default
+axes** (Forward +Y, Up +Z, i.e. no conversion): the OBJ importer turns Y-up into Z-up in the
+object's rotation, not in the mesh data, so the cache and the mesh data share the file's axes
+(they agree to 4e-9 m). Setting Forward -Z / Up +Y there turns the cache a second time (off by
+0.14 m and 90 degrees on the demo avatar). Set the modifier's frame rate or the scene's fps to the
+clip's (``summary.json``'s ``fps``; ``vfa blender-script`` does all of this). A glTF import converts
+the mesh data itself: use the ``.glb``'s own shape keys there, not this cache.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """Preview ``.mp4`` of a deformed avatar: each frame rendered with the CPU renderer, encoded
-H.264 (``libx264``, yuv420p) with PyAV, written atomically."""
+H.264 (``libx264``, yuv420p) with PyAV, written atomically, with the ``moov`` atom before the
+media data (``faststart``) so that a browser can seek it over a plain HTTP server."""
 
 from __future__ import annotations
 
@@ -7,7 +8,30 @@ import numpy as np
 
 from vfa.errors import atomic_path
 
-__all__ = ["VideoWriter", "write_preview", "from_source_order"]
+__all__ = ["VideoWriter", "write_preview", "from_source_order", "mp4_top_level_atoms"]
+
+
+def mp4_top_level_atoms(path) -> list[str]:
+    """The four-letter types of an MP4's top-level boxes, in file order."""
+    import struct
+
+    atoms = []
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        end = f.tell()
+        pos = 0
+        while pos + 8 <= end:
+            f.seek(pos)
+            size, kind = struct.unpack(">I4s", f.read(8))
+            if size == 1:  # 64-bit size follows
+                (size,) = struct.unpack(">Q", f.read(8))
+            elif size == 0:  # to the end of the file
+                size = end - pos
+            if size < 8:
+                raise ValueError(f"{path}: broken MP4 box at byte {pos}")
+            atoms.append(kind.decode("latin-1"))
+            pos += size
+    return atoms
 
 
 def from_source_order(mesh, positions_src: np.ndarray) -> np.ndarray:
@@ -31,7 +55,7 @@ class VideoWriter:
 
         self._atomic = atomic_path(self.path)
         self._tmp = self._atomic.__enter__()
-        self._container = av.open(str(self._tmp), mode="w", format="mp4")
+        self._container = av.open(str(self._tmp), mode="w", format="mp4", options={"movflags": "faststart"})
         self._stream = None
         return self
 
