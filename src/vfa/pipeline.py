@@ -366,6 +366,10 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
             warnings.warn(f"animation.glb holds the first {n_glb} of {T} frames (one morph target per "
                           "frame); animation.pc2 and animation.npz hold all of them", UserWarning)
         write_glb(out_dir / "animation.glb", mesh, positions.read(0, n_glb), fps=fps, frames_total=T)
+        from vfa.export.viewer import write_viewer
+
+        write_viewer(out_dir, setup.camera, 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)), fps, n_glb, T,
+                     preview=opts.preview)
         with atomic_path(out_dir / "animation.npz") as tmp:
             write_npz_streaming(tmp, "positions", positions,
                                 faces=_source_faces(mesh), fps=np.float64(fps),
