@@ -45,6 +45,10 @@ def test_streaming_npz_reads_back(tmp_path):
         store.append(f)
     write_npz_streaming(tmp_path / "a.npz", "positions", store, faces=np.arange(6).reshape(2, 3))
     np.testing.assert_array_equal(store.read(10, 20), frames[10:20])
+    m = store.mapped(200)
+    assert m.shape == frames.shape and not m.flags.writeable
+    np.testing.assert_array_equal(m, frames)
+    del m
     store.close()
     data = np.load(tmp_path / "a.npz")
     np.testing.assert_array_equal(data["positions"], frames)

@@ -211,3 +211,40 @@ def test_khronos_validator_reports_no_errors_or_warnings(tmp_path, kind):
                          env={**os.environ, "NODE_PATH": nodepath}, check=True)
     issues = json.loads(out.stdout)
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+
+
+def test_animate_writes_a_textured_exact_glb_the_viewer_and_the_rate(tmp_path):
+    """`vfa animate` end to end on the bundled textured OBJ: the glb carries the texture and
+    UVs, its first V_src vertices are animation.npz's positions at every frame, fps and frame
+    counts are in its extras and in summary.json, and viewer.html sits beside them."""
+    import torch
+
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import save_model
+    from vfa.data.synthetic.clips import synthesize
+    from vfa.pipeline import AnimateOptions, animate
+
+    synthesize(tmp_path / "clips", people=1, clips_per_person=1, frames=5, size=128, seed=3,
+               test_people=0, n_vertices=2000, progress=False)
+    clip = next((tmp_path / "clips").glob("train/*/color/*.mp4"))
+    torch.manual_seed(0)
+    ckpt = save_model(RGBDAnimator("tiny-64"), tmp_path / "tiny.vfa")
+    avatar = Path(__file__).resolve().parents[1] / "src" / "vfa" / "assets" / "demo" / "avatar.obj"
+    out = tmp_path / "out"
+    summary = animate(avatar, clip, out, AnimateOptions(checkpoint=str(ckpt), preview=False, glb_max_frames=3),
+                      progress=False)
+    assert summary["fps"] == pytest.approx(30.0) and summary["frames"] == 5 and summary["glb_frames"] == 3
+    assert "viewer.html" in summary["outputs"] and (out / "viewer.html").is_file()
+    doc, blob, acc = _read_glb(out / "animation.glb")
+    assert doc["extras"]["fps"] == pytest.approx(30.0)
+    assert doc["extras"]["frames"] == 3 and doc["extras"]["frames_total"] == 5
+    prim = doc["meshes"][0]["primitives"][0]
+    assert {"POSITION", "NORMAL", "TEXCOORD_0"} <= set(prim["attributes"]) and doc["images"]
+    npz = np.load(out / "animation.npz")
+    Vs = npz["positions"].shape[1]
+    base = acc(prim["attributes"]["POSITION"])
+    vs = np.concatenate([np.arange(Vs), doc["meshes"][0]["extras"]["vertex_source"]])
+    for t in range(3):
+        got = base + acc(prim["targets"][t]["POSITION"])
+        np.testing.assert_allclose(got[:Vs], npz["positions"][t], atol=1e-7, rtol=0)
+        np.testing.assert_allclose(got, npz["positions"][t][vs], atol=1e-7, rtol=0)

@@ -365,7 +365,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if T > n_glb:
             warnings.warn(f"animation.glb holds the first {n_glb} of {T} frames (one morph target per "
                           "frame); animation.pc2 and animation.npz hold all of them", UserWarning)
-        write_glb(out_dir / "animation.glb", mesh, positions.read(0, n_glb), fps=fps, frames_total=T)
+        write_glb(out_dir / "animation.glb", mesh, positions.mapped(n_glb), fps=fps, frames_total=T)
         from vfa.export.viewer import write_viewer
 
         write_viewer(out_dir, setup.camera, 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)), fps, n_glb, T,
@@ -446,6 +446,12 @@ class _FrameStore:
         with open(self.path, "rb") as fh:
             fh.seek(start * self.frame_bytes)
             return np.fromfile(fh, dtype=np.float32, count=n * self.frame_bytes // 4).reshape((n,) + self.shape)
+
+    def mapped(self, n: int) -> np.ndarray:
+        """The first ``n`` frames as a read-only memory map (pages in as they are read)."""
+        self._fh.flush()
+        n = min(n, self.n)
+        return np.memmap(self.path, dtype=np.float32, mode="r", shape=(n,) + self.shape)
 
     def chunks(self, frames_per_chunk: int = 64):
         """Yield the frames in order, ``frames_per_chunk`` at a time (bounded memory)."""
