@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     print_summary(summary, args.out)
     if "preview.mp4" in summary["outputs"]:
         print(f"watch {args.out}/preview.mp4 (driving | animated color | animated depth | avatar)")
-    print(f"import {args.out}/animation.glb into Blender or three.js, or {args.out}/animation.pc2 "
-          "as a Mesh Cache on the avatar")
+    print(f"look at it in the browser: vfa view {args.out}")
+    print(f"open it in Blender: blender --python \"$(vfa blender-script)\" -- {args.out}  (animation.glb; "
+          f"or add --cache {avatar} for the OBJ + animation.pc2 Mesh Cache)")
     return 0

@@ -5,7 +5,7 @@
 // URL parameters (for tests and screenshots): ?frame=N (or ?t=SECONDS: frame floor(t * fps))
 // shows that frame still, with no controls (canvas only, at the retarget camera's size, or
 // &size=PX square); &unlit=1 draws the bare texture (no light);
-// &heat=1 starts with the error heat map on; &wire=1 with the wireframe.
+// &heat=1 starts with the error heat map on; &wire=1 with the wireframe; &yaw=DEG turns the view.
 // When the page is ready it sets document.title to "vfa-ready" (or "vfa-error: ...") and writes
 // a JSON status into #status.
 (function () {
@@ -42,7 +42,7 @@
     document.body.classList.add("still");
   } else {
     const box = document.getElementById("stage").getBoundingClientRect();
-    width = Math.max(256, Math.floor(box.width));
+    width = Math.max(256, Math.floor(Math.min(box.width, window.innerHeight - 24)));
     height = width;
   }
   const renderer = new T3.WebGLRenderer({ canvas: canvas, antialias: !still, preserveDrawingBuffer: true });
@@ -56,6 +56,11 @@
   camera.position.fromArray(cam.position);
   camera.up.fromArray(cam.up);
   camera.lookAt(new T3.Vector3().fromArray(cam.target));
+  if (q.has("yaw")) {  // turn the opening view about the up axis through the target (degrees)
+    const tgt = new T3.Vector3().fromArray(cam.target), up = new T3.Vector3().fromArray(cam.up).normalize();
+    camera.position.sub(tgt).applyAxisAngle(up, parseFloat(q.get("yaw")) * Math.PI / 180).add(tgt);
+    camera.lookAt(tgt);
+  }
   const unlit = q.get("unlit") === "1";
   if (!unlit) {
     scene.add(new T3.HemisphereLight(0xffffff, 0x404040, 1.2));
@@ -65,6 +70,11 @@
   }
   let controls = null;
   if (!still) {
+    window.addEventListener("resize", function () {
+      const box = document.getElementById("stage").getBoundingClientRect();
+      const w = Math.max(256, Math.floor(Math.min(box.width, window.innerHeight - 24)));
+      renderer.setSize(w, w, true);
+    });
     controls = new T3.OrbitControls(camera, canvas);
     controls.target.fromArray(cam.target);
     controls.update();
