@@ -240,6 +240,7 @@ def test_animate_writes_a_textured_exact_glb_the_viewer_and_the_rate(tmp_path):
     assert doc["extras"]["frames"] == 3 and doc["extras"]["frames_total"] == 5
     prim = doc["meshes"][0]["primitives"][0]
     assert {"POSITION", "NORMAL", "TEXCOORD_0"} <= set(prim["attributes"]) and doc["images"]
+    assert set(prim["targets"][0]) == {"POSITION"}  # rest normals only, unless --glb-normals
     npz = np.load(out / "animation.npz")
     Vs = npz["positions"].shape[1]
     base = acc(prim["attributes"]["POSITION"])
@@ -248,3 +249,12 @@ def test_animate_writes_a_textured_exact_glb_the_viewer_and_the_rate(tmp_path):
         got = base + acc(prim["targets"][t]["POSITION"])
         np.testing.assert_allclose(got[:Vs], npz["positions"][t], atol=1e-7, rtol=0)
         np.testing.assert_allclose(got, npz["positions"][t][vs], atol=1e-7, rtol=0)
+
+
+def test_glb_normals_flag_reaches_the_options():
+    from vfa.cli import build_parser
+    from vfa.commands.animate import options_from
+
+    base = ["animate", "--avatar", "a.obj", "--driving", "b.mkv", "--out", "c"]
+    assert options_from(build_parser().parse_args(base)).glb_normals is False
+    assert options_from(build_parser().parse_args(base + ["--glb-normals"])).glb_normals is True

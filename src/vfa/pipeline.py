@@ -11,10 +11,11 @@ tensor; the animation network gives the animated RGBD frame and the dense flow `
 (``--motion landmarks``, the baseline); the retargeter deforms the mesh.
 
 Outputs (each written to a temporary name and renamed when complete):
-``animation.glb`` (one morph target per frame + weights animation), ``animation.pc2``
+``animation.glb`` (textured; one morph target per frame + weights animation), ``animation.pc2``
 (Blender Mesh Cache), ``animation.npz`` (``positions (T,V,3)`` in the user's vertex order,
-``faces``, ``fps``), ``preview.mp4`` (driving | animated color | animated depth | avatar) and
-``summary.json`` (counts, timings, settings). Memory does not grow with clip length: positions
+``faces``, ``fps``), ``preview.mp4`` (driving | animated color | animated depth | avatar),
+``viewer.html`` (the glb in the browser with the preview, :mod:`vfa.export.viewer`) and
+``summary.json`` (counts, fps, timings, settings). Memory does not grow with clip length: positions
 go to a scratch file on disk, read back in chunks, and the ``.glb`` is limited to ``glb_max_frames`` frames
 (every frame stays in the ``.pc2``/``.npz``) because one morph target per frame grows
 quadratically in its weights animation.
@@ -52,6 +53,7 @@ class AnimateOptions:
     front: tuple[float, float, float] | None = None
     max_frames: int | None = None
     glb_max_frames: int = 600
+    glb_normals: bool = False  # per-frame normals in the glb (twice the size)
     batch_size: int = 4
     device: str | None = None
     preview: bool = True
@@ -365,7 +367,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if T > n_glb:
             warnings.warn(f"animation.glb holds the first {n_glb} of {T} frames (one morph target per "
                           "frame); animation.pc2 and animation.npz hold all of them", UserWarning)
-        write_glb(out_dir / "animation.glb", mesh, positions.mapped(n_glb), fps=fps, frames_total=T)
+        write_glb(out_dir / "animation.glb", mesh, positions.mapped(n_glb), fps=fps, frames_total=T,
+                  morph_normals=opts.glb_normals)
         from vfa.export.viewer import write_viewer
 
         write_viewer(out_dir, setup.camera, 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)), fps, n_glb, T,

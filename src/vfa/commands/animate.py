@@ -6,7 +6,7 @@ import argparse
 
 from vfa.commands._args import float_range, int_range, vec3
 
-HELP = "animate an avatar mesh from a driving RGBD video (.glb, .pc2, .npz, preview.mp4)"
+HELP = "animate an avatar mesh from a driving RGBD video (.glb, .pc2, .npz, preview.mp4, viewer.html)"
 
 
 _angle = float_range(-89.0, 89.0, " degrees")
@@ -35,6 +35,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=_count, default=None, help="animate at most this many frames")
     p.add_argument("--glb-max-frames", type=_count, default=600,
                    help="frames stored in the .glb (one morph target each; default 600)")
+    p.add_argument("--glb-normals", action="store_true",
+                   help="also store every frame's normals in the .glb (twice its size; for players "
+                        "that light every frame with the rest normals, such as a plain three.js page)")
     p.add_argument("--batch-size", type=_count, default=4, help="driving frames per network batch")
     p.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: cpu)")
     p.add_argument("--threads", type=_count, default=None,
@@ -53,7 +56,8 @@ def options_from(args):
     return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
                           front=args.front, max_frames=args.max_frames,
-                          glb_max_frames=args.glb_max_frames, batch_size=args.batch_size,
+                          glb_max_frames=args.glb_max_frames, glb_normals=args.glb_normals,
+                          batch_size=args.batch_size,
                           device=args.device, preview=not args.no_preview, rebase=not args.no_rebase,
                           threads=args.threads,
                           crop_face=False if args.no_crop else None)
