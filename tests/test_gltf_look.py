@@ -196,15 +196,16 @@ v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])), {maxIssues: 10
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["texture", "colors", "normals"])
+@pytest.mark.parametrize("kind", ["texture", "colors", "plain", "normals"])
 def test_khronos_validator_reports_no_errors_or_warnings(tmp_path, kind):
     found = _validator()
     if found is None:
         pytest.skip("set VFA_NODE_PATH to a node_modules folder with gltf-validator (npm i gltf-validator)")
     node, nodepath = found
     mesh, frames = _seamed_sphere()
-    if kind == "colors":
+    if kind in ("colors", "plain"):
         mesh = mesh.untextured()
+    if kind == "colors":
         mesh.vertex_colors = np.full((mesh.n_vertices, 3), 200, np.uint8)
     write_glb(tmp_path / "a.glb", mesh, frames, fps=30, morph_normals=kind == "normals")
     out = subprocess.run([node, "-e", _VALIDATE_JS, str(tmp_path / "a.glb")], capture_output=True, text=True,
