@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from vfa.export.gltf import glb_vertex_layout, source_faces, write_glb
+from vfa.export.gltf import glb_vertex_layout, source_faces, srgb_to_linear, write_glb
 from vfa.geometry.camera import Camera
 from vfa.geometry.mesh import Mesh, load_mesh
 from vfa.geometry.render import render
@@ -78,7 +78,7 @@ def _read_glb(path):
     def accessor(i):
         a = doc["accessors"][i]
         v = doc["bufferViews"][a["bufferView"]]
-        dt = {5126: "<f4", 5125: "<u4", 5121: "u1"}[a["componentType"]]
+        dt = {5126: "<f4", 5125: "<u4", 5123: "<u2", 5121: "u1"}[a["componentType"]]
         w = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[a["type"]]
         x = np.frombuffer(blob, dtype=dt, count=a["count"] * w, offset=v["byteOffset"] + a.get("byteOffset", 0))
         return x.reshape(a["count"], w) if w > 1 else x
@@ -167,8 +167,13 @@ def test_vertex_colours_and_morph_normals(tmp_path):
     write_glb(tmp_path / "c.glb", mesh, frames, fps=30, morph_normals=True)
     doc, _, acc = _read_glb(tmp_path / "c.glb")
     prim = doc["meshes"][0]["primitives"][0]
-    col = acc(prim["attributes"]["COLOR_0"])
-    np.testing.assert_array_equal(col[:, :3], vc)
+    col = acc(prim["attributes"]["COLOR_0"]) / 65535.0
+    # linear colours (glTF), which a client shows as the file's sRGB values again
+    lin = col[:, :3]
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055) * 255
+    np.testing.assert_allclose(srgb, vc, atol=0.02)
+    assert srgb_to_linear(np.array([0, 255]))[0] == 0 and srgb_to_linear(np.array([255]))[0] == 1
+    np.testing.assert_allclose(srgb_to_linear(np.array([128])), 0.2158605, atol=1e-6)  # the sRGB curve
     assert "TEXCOORD_0" not in prim["attributes"] and "images" not in doc
     n0 = acc(prim["attributes"]["NORMAL"])
     n1 = n0 + acc(prim["targets"][1]["NORMAL"])

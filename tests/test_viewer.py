@@ -293,3 +293,59 @@ def test_browser_seeks_the_video_and_shows_the_heat_map(out_dir, tmp_path):
     cols = np.nonzero(mask)[1]
     mid = np.median(cols)
     assert (np.nonzero(red)[1] > mid).mean() > 0.9 or (np.nonzero(red)[1] < mid).mean() > 0.9
+
+
+@pytest.mark.slow
+def test_browser_vertex_colours_heat_toggle_and_play_without_video(tmp_path):
+    """A vertex-coloured avatar without preview.mp4: the heat map replaces and then restores its
+    colours, and play runs the page's own clock to the last frame."""
+    _browser_or_skip()
+    import time
+
+    import trimesh
+    from PIL import Image
+
+    from vfa.export.headless import HeadlessBrowser
+    from vfa.geometry.mesh import Mesh
+
+    s = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    vc = (np.clip(s.vertices * 5 + 0.5, 0, 1) * 255).astype(np.uint8)
+    mesh = Mesh.from_arrays(s.vertices, s.faces, vertex_colors=vc)
+    frames = np.stack([s.vertices * (1 + 0.02 * t) for t in range(10)]).astype(np.float32)
+    write_glb(tmp_path / "animation.glb", mesh, frames, fps=10)
+    write_animation_npz(tmp_path / "animation.npz", frames, mesh.faces, fps=10)
+    cam = frame_mesh(mesh.vertices, 128, 128, front=np.array([0, 0, 1.0]), up=np.array([0, 1.0, 0]))
+    write_viewer(tmp_path, cam, np.zeros(3), 10, 10, preview=False)
+    truth = frames.copy()
+    truth[:, s.vertices[:, 0] > 0] += 0.003
+
+    def shot(b):
+        return np.asarray(Image.open(io.BytesIO(b.screenshot())).convert("RGB")).astype(int)
+
+    with ViewerServer(tmp_path) as srv, HeadlessBrowser() as b:
+        srv.set_truth(truth)
+        b.open(srv.url + "?frame=5&unlit=1", 128, 128)
+        b.wait_title()
+        plain = shot(b)
+        b.open(srv.url + "?frame=5&unlit=1&heat=1", 128, 128)
+        b.wait_title()
+        heat = shot(b)
+        b.evaluate("document.getElementById('heat').click()")
+        time.sleep(0.3)
+        back = shot(b)
+        b.open(srv.url, 900, 500)
+        b.wait_title()
+        b.evaluate("document.getElementById('play').click()")
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            st = json.loads(b.evaluate("document.getElementById('status').textContent"))
+            if st["frame"] == 9:
+                break
+            time.sleep(0.2)
+    assert st["frame"] == 9
+    mask = plain.max(axis=2) > 8
+    assert np.abs(back - plain)[mask].mean() < 1.0  # colours restored
+    assert np.abs(heat - plain)[mask].mean() > 40  # the heat map did show
+    # unlit vertex colours: the centre pixel shows the centre vertex's colour (front of the sphere)
+    front = np.argmax(s.vertices[:, 2])
+    assert np.abs(plain[64, 64] - vc[front]).max() < 20

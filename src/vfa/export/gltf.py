@@ -8,7 +8,7 @@ another frame rate than ``extras.fps`` blends neighbouring frames). Blender impo
 as shape keys with the animation; three.js plays it with an ``AnimationMixer``.
 
 **The look**: the avatar's texture (PNG in the binary chunk, ``TEXCOORD_0``) or its vertex
-colours (``COLOR_0``), and rest ``NORMAL`` s computed on the cleaned, welded mesh (area-weighted),
+colours (``COLOR_0``, converted from the file's sRGB to glTF's linear colours, 16 bits), and rest ``NORMAL`` s computed on the cleaned, welded mesh (area-weighted),
 so UV seams do not show as creases. No per-frame normals: they would double the morph data
 (``benchmarks/bench_glb_size.py``); Blender recomputes normals from the deformed shape and
 ``vfa view`` recomputes them every frame, while a plain three.js player lights every frame with
@@ -40,9 +40,9 @@ import numpy as np
 
 from vfa.errors import atomic_path
 
-__all__ = ["write_glb", "source_faces", "glb_vertex_layout", "GlbLayout"]
+__all__ = ["write_glb", "source_faces", "glb_vertex_layout", "GlbLayout", "srgb_to_linear"]
 
-_FLOAT, _UINT, _UBYTE = 5126, 5125, 5121
+_FLOAT, _UINT, _USHORT = 5126, 5125, 5123
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 
 
@@ -121,6 +121,13 @@ def glb_vertex_layout(mesh) -> GlbLayout:
     uv[glb_index] = uv32[first]
     uv[:, 1] = 1.0 - uv[:, 1]  # ours (and OBJ's) v points up, glTF's down
     return GlbLayout(vertex_source, glb_index[inverse].reshape(F.shape), uv, Vs)
+
+
+def srgb_to_linear(rgb) -> np.ndarray:
+    """8-bit sRGB colours (what a PLY/OBJ holds and a screen shows) -> linear [0, 1] (glTF's
+    ``COLOR_0``; a glTF client converts back to sRGB for display)."""
+    c = np.asarray(rgb, dtype=np.float64) / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def _pad4(b: bytes, fill: bytes) -> bytes:
@@ -246,9 +253,10 @@ def write_glb(path, mesh, frames, fps: float, rest=None, name: str = "vfa_avatar
         ci = clean_of[vs]
         rgb = np.full((N, 3), 255, np.uint8)
         rgb[ci >= 0] = mesh.vertex_colors[ci[ci >= 0]]
-        cbytes = np.ascontiguousarray(np.concatenate([rgb, np.full((N, 1), 255, np.uint8)], axis=1))
+        lin = np.round(srgb_to_linear(rgb) * 65535).astype("<u2")  # glTF's COLOR_0 is linear
+        cbytes = np.ascontiguousarray(np.concatenate([lin, np.full((N, 1), 65535, "<u2")], axis=1))
         attributes["COLOR_0"] = add_accessor(add_view(cbytes.nbytes, _ARRAY_BUFFER, const(cbytes.tobytes())),
-                                             _UBYTE, N, "VEC4", normalized=True)
+                                             _USHORT, N, "VEC4", normalized=True)
         material["pbrMetallicRoughness"]["baseColorFactor"] = [1.0, 1.0, 1.0, 1.0]
 
     # morph targets: min/max need the data, so a first pass computes them (one frame at a time)

@@ -88,6 +88,7 @@
   const wireBox = document.getElementById("wire");
   const heatBox = document.getElementById("heat");
   let mesh = null, baseMaterial = null, heatMaterial = null;
+  let heatAttr = null, ownColor = null;  // the heat map's colours; the glb's own COLOR_0 (or null)
   let frame = -1, playing = false, clock0 = 0, clockFrame0 = 0;
   let hasVideo = false;
   let welded = null;  // normals recomputed per frame on the welded mesh (seam copies share one)
@@ -145,14 +146,14 @@
 
   function applyHeat(f) {
     if (!errors || !heatBox.checked) return;
-    const geo = mesh.geometry, col = geo.attributes.color.array;
+    const geo = mesh.geometry, col = heatAttr.array;
     const n = geo.attributes.position.count, src = vertexMap.source, Vs = vertexMap.n;
     const ff = Math.min(f, errors.frames - 1), row = ff * errors.vertices;
     for (let v = 0; v < n; v++) {
       const s = v < Vs ? v : src[v - Vs];
       heatColor(errors.data[row + s], errors.vmax_mm, col, 3 * v);
     }
-    geo.attributes.color.needsUpdate = true;
+    heatAttr.needsUpdate = true;
   }
 
   function setFrame(f) {
@@ -252,9 +253,8 @@
     if (!geo.morphAttributes.normal && geo.attributes.normal) welded = weld(geo);
     errors = await loadErrors();
     if (errors) {
-      if (!geo.attributes.color) {
-        geo.setAttribute("color", new T3.BufferAttribute(new Float32Array(3 * geo.attributes.position.count), 3));
-      }
+      ownColor = geo.attributes.color || null;
+      heatAttr = new T3.BufferAttribute(new Float32Array(3 * geo.attributes.position.count), 3);
       heatMaterial = new T3.MeshStandardMaterial({ vertexColors: true, roughness: 0.8, metalness: 0,
                                                    side: T3.DoubleSide });
       if (unlit) heatMaterial = new T3.MeshBasicMaterial({ vertexColors: true, side: T3.DoubleSide });
@@ -269,7 +269,11 @@
     scrub.max = String(nFrames() - 1);
     setupVideo();
     function updateMaterial() {
-      const m = heatBox.checked && heatMaterial ? heatMaterial : baseMaterial;
+      const heat = heatBox.checked && heatMaterial;
+      const m = heat ? heatMaterial : baseMaterial;
+      if (heat) geo.setAttribute("color", heatAttr);
+      else if (ownColor) geo.setAttribute("color", ownColor);
+      else if (geo.attributes.color) geo.deleteAttribute("color");
       m.wireframe = wireBox.checked;
       mesh.material = m;
       const f = frame; frame = -1; setFrame(Math.max(f, 0));
