@@ -246,13 +246,13 @@ def test_browser_plays_the_glb_frame_exactly(out_dir, tmp_path):
     r = ref(30)
     got_mask = shot.max(axis=2) > 8
     iou = (got_mask & r.mask).sum() / (got_mask | r.mask).sum()
-    assert iou > 0.98, iou
+    assert iou > 0.995, iou  # measured 0.9996 (13 pixels differ on the outline)
     both = got_mask & r.mask
     diff = np.abs(shot.astype(float) - r.color.astype(float))[both].mean()
-    assert diff < 12, diff  # 0-255; texture filtering differs (mipmaps vs bilinear)
+    assert diff < 2.5, diff  # 0-255, measured 0.73; texture filtering differs (mipmaps vs bilinear)
     for t in (29, 31):
         other = ref(t).mask
-        assert (got_mask ^ other).sum() > 2 * (got_mask ^ r.mask).sum(), t
+        assert (got_mask ^ other).sum() > 5 * (got_mask ^ r.mask).sum(), t  # measured 254-264 vs 13
     from PIL import Image
 
     Image.fromarray(np.concatenate([shot, r.color], axis=1)).save(tmp_path / "browser_vs_reference.png")

@@ -18,6 +18,10 @@ animation's frames. ``--check FILE.npz`` (tests) saves the evaluated world-space
 animation frames listed by ``--frames`` (default: first, second, last).
 
 Blender 3.4's glTF importer uses ``numpy.bool``, which numpy 1.24 removed: this script puts it back.
+Debian's Blender runs the system Python 3.11 (its numpy: ``apt-get install python3-numpy``) and
+finds that Python's standard library through the ``python3`` on PATH: started from a shell with a
+virtual environment or pyenv active, it may miss numpy (``No module named 'numpy'``); start it
+from a plain shell.
 """
 
 import json

@@ -1,4 +1,4 @@
-"""``vfa demo``: animate the bundled stylised avatar from the bundled driving clip."""
+"""``vfa demo``: animate the bundled avatar (or, with ``--stylised``, the stylised head) from the bundled driving clip."""
 
 from __future__ import annotations
 
