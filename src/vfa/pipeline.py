@@ -11,10 +11,11 @@ tensor; the animation network gives the animated RGBD frame and the dense flow `
 (``--motion landmarks``, the baseline); the retargeter deforms the mesh.
 
 Outputs (each written to a temporary name and renamed when complete):
-``animation.glb`` (one morph target per frame + weights animation), ``animation.pc2``
+``animation.glb`` (textured; one morph target per frame + weights animation), ``animation.pc2``
 (Blender Mesh Cache), ``animation.npz`` (``positions (T,V,3)`` in the user's vertex order,
-``faces``, ``fps``), ``preview.mp4`` (driving | animated color | animated depth | avatar) and
-``summary.json`` (counts, timings, settings). Memory does not grow with clip length: positions
+``faces``, ``fps``), ``preview.mp4`` (driving | animated color | animated depth | avatar),
+``viewer.html`` (the glb in the browser with the preview, :mod:`vfa.export.viewer`) and
+``summary.json`` (counts, fps, timings, settings). Memory does not grow with clip length: positions
 go to a scratch file on disk, read back in chunks, and the ``.glb`` is limited to ``glb_max_frames`` frames
 (every frame stays in the ``.pc2``/``.npz``) because one morph target per frame grows
 quadratically in its weights animation.
@@ -52,6 +53,7 @@ class AnimateOptions:
     front: tuple[float, float, float] | None = None
     max_frames: int | None = None
     glb_max_frames: int = 600
+    glb_normals: bool = False  # per-frame normals in the glb (twice the size)
     batch_size: int = 4
     device: str | None = None
     preview: bool = True
@@ -365,7 +367,12 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if T > n_glb:
             warnings.warn(f"animation.glb holds the first {n_glb} of {T} frames (one morph target per "
                           "frame); animation.pc2 and animation.npz hold all of them", UserWarning)
-        write_glb(out_dir / "animation.glb", mesh, positions.read(0, n_glb), fps=fps)
+        write_glb(out_dir / "animation.glb", mesh, positions.mapped(n_glb), fps=fps, frames_total=T,
+                  morph_normals=opts.glb_normals)
+        from vfa.export.viewer import write_viewer
+
+        write_viewer(out_dir, setup.camera, 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)), fps, n_glb, T,
+                     preview=opts.preview)
         with atomic_path(out_dir / "animation.npz") as tmp:
             write_npz_streaming(tmp, "positions", positions,
                                 faces=_source_faces(mesh), fps=np.float64(fps),
@@ -381,6 +388,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         "frames_network": counts["network_frames"],
         "controllers_after_rebase": counts.get("controllers_after_rebase"),
         "glb_frames": n_glb,
+        "fps": fps,
         "fps_video": fps,
         "seconds": round(total_s, 3),
         "frames_per_second": round(counts["frames"] / max(total_s, 1e-9), 3),
@@ -441,6 +449,12 @@ class _FrameStore:
         with open(self.path, "rb") as fh:
             fh.seek(start * self.frame_bytes)
             return np.fromfile(fh, dtype=np.float32, count=n * self.frame_bytes // 4).reshape((n,) + self.shape)
+
+    def mapped(self, n: int) -> np.ndarray:
+        """The first ``n`` frames as a read-only memory map (pages in as they are read)."""
+        self._fh.flush()
+        n = min(n, self.n)
+        return np.memmap(self.path, dtype=np.float32, mode="r", shape=(n,) + self.shape)
 
     def chunks(self, frames_per_chunk: int = 64):
         """Yield the frames in order, ``frames_per_chunk`` at a time (bounded memory)."""
