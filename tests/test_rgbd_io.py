@@ -792,11 +792,12 @@ def test_clip_bad_inputs(tmp_path):
     rgb_only = tmp_path / "x" / "color" / "c.mp4"
     rgb_only.parent.mkdir(parents=True)
     rgb_only.write_bytes(b"")
-    with pytest.raises(InputError, match="RGB-only video: no depth found"):
+    # an RGB-only video is read with estimated depth (test_pseudo_depth.py); an empty one is not a video
+    with pytest.raises(InputError, match="not a readable video"):
         open_rgbd(rgb_only)
     other = tmp_path / "movie.mp4"
     other.write_bytes(b"")
-    with pytest.raises(InputError, match="RGB-only video"):
+    with pytest.raises(InputError, match="not a readable video"):
         open_rgbd(other)
     # mismatched color/depth sizes
     K = layout.nominal_K(32, 32)

@@ -121,7 +121,8 @@ def warn_stopped(path, n_good: int, err) -> None:
 
 
 SUPPORTED = ("Azure Kinect .mkv, Record3D .r3d, a color/<clip>.mp4 with depth/<clip>.nut "
-             "(MMFace4D, vfa datasets), or a folder with rgb/ (or color/) and depth/ images")
+             "(MMFace4D, vfa datasets), a folder with rgb/ (or color/) and depth/ images, or a "
+             "plain RGB video (.mp4, .mov, ...; depth estimated)")
 
 
 def open_rgbd(path, **options) -> RGBDStream:
@@ -129,7 +130,9 @@ def open_rgbd(path, **options) -> RGBDStream:
     ``os.PathLike`` or a :class:`vfa.data.layout.ClipRef`).
 
     ``options`` go to the reader: Azure Kinect ``undistort=True``; Record3D
-    ``min_confidence=1``; folders ``depth_scale_m=None`` (metres per depth unit; inferred:
+    ``min_confidence=1``; plain RGB videos (any ``.mp4`` without a depth clip beside it, ``.mov``,
+    ``.avi``, ...: depth estimated, :mod:`vfa.data.readers.rgb_video`) ``K``, ``fps``; folders
+    ``depth_scale_m=None`` (metres per depth unit; inferred:
     0.001 for 16-bit PNG, 1/5000 for a TUM folder, 1.0 for EXR), ``depth_units_per_m``
     (e.g. 5000 for TUM), ``fps``, ``K``; our clips and MMFace4D take none.
 
@@ -167,11 +170,16 @@ def open_rgbd(path, **options) -> RGBDStream:
 
         ref = clip_ref_for(path)
         if ref is None:
-            if suffix == ".mp4":
-                raise InputError("an RGB-only video: no depth found (expected "
-                                 f"../depth/{path.stem}.nut next to ../color/{path.name})", path)
+            if suffix == ".mp4":  # no depth beside it: a plain RGB video
+                from vfa.data.readers.rgb_video import RGBVideoStream
+
+                return RGBVideoStream(path, **options)
             raise InputError(f"not part of a clip (expected color/<clip>.mp4 and "
                              f"depth/<clip>.nut); supported: {SUPPORTED}", path)
         return ClipStream(ref, **options)
+    from vfa.data.readers.rgb_video import VIDEO_SUFFIXES, RGBVideoStream
+
+    if suffix in VIDEO_SUFFIXES:
+        return RGBVideoStream(path, **options)
     raise InputError(f"unsupported driving video type {suffix or '(no extension)'!r}; "
                      f"supported: {SUPPORTED}", path)

@@ -1,0 +1,78 @@
+"""A plain RGB video (webcam, phone) as a driving clip, its depth estimated per frame from
+MediaPipe's face mesh (:mod:`vfa.data.pseudo_depth`).
+
+The stream says so: ``depth_estimated`` is True and ``format_name`` names the estimate, and
+``vfa animate`` repeats it in its progress line and ``summary.json``. ``K``: the ``K`` argument,
+else a nominal 60-degree vertical field of view (phones and webcams are 55-75). Frames where
+MediaPipe finds no face get no depth (0 everywhere); ``vfa animate`` holds the previous pose
+there, as for any frame without a face.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from vfa.data.rgbd_io import RGBDStream, warn_stopped
+from vfa.errors import InputError
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".webm", ".mpg", ".mpeg")
+NOMINAL_FOV_DEG = 60.0
+
+
+class RGBVideoStream(RGBDStream):
+    """An RGB-only video with estimated face depth (module docstring)."""
+
+    format_name = "rgb video, depth estimated from MediaPipe's face mesh"
+    depth_estimated = True
+
+    def __init__(self, path, K=None, fps: float | None = None):
+        import av
+
+        self.path = Path(path)
+        try:
+            with av.open(str(self.path)) as c:
+                if not c.streams.video:
+                    raise InputError("no video track", self.path)
+                s = c.streams.video[0]
+                w, h = s.codec_context.width, s.codec_context.height
+                rate = s.average_rate or s.guessed_rate
+                self.n_frames = int(s.frames) or None
+        except av.error.FFmpegError as err:
+            raise InputError(f"not a readable video ({err})", self.path) from None
+        if not (w and h):
+            raise InputError("video has no frame size", self.path)
+        self.size = (int(w), int(h))
+        self.fps = float(fps) if fps else (float(rate) if rate else 30.0)
+        if K is None:
+            f = 0.5 * h / math.tan(math.radians(NOMINAL_FOV_DEG) / 2)
+            K = [[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]
+        self.K = np.asarray(K, dtype=np.float64)
+
+    def _raw(self):
+        import av
+        from mediapipe.python.solutions import face_mesh as fm
+
+        from vfa.data.pseudo_depth import face_depth
+
+        W, H = self.size
+        n_good = 0
+        with fm.FaceMesh(static_image_mode=False, refine_landmarks=True, max_num_faces=1) as det, \
+                av.open(str(self.path)) as c:
+            try:
+                for frame in c.decode(video=0):
+                    color = frame.to_ndarray(format="rgb24")
+                    res = det.process(color)
+                    depth = np.zeros((H, W), dtype=np.float32)
+                    if res.multi_face_landmarks:
+                        lm = np.array([[p.x * W, p.y * H, p.z * W]
+                                       for p in res.multi_face_landmarks[0].landmark])
+                        depth = face_depth(lm, self.K, self.size)
+                    n_good += 1
+                    yield color, depth, None if frame.time is None else float(frame.time)
+            except av.error.FFmpegError as err:
+                if n_good == 0:
+                    raise InputError(f"not a readable video ({err})", self.path) from None
+                warn_stopped(self.path, n_good, err)
