@@ -89,7 +89,9 @@ def main() -> None:
     for name, (dz, da) in expression_response(model).items():
         print(f"{name:18s} {dz:7.3f} {da:7.3f}")
     if a.model.endswith(".pt") and a.data:
-        ckpt = torch.load(a.model, map_location="cpu", weights_only=False)
+        from vfa.training.trainer import load_checkpoint
+
+        ckpt = load_checkpoint(a.model)
         if ckpt.get("motion_probe") is None:
             print("(no motion-code read-out in this checkpoint: trained without lambda_motion)")
             return

@@ -116,7 +116,7 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4, device="cpu
 
 
 def cmd_eval(a):
-    from vfa.training.trainer import list_checkpoints, load_model_weights
+    from vfa.training.trainer import list_checkpoints, load_checkpoint, load_model_weights
 
     torch.set_num_threads(a.threads)
     paths = list_checkpoints(Path(a.checkpoints)) if a.checkpoints else [Path(a.model)]
@@ -125,7 +125,7 @@ def cmd_eval(a):
         m = load_model_weights(p)
         step = None
         if p.suffix == ".pt":
-            step = torch.load(p, map_location="cpu", weights_only=False)["step"]
+            step = load_checkpoint(p)["step"]
         r = evaluate(m, a.data, a.split, a.stride)
         print(json.dumps({"model": str(p), "step": step, **r, "sec": round(time.time() - t, 1)}),
               flush=True)

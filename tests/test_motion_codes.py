@@ -134,7 +134,7 @@ def test_model_returns_motion_magnitudes():
 def test_trainer_motion_term(tmp_path, tiny_world):
     from vfa.errors import InputError
     from vfa.training.config import TrainConfig
-    from vfa.training.trainer import Trainer
+    from vfa.training.trainer import Trainer, load_checkpoint
 
     cfg = TrainConfig(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_motion=1.0,
                       lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4, ckpt_every=1)
@@ -148,7 +148,7 @@ def test_trainer_motion_term(tmp_path, tiny_world):
     std = motion_code(gt["expression"], gt["pose"]).std(0).clip(min=0.05)
     np.testing.assert_allclose(tr.motion_probe.code_std.numpy(), std, rtol=1e-5)
     assert [g["lr"] for g in tr.optimizer.param_groups] == pytest.approx([cfg.lr, 10 * cfg.lr])
-    ckpt = torch.load(res["checkpoint"], weights_only=False)
+    ckpt = load_checkpoint(res["checkpoint"])
     torch.testing.assert_close(ckpt["motion_probe"]["weight"], tr.motion_probe.weight.detach())
     # exact resume carries the read-out on
     cfg3 = TrainConfig(**{**cfg.to_dict(), "steps": 3})

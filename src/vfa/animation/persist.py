@@ -28,7 +28,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -267,14 +266,9 @@ def lia_state_to_vfa(model: RGBDAnimator, lia_state: Mapping[str, Tensor], stric
 
 def _torch_load(path: str | os.PathLike, map_location: Any) -> Any:
     """``torch.load`` restricted to tensors and LIA's ``args`` namespace (no arbitrary pickles)."""
-    try:
-        with torch.serialization.safe_globals([argparse.Namespace]):
-            return torch.load(path, map_location=map_location, weights_only=True)
-    except FileNotFoundError:
-        raise InputError("no such checkpoint file", path) from None
-    except Exception as err:  # unpickling errors carry many types
-        raise InputError(f"not a loadable torch checkpoint ({type(err).__name__}: {str(err).splitlines()[0]})",
-                         path) from None
+    from ..safeload import load_torch_file
+
+    return load_torch_file(path, map_location=map_location)
 
 
 def import_lia_checkpoint(source: str | os.PathLike | Mapping[str, Any], config: ModelConfig | None = None,

@@ -87,11 +87,9 @@ def resolve_resume(path) -> Path:
 
 def load_checkpoint(path) -> dict:
     """Read a trainer checkpoint (InputError when it is not one)."""
-    path = Path(path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # pickle/zip errors: the file is not a checkpoint
-        raise InputError(f"not a readable checkpoint ({err.__class__.__name__}: {err})", path) from None
+    from vfa.safeload import load_torch_file
+
+    ckpt = load_torch_file(path)  # weights only: a pickle naming anything else is refused unread
     if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
         raise InputError(f"not a vfa training checkpoint (format {CKPT_FORMAT!r})", path)
     return ckpt
@@ -107,12 +105,14 @@ def load_model_weights(path, model_config=None) -> nn.Module:
     path = Path(path)
     if not path.exists():
         raise InputError("model checkpoint not found", path)
+    from vfa.safeload import is_safetensors, load_torch_file, looks_like_torch_file
+
     obj = None
-    if path.is_file():
-        try:
-            obj = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception:
-            obj = None
+    if path.is_file() and not is_safetensors(path) and looks_like_torch_file(path):
+        obj = load_torch_file(path)  # weights only: a pickle naming anything else is refused unread
+        if not (isinstance(obj, dict) and ("gen" in obj or ("model" in obj and "model_config" in obj))):
+            raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
+                             "checkpoint (no 'model'/'model_config' or 'gen')", path)
     if isinstance(obj, dict) and "gen" in obj:  # a LIA checkpoint (vox.pt): the paper's warm start
         from vfa.animation.persist import import_lia_checkpoint
 
@@ -146,7 +146,12 @@ def save_model_file(model: nn.Module, path, step: int, stage: str) -> Path:
 
 
 def rng_state() -> dict:
-    s = {"python": random.getstate(), "numpy": np.random.get_state(),
+    """Every RNG's state as plain data (tuples, numbers, tensors), so a checkpoint holding it loads
+    with ``torch.load(weights_only=True)``."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    s = {"python": random.getstate(),
+         "numpy": (str(kind), torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos),
+                   int(has_gauss), float(cached)),
          "torch": torch.get_rng_state()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         s["cuda"] = torch.cuda.get_rng_state_all()
@@ -154,8 +159,10 @@ def rng_state() -> dict:
 
 
 def set_rng_state(s: dict) -> None:
-    random.setstate(s["python"])
-    np.random.set_state(s["numpy"])
+    random.setstate(tuple(s["python"][:1]) + (tuple(s["python"][1]),) + tuple(s["python"][2:]))
+    kind, keys, pos, has_gauss, cached = s["numpy"]  # keys: a tensor, or (older checkpoints) an array
+    keys = keys.numpy() if isinstance(keys, torch.Tensor) else np.asarray(keys)
+    np.random.set_state((kind, keys.astype(np.uint32), int(pos), int(has_gauss), float(cached)))
     torch.set_rng_state(s["torch"])
     if "cuda" in s and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(s["cuda"])
