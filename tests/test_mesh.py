@@ -162,3 +162,51 @@ def test_from_arrays_validation_messages():
         Mesh.from_arrays(np.eye(3), [[0, 1, -1]])
     with pytest.raises(InputError, match="no faces"):
         Mesh.from_arrays(np.eye(3), np.zeros((0, 3), int))
+
+
+@pytest.fixture
+def no_charset_normalizer(monkeypatch):
+    """As on a fresh install: charset_normalizer is no dependency of ours (trimesh falls back to it)."""
+    monkeypatch.setitem(sys.modules, "charset_normalizer", None)
+    with pytest.raises(ImportError):
+        import charset_normalizer  # noqa: F401
+
+
+@pytest.mark.parametrize("encoding", ["latin-1", "cp1252", "utf-8-sig", "utf-16"])
+def test_text_meshes_in_any_common_encoding(tmp_path, encoding, no_charset_normalizer):
+    """A valid OBJ/OFF with a non-UTF-8 comment loads (trimesh alone would need charset_normalizer)."""
+    s = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
+    for fmt in ("obj", "off"):
+        text = s.export(file_type=fmt)
+        comment = "# Modellé par José, café ° ± £\n" if encoding != "cp1252" else "# Bjørn’s “head” – 3 €\n"
+        data = (comment + text).encode(encoding)
+        if encoding in ("latin-1", "cp1252"):
+            with pytest.raises(UnicodeDecodeError):
+                data.decode("utf-8")
+        path = tmp_path / f"m-{encoding}.{fmt}"
+        path.write_bytes(data)
+        m = load_mesh(path)
+        assert m.n_vertices == len(s.vertices) and len(m.faces) == len(s.faces)
+        np.testing.assert_allclose(m.to_source_order(m.vertices), m.source_vertices, atol=1e-9)
+        d, _ = trimesh.proximity.ProximityQuery(s).vertex(m.vertices)
+        assert d.max() < 1e-6
+
+
+def test_textured_obj_with_latin1_material_loads_its_texture(tmp_path, no_charset_normalizer):
+    s = _textured_sphere(tmp_path)
+    s.export(tmp_path / "s.obj")
+    obj, mtl = tmp_path / "s.obj", next(tmp_path.glob("*.mtl"))
+    obj.write_bytes("# tête\n".encode("latin-1") + obj.read_bytes())
+    mtl.write_bytes("# matériau\n".encode("latin-1") + mtl.read_bytes())
+    m = load_mesh(obj)
+    assert m.texture is not None and m.texture.shape == (32, 32, 3)
+    assert m.corner_uv.shape == (len(m.faces), 3, 2)
+
+
+def test_text_as_utf8():
+    from vfa.geometry.mesh import text_as_utf8
+
+    assert text_as_utf8(b"v 1 2 3\n") == (b"v 1 2 3\n", "utf-8")
+    assert text_as_utf8("é".encode("latin-1")) == ("é".encode(), "cp1252")
+    assert text_as_utf8(b"\x81\x8d") == ("\x81\x8d".encode(), "latin-1")  # undefined in cp1252
+    assert text_as_utf8("v é".encode("utf-16")) == ("v é".encode(), "utf-16")

@@ -278,13 +278,57 @@ def _clean(V, F, uv, texture, vc, path, merge_tol):
 
 
 # ---------------------------------------------------------------------- loading
+_TEXT_SUFFIXES = (".obj", ".off", ".mtl")
+
+
+def text_as_utf8(data: bytes) -> tuple[bytes, str]:
+    """``(utf-8 bytes, the encoding they were read as)`` of a text file's bytes in any common
+    encoding: UTF-8 (with or without a BOM), UTF-16 with a BOM, else Windows-1252 where it
+    decodes, else Latin-1 (which decodes any byte). Mesh text is ASCII apart from comments and
+    names, so the fallback can only change how a comment reads, never a number."""
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")):
+        return data.decode("utf-16").encode("utf-8"), "utf-16"
+    if data.startswith(b"\xef\xbb\xbf"):
+        return data[3:], "utf-8-sig"
+    try:
+        data.decode("utf-8")
+        return data, "utf-8"
+    except UnicodeDecodeError:
+        pass
+    for enc in ("cp1252", "latin-1"):
+        try:
+            return data.decode(enc).encode("utf-8"), enc
+        except UnicodeDecodeError:
+            continue
+    raise AssertionError("latin-1 decodes any byte string")  # pragma: no cover
+
+
+def _load_text_mesh(trimesh, path: Path, suffix: str):
+    """``trimesh.load`` of an OBJ/OFF whose bytes are not plain UTF-8, handed over as UTF-8 text
+    (trimesh would otherwise guess with charset_normalizer, which is not installed); its
+    material files are read the same way."""
+    import io
+
+    from trimesh.resolvers import FilePathResolver
+
+    class _Utf8Resolver(FilePathResolver):
+        def get(self, name):
+            data = super().get(name)
+            if isinstance(data, bytes) and str(name).lower().endswith(_TEXT_SUFFIXES):
+                data = text_as_utf8(data)[0]
+            return data
+
+    data, _ = text_as_utf8(path.read_bytes())
+    return trimesh.load(io.BytesIO(data), file_type=suffix[1:], process=False,
+                        maintain_order=suffix != ".obj", resolver=_Utf8Resolver(str(path)))
+
+
 def _obj_source_vertices(path: Path) -> np.ndarray | None:
     """The ``v`` lines of an OBJ in file order (trimesh may split them along UV seams)."""
     rows = []
-    with open(path, "rb") as fh:
-        for line in fh:
-            if line.startswith(b"v ") or line.startswith(b"v\t"):
-                rows.append(line.split()[1:4])
+    for line in text_as_utf8(path.read_bytes())[0].splitlines():
+        if line.startswith(b"v ") or line.startswith(b"v\t"):
+            rows.append(line.split()[1:4])
     if not rows:
         return None
     try:
@@ -345,7 +389,10 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     try:
         # OBJ: let trimesh split vertices per (v, vt) pair so per-corner UVs survive; the file's
         # own `v` order is recovered below (_obj_source_vertices)
-        loaded = trimesh.load(str(path), process=False, maintain_order=suffix != ".obj")
+        if suffix in _TEXT_SUFFIXES and text_as_utf8(path.read_bytes())[1] != "utf-8":
+            loaded = _load_text_mesh(trimesh, path, suffix)  # comments in Latin-1, a BOM, UTF-16
+        else:
+            loaded = trimesh.load(str(path), process=False, maintain_order=suffix != ".obj")
     except Exception as err:  # trimesh raises many kinds on garbage input
         msg = str(err).splitlines()[0] if str(err) else type(err).__name__
         if isinstance(err, IndexError) or "index" in msg.lower() and "range" in msg.lower():
