@@ -40,17 +40,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that temporary outputs are cleaned up on the way out."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def _catch_sigterm() -> None:
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    if argv is None:  # the `vfa` program itself (not a call from Python code)
+        _catch_sigterm()
     try:
         return int(args._run(args) or 0)
     except InputError as err:
         print(f"vfa: error: {err}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("vfa: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("vfa: interrupted", file=sys.stderr)
         return 130

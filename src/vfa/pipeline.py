@@ -157,20 +157,22 @@ def _resize(img: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
 
 
+ANIMATE_OUTPUTS = ("animation.glb", "animation.pc2", "animation.npz", "preview.mp4", "summary.json")
+
+
 def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progress: bool = True) -> dict:
     """Animate the mesh file ``avatar`` with the RGBD video ``driving``; write into ``out_dir``.
 
-    Returns the summary dict (also written as ``summary.json``). On failure no output file is
-    left, and an output directory this call created is removed again if it stayed empty.
+    Returns the summary dict (also written as ``summary.json``). The outputs are written as one
+    unit (:class:`vfa.outputs.OutputSet`): into a temporary folder beside ``out_dir``, moved in
+    only when all are complete; on failure ``out_dir`` is left as it was.
     """
-    out_dir = Path(out_dir)
-    created = not out_dir.exists()
-    try:
-        return _animate(avatar, driving, out_dir, opts, progress)
-    except BaseException:
-        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
-            out_dir.rmdir()
-        raise
+    from vfa.outputs import OutputSet
+
+    with OutputSet(out_dir, ANIMATE_OUTPUTS) as out:
+        summary = _animate(avatar, driving, out.dir, opts, progress)
+        out.commit()
+    return summary
 
 
 def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progress: bool) -> dict:

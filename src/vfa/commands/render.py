@@ -29,21 +29,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import json
-    from pathlib import Path
 
     import numpy as np
     from PIL import Image
 
-    from vfa.errors import InputError, atomic_path
+    from vfa.errors import InputError
     from vfa.geometry.camera import frame_mesh
     from vfa.geometry.mesh import load_mesh
     from vfa.geometry.render import Light, Renderer
 
     if not 0.05 <= args.fill <= 1.5:
         raise InputError(f"--fill must be between 0.05 and 1.5, got {args.fill}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a directory", out)
+    from vfa.outputs import OutputSet, check_out_dir
+
+    out = check_out_dir(args.out)  # before any work
     mesh = load_mesh(args.mesh)
     camera = frame_mesh(mesh.vertices, args.size, args.size, front=args.front, up=args.up,
                         fov_deg=args.fov_deg, fill=args.fill, faces=mesh.faces)
@@ -62,13 +61,11 @@ def run(args: argparse.Namespace) -> int:
         "depth_units": "depth.png value * depth_scale = camera z in metres (0 = background)",
         **camera.to_dict(),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out / "color.png") as tmp:
-        Image.fromarray(result.color).save(tmp, format="PNG")
-    with atomic_path(out / "depth.png") as tmp:
-        Image.fromarray(depth_mm.astype(np.uint16)).save(tmp, format="PNG")
-    with atomic_path(out / "camera.json") as tmp:
-        tmp.write_text(json.dumps(meta, indent=2))
+    with OutputSet(out, ("color.png", "depth.png", "camera.json")) as o:  # one unit
+        Image.fromarray(result.color).save(o.dir / "color.png", format="PNG")
+        Image.fromarray(depth_mm.astype(np.uint16)).save(o.dir / "depth.png", format="PNG")
+        (o.dir / "camera.json").write_text(json.dumps(meta, indent=2))
+        o.commit()
     print(f"wrote {out / 'color.png'}, {out / 'depth.png'}, {out / 'camera.json'} "
           f"({mesh.n_vertices} vertices, {len(mesh.faces)} faces, {mesh.n_components} connected "
           f"component(s), {int(result.mask.sum())} pixels on the mesh)")

@@ -56,7 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from vfa.data.synthetic.clips import default_test_people, synthesize
     from vfa.errors import InputError
+    from vfa.outputs import check_out_dir
 
+    check_out_dir(args.out)  # before any work
     test_people = default_test_people(args.people) if args.test_people is None else args.test_people
     if test_people > args.people:
         raise InputError(f"--test-people ({test_people}) cannot exceed --people ({args.people})")

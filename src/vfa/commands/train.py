@@ -58,8 +58,13 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from vfa.training.config import TrainConfig
+    from vfa.outputs import check_out_dir
     from vfa.training.trainer import Trainer, load_checkpoint, resolve_resume
 
+    if args.resume:  # the run continues in the checkpoint's run directory
+        check_out_dir(resolve_resume(args.resume).parent)
+    else:
+        check_out_dir(args.out)  # before any work
     if args.config:
         cfg = TrainConfig.load(args.config)
     elif args.resume:
