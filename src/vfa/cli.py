@@ -7,6 +7,7 @@ becomes a one-line ``vfa: error: ...`` message and exit code 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
 import sys
@@ -36,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, mod in _command_modules().items():
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
+        p.add_argument("--verbose", action="store_true",
+                       help="show third-party log lines (MediaPipe, TensorFlow Lite, absl)")
         p.set_defaults(_run=mod.run)
     return parser
 
@@ -63,8 +66,18 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    quiet = contextlib.nullcontext()
     if argv is None:  # the `vfa` program itself (not a call from Python code)
         _catch_sigterm()
+        if not args.verbose:
+            from vfa.quiet import native_stderr_filtered
+
+            quiet = native_stderr_filtered()
+    with quiet:
+        return _run(args)
+
+
+def _run(args) -> int:
     try:
         return int(args._run(args) or 0)
     except InputError as err:

@@ -214,7 +214,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         except InputError:
             raise
         except Exception as err:  # a broken or foreign file
-            raise InputError(f"not a VFA checkpoint ({str(err).splitlines()[0][:200]})", ckpt) from None
+            detail = " ".join(str(err).split())  # every line of it, on one line
+            raise InputError(f"not a VFA checkpoint ({type(err).__name__}: {detail[:600]})", ckpt) from None
         net_size = animator.config.size
     else:
         net_size = PREVIEW_SIZE

@@ -134,6 +134,23 @@ def read_checkpoint(path: str | os.PathLike, map_location: torch.device | str = 
     return config, state, metadata
 
 
+def state_mismatch(model: nn.Module, state: dict) -> str | None:
+    """One line naming how ``state`` does not fit ``model`` (shape mismatches, missing and
+    unexpected keys, with counts and the first few names), or None when it fits."""
+    own = model.state_dict()
+    shapes = [f"{k} {tuple(v.shape)} vs {tuple(own[k].shape)}" for k, v in state.items()
+              if k in own and hasattr(v, "shape") and tuple(v.shape) != tuple(own[k].shape)]
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    parts = []
+    for what, items in (("shape mismatches (checkpoint vs config)", shapes),
+                        ("missing keys", missing), ("unexpected keys", unexpected)):
+        if items:
+            more = f", ... {len(items) - 3} more" if len(items) > 3 else ""
+            parts.append(f"{len(items)} {what}: {', '.join(items[:3])}{more}")
+    return "; ".join(parts) or None
+
+
 def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu") -> RGBDAnimator:
     """Rebuild the model saved at ``path`` (file or directory), weights bit-exact, on ``map_location``.
 
@@ -145,11 +162,10 @@ def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu"
     if len(dtypes) == 1:
         model = model.to(dtypes.pop())
     model = model.to(torch.device(map_location))
-    result = model.load_state_dict(state, strict=False)
-    if result.missing_keys or result.unexpected_keys:
-        raise InputError(
-            f"weights do not match the config: missing {result.missing_keys[:5]}, unexpected "
-            f"{result.unexpected_keys[:5]}", path)
+    problem = state_mismatch(model, state)
+    if problem:
+        raise InputError(f"weights do not match the config ({problem})", path)
+    model.load_state_dict(state)
     return model.eval()
 
 

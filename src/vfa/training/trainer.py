@@ -126,7 +126,7 @@ def load_model_weights(path, model_config=None) -> nn.Module:
             raise InputError(f"checkpoint model config {mc} differs from the configured "
                              f"{model_config}", path)
         m = RGBDAnimator(mc)
-        m.load_state_dict(obj["model"])
+        load_state_checked(m, obj["model"], path)
         return m
     from vfa.animation.persist import load_model
 
@@ -135,6 +135,16 @@ def load_model_weights(path, model_config=None) -> nn.Module:
         raise InputError(f"model config {m.config} differs from the configured {model_config}",
                          path)
     return m
+
+
+def load_state_checked(model: nn.Module, state: dict, path) -> None:
+    """``model.load_state_dict(state)``, or an :class:`InputError` naming what does not fit."""
+    from vfa.animation.persist import state_mismatch
+
+    problem = state_mismatch(model, state)
+    if problem:
+        raise InputError(f"the weights do not fit the checkpoint's model config ({problem})", path)
+    model.load_state_dict(state)
 
 
 def save_model_file(model: nn.Module, path, step: int, stage: str) -> Path:
@@ -421,7 +431,7 @@ class Trainer:
         if ModelConfig.from_dict(ckpt["model_config"]) != self.model_config:
             raise InputError("checkpoint model config differs from the configured model",
                              self.resume_path)
-        self.model.load_state_dict(ckpt["model"])
+        load_state_checked(self.model, ckpt["model"], self.resume_path)
         if self.motion_probe is not None:
             if ckpt.get("motion_probe") is None:
                 raise InputError("checkpoint was trained without lambda_motion; resume it without, or "
