@@ -49,7 +49,9 @@ class AnimateOptions:
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
     yaw_deg: float = 0.0
     pitch_deg: float = 0.0
-    front: tuple[float, float, float] | None = None
+    front: tuple[float, float, float] | None = None  # the face's direction, file coordinates
+    up: tuple[float, float, float] | None = None  # the avatar's up, file coordinates
+    units: str | None = None  # 'm', 'cm', 'mm', 'in' (None: detected)
     max_frames: int | None = None
     glb_max_frames: int = 600
     batch_size: int = 4
@@ -95,22 +97,25 @@ class AvatarSetup:
     depth_norm: object
     retargeter: object
     timings: dict = field(default_factory=dict)
+    frame: object = None  # vfa.geometry.orientation.AvatarFrame: file -> internal (metres, Y-up, +Z)
+    file_mesh: object = None  # the mesh as loaded, in the file's units and axes
 
 
 def setup_avatar(mesh_path, net_size: int, opts: AnimateOptions) -> AvatarSetup:
     """Load, frame, render and rig the avatar at ``mesh_path`` for a network of ``net_size`` px."""
     from vfa.data.depthnorm import DepthNorm
-    from vfa.geometry.camera import estimate_front, frame_mesh
+    from vfa.geometry.camera import frame_mesh
     from vfa.geometry.mesh import load_mesh
     from vfa.geometry.render import Renderer
     from vfa.retarget.controllers import controllers_from_file
     from vfa.retarget.retarget import MeshRetargeter
 
     t0 = time.perf_counter()
-    mesh = load_mesh(mesh_path)
+    file_mesh = load_mesh(mesh_path)
+    frame, mesh = _internal_frame(file_mesh, opts, mesh_path)
     up = np.array([0.0, 1.0, 0.0])
-    front = estimate_front(mesh.vertices, mesh.faces) if opts.front is None else np.asarray(opts.front, float)
-    front = _front_with_view(front / np.linalg.norm(front), up, opts.yaw_deg, opts.pitch_deg)
+    front = _internal_front(mesh, opts)
+    front = _front_with_view(front, up, opts.yaw_deg, opts.pitch_deg)
     size = max(PREVIEW_SIZE, net_size)
     camera = frame_mesh(mesh.vertices, size, size, front=front, up=up, faces=mesh.faces)
     net_camera = camera.resized(net_size, net_size)
@@ -120,12 +125,35 @@ def setup_avatar(mesh_path, net_size: int, opts: AnimateOptions) -> AvatarSetup:
         raise InputError("the avatar render is empty (is --front pointing away from the mesh?)", mesh_path)
     depth_norm = DepthNorm.from_reference(src.depth)
     t1 = time.perf_counter()
-    controllers = None if opts.controllers is None else controllers_from_file(opts.controllers, mesh)
+    controllers = None
+    if opts.controllers is not None:  # points in the file's frame
+        from vfa.retarget.controllers import Controllers
+
+        c = controllers_from_file(opts.controllers, file_mesh)
+        controllers = Controllers(c.tri, c.bary, frame.to_internal(c.points), c.landmark)
     retargeter = MeshRetargeter(mesh, camera, controllers=controllers, weights=opts.weights,
                                 depth_norm=depth_norm)
     t2 = time.perf_counter()
     return AvatarSetup(mesh, camera, net_camera, src.color, src.depth, depth_norm, retargeter,
-                       {"load_render_s": t1 - t0, "rig_s": t2 - t1})
+                       {"load_render_s": t1 - t0, "rig_s": t2 - t1}, frame, file_mesh)
+
+
+def _internal_frame(file_mesh, opts: AnimateOptions, mesh_path):
+    """The avatar's units and orientation (:mod:`vfa.geometry.orientation`) and the mesh in the
+    internal frame (metres, up +Y, face towards +Z); ``--up/--front/--units`` override."""
+    from vfa.geometry.orientation import detect_avatar_frame, to_internal_mesh
+
+    try:
+        frame = detect_avatar_frame(file_mesh, up=opts.up, front=opts.front, units=opts.units)
+    except ValueError as err:  # --up parallel to --front, a bad unit name
+        raise InputError(str(err), mesh_path) from None
+    return frame, to_internal_mesh(file_mesh, frame)
+
+
+def _internal_front(mesh, opts: AnimateOptions) -> np.ndarray:
+    from vfa.geometry.orientation import internal_front
+
+    return internal_front(mesh, front_given=opts.front is not None)
 
 
 def _preprocessor_for(stream, size: int, crop_face: bool | None):
@@ -261,7 +289,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         pre = _preprocessor_for(stream, net_size, opts.crop_face)
         preview_path = out_dir / "preview.mp4"
         pc2_path = out_dir / "animation.pc2"
-        last = mesh.to_source_order(mesh.vertices).astype(np.float32)
+        to_file = setup.frame.to_file  # outputs in the file's units and axes
+        last = to_file(mesh.to_source_order(mesh.vertices)).astype(np.float32)
         last_clean = mesh.vertices
         last_anim = (setup.source_color, _depth_to_rgb(setup.depth_norm.normalize(setup.source_depth)))
         ref_t = None
@@ -282,7 +311,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
             def emit(clean_positions, drv_color, anim_color, anim_depth):
                 nonlocal last, last_clean
                 last_clean = clean_positions
-                last = mesh.to_source_order(clean_positions).astype(np.float32)
+                last = to_file(mesh.to_source_order(clean_positions)).astype(np.float32)
                 pc2.write(last)
                 positions.append(last)
                 counts["frames"] += 1
@@ -368,11 +397,11 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if T > n_glb:
             warnings.warn(f"animation.glb holds the first {n_glb} of {T} frames (one morph target per "
                           "frame); animation.pc2 and animation.npz hold all of them", UserWarning)
-        write_glb(out_dir / "animation.glb", mesh, positions.read(0, n_glb), fps=fps)
+        write_glb(out_dir / "animation.glb", setup.file_mesh, positions.read(0, n_glb), fps=fps)
         with atomic_path(out_dir / "animation.npz") as tmp:
             write_npz_streaming(tmp, "positions", positions,
                                 faces=_source_faces(mesh), fps=np.float64(fps),
-                                rest=mesh.source_vertices.astype(np.float32))
+                                rest=setup.file_mesh.source_vertices.astype(np.float32))
     finally:
         positions.close()
     total_s = time.perf_counter() - t_start
@@ -391,6 +420,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         "retarget": {k: int(v) for k, v in retargeter.stats.items()},
         "eyes": None if eyes is None else eyes.stats,
         "controllers": len(retargeter.controllers),
+        "avatar_frame": setup.frame.to_dict(),
         "vertices": V_src,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
         "checkpoint": None if animator is None else str(opts.checkpoint or bundled_checkpoint()),

@@ -31,7 +31,15 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yaw", type=_angle, default=0.0, help="turn the avatar's view by this many degrees")
     p.add_argument("--pitch", type=_angle, default=0.0, help="tilt the avatar's view by this many degrees")
     p.add_argument("--front", type=vec3, default=None,
-                   help="direction the avatar's face looks towards, e.g. '0,0,1' (default: estimated)")
+                   help="direction the avatar's face looks towards in the file's coordinates, e.g. "
+                        "'0,0,1' (default: detected, see --up)")
+    p.add_argument("--up", type=vec3, default=None,
+                   help="the avatar's up direction in the file's coordinates, e.g. '0,0,1' for Z-up "
+                        "(default: detected: the upright face MediaPipe scores best among views "
+                        "from the six axes, turned by 0/90/180/270 degrees)")
+    p.add_argument("--units", choices=["m", "cm", "mm", "in"], default=None,
+                   help="the avatar file's units (default: detected from its size; outputs are "
+                        "always written in the file's units and axes)")
     p.add_argument("--max-frames", type=_count, default=None, help="animate at most this many frames")
     p.add_argument("--glb-max-frames", type=_count, default=600,
                    help="frames stored in the .glb (one morph target each; default 600)")
@@ -52,14 +60,24 @@ def options_from(args):
 
     return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
-                          front=args.front, max_frames=args.max_frames,
+                          front=args.front, up=args.up, units=args.units, max_frames=args.max_frames,
                           glb_max_frames=args.glb_max_frames, batch_size=args.batch_size,
                           device=args.device, preview=not args.no_preview, rebase=not args.no_rebase,
                           threads=args.threads,
                           crop_face=False if args.no_crop else None)
 
 
+def describe_frame(f: dict) -> str:
+    """One line on the avatar's detected units and axes (``summary['avatar_frame']``)."""
+    units = "unknown units" if f["units"] == "unknown" else f["units"]
+    how = {"assumed": "assumed: MediaPipe found no face in any view"}.get(f["orientation"], f["orientation"])
+    return (f"avatar in {units} (x{f['metres_per_unit']:g} to metres, {f['units_how']}), up "
+            f"{f['up_axis']}, front {f['front_axis']} ({how}); outputs in the file's units and axes")
+
+
 def print_summary(summary: dict, out) -> None:
+    if summary.get("avatar_frame"):
+        print(describe_frame(summary["avatar_frame"]))
     print(f"animated {summary['frames']} frames at {summary['frames_per_second']:.2f} frames/s "
           f"({summary['frames_without_face']} without a face held the last pose; "
           f"{summary['retarget'].get('frames_fallback', 0)} retarget fallbacks)")
