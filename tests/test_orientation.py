@@ -181,3 +181,17 @@ def test_six_orientations_three_units_animate_to_the_same_motion(tmp_path):
     for r in rows:
         assert r["frames"] == 12
         assert r["max_diff_mm"] < 0.5, r
+
+
+@pytest.mark.parametrize("kind", ["remeshed", "stylised"])
+def test_camera_frame_avatar_of_another_identity_is_upright(kind):
+    """The issue's reproduction 3: camera-frame meshes (y down, facing -z) came out upside down, and
+    for another identity MediaPipe found no face at all."""
+    from vfa.data.synthetic.avatars import make_avatar
+
+    a = make_avatar(kind, n_vertices=3000, seed=1) if kind == "remeshed" else make_avatar(kind, seed=1)
+    mesh = a.head.mesh()
+    M = ORIENTATIONS["camera"]
+    fr = detect_avatar_frame(_moved(mesh, M))
+    assert fr.orientation == "detected", fr.describe()
+    np.testing.assert_allclose(fr.R, M.T, atol=1e-9)
