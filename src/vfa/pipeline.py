@@ -24,6 +24,7 @@ quadratically in its weights animation.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import time
@@ -50,7 +51,9 @@ class AnimateOptions:
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
     yaw_deg: float = 0.0
     pitch_deg: float = 0.0
-    front: tuple[float, float, float] | None = None
+    front: tuple[float, float, float] | None = None  # the face's direction, file coordinates
+    up: tuple[float, float, float] | None = None  # the avatar's up, file coordinates
+    units: str | None = None  # 'm', 'cm', 'mm', 'in' (None: detected)
     max_frames: int | None = None
     glb_max_frames: int = 600
     glb_normals: bool = False  # per-frame normals in the glb (twice the size)
@@ -97,22 +100,25 @@ class AvatarSetup:
     depth_norm: object
     retargeter: object
     timings: dict = field(default_factory=dict)
+    frame: object = None  # vfa.geometry.orientation.AvatarFrame: file -> internal (metres, Y-up, +Z)
+    file_mesh: object = None  # the mesh as loaded, in the file's units and axes
 
 
 def setup_avatar(mesh_path, net_size: int, opts: AnimateOptions) -> AvatarSetup:
     """Load, frame, render and rig the avatar at ``mesh_path`` for a network of ``net_size`` px."""
     from vfa.data.depthnorm import DepthNorm
-    from vfa.geometry.camera import estimate_front, frame_mesh
+    from vfa.geometry.camera import frame_mesh
     from vfa.geometry.mesh import load_mesh
     from vfa.geometry.render import Renderer
     from vfa.retarget.controllers import controllers_from_file
     from vfa.retarget.retarget import MeshRetargeter
 
     t0 = time.perf_counter()
-    mesh = load_mesh(mesh_path)
+    file_mesh = load_mesh(mesh_path)
+    frame, mesh = _internal_frame(file_mesh, opts, mesh_path)
     up = np.array([0.0, 1.0, 0.0])
-    front = estimate_front(mesh.vertices, mesh.faces) if opts.front is None else np.asarray(opts.front, float)
-    front = _front_with_view(front / np.linalg.norm(front), up, opts.yaw_deg, opts.pitch_deg)
+    front = _internal_front(mesh, opts)
+    front = _front_with_view(front, up, opts.yaw_deg, opts.pitch_deg)
     size = max(PREVIEW_SIZE, net_size)
     camera = frame_mesh(mesh.vertices, size, size, front=front, up=up, faces=mesh.faces)
     net_camera = camera.resized(net_size, net_size)
@@ -122,12 +128,35 @@ def setup_avatar(mesh_path, net_size: int, opts: AnimateOptions) -> AvatarSetup:
         raise InputError("the avatar render is empty (is --front pointing away from the mesh?)", mesh_path)
     depth_norm = DepthNorm.from_reference(src.depth)
     t1 = time.perf_counter()
-    controllers = None if opts.controllers is None else controllers_from_file(opts.controllers, mesh)
+    controllers = None
+    if opts.controllers is not None:  # points in the file's frame
+        from vfa.retarget.controllers import Controllers
+
+        c = controllers_from_file(opts.controllers, file_mesh)
+        controllers = Controllers(c.tri, c.bary, frame.to_internal(c.points), c.landmark)
     retargeter = MeshRetargeter(mesh, camera, controllers=controllers, weights=opts.weights,
                                 depth_norm=depth_norm)
     t2 = time.perf_counter()
     return AvatarSetup(mesh, camera, net_camera, src.color, src.depth, depth_norm, retargeter,
-                       {"load_render_s": t1 - t0, "rig_s": t2 - t1})
+                       {"load_render_s": t1 - t0, "rig_s": t2 - t1}, frame, file_mesh)
+
+
+def _internal_frame(file_mesh, opts: AnimateOptions, mesh_path):
+    """The avatar's units and orientation (:mod:`vfa.geometry.orientation`) and the mesh in the
+    internal frame (metres, up +Y, face towards +Z); ``--up/--front/--units`` override."""
+    from vfa.geometry.orientation import detect_avatar_frame, to_internal_mesh
+
+    try:
+        frame = detect_avatar_frame(file_mesh, up=opts.up, front=opts.front, units=opts.units)
+    except ValueError as err:  # --up parallel to --front, a bad unit name
+        raise InputError(str(err), mesh_path) from None
+    return frame, to_internal_mesh(file_mesh, frame)
+
+
+def _internal_front(mesh, opts: AnimateOptions) -> np.ndarray:
+    from vfa.geometry.orientation import internal_front
+
+    return internal_front(mesh, front_given=opts.front is not None)
 
 
 def _preprocessor_for(stream, size: int, crop_face: bool | None):
@@ -159,20 +188,22 @@ def _resize(img: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
 
 
+ANIMATE_OUTPUTS = ("animation.glb", "animation.pc2", "animation.npz", "preview.mp4", "summary.json")
+
+
 def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progress: bool = True) -> dict:
     """Animate the mesh file ``avatar`` with the RGBD video ``driving``; write into ``out_dir``.
 
-    Returns the summary dict (also written as ``summary.json``). On failure no output file is
-    left, and an output directory this call created is removed again if it stayed empty.
+    Returns the summary dict (also written as ``summary.json``). The outputs are written as one
+    unit (:class:`vfa.outputs.OutputSet`): into a temporary folder beside ``out_dir``, moved in
+    only when all are complete; on failure ``out_dir`` is left as it was.
     """
-    out_dir = Path(out_dir)
-    created = not out_dir.exists()
-    try:
-        return _animate(avatar, driving, out_dir, opts, progress)
-    except BaseException:
-        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
-            out_dir.rmdir()
-        raise
+    from vfa.outputs import OutputSet
+
+    with OutputSet(out_dir, ANIMATE_OUTPUTS) as out:
+        summary = _animate(avatar, driving, out.dir, opts, progress)
+        out.commit()
+    return summary
 
 
 def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progress: bool) -> dict:
@@ -214,7 +245,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         except InputError:
             raise
         except Exception as err:  # a broken or foreign file
-            raise InputError(f"not a VFA checkpoint ({str(err).splitlines()[0][:200]})", ckpt) from None
+            detail = " ".join(str(err).split())  # every line of it, on one line
+            raise InputError(f"not a VFA checkpoint ({type(err).__name__}: {detail[:600]})", ckpt) from None
         net_size = animator.config.size
     else:
         net_size = PREVIEW_SIZE
@@ -260,7 +292,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         pre = _preprocessor_for(stream, net_size, opts.crop_face)
         preview_path = out_dir / "preview.mp4"
         pc2_path = out_dir / "animation.pc2"
-        last = mesh.to_source_order(mesh.vertices).astype(np.float32)
+        to_file = setup.frame.to_file  # outputs in the file's units and axes
+        last = to_file(mesh.to_source_order(mesh.vertices)).astype(np.float32)
         last_clean = mesh.vertices
         last_anim = (setup.source_color, _depth_to_rgb(setup.depth_norm.normalize(setup.source_depth)))
         ref_t = None
@@ -282,7 +315,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
             def emit(clean_positions, drv_color, anim_color, anim_depth):
                 nonlocal last, last_clean
                 last_clean = clean_positions
-                last = mesh.to_source_order(clean_positions).astype(np.float32)
+                last = to_file(mesh.to_source_order(clean_positions)).astype(np.float32)
                 pc2.write(last)
                 positions.append(last)
                 counts["frames"] += 1
@@ -368,16 +401,19 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if T > n_glb:
             warnings.warn(f"animation.glb holds the first {n_glb} of {T} frames (one morph target per "
                           "frame); animation.pc2 and animation.npz hold all of them", UserWarning)
-        write_glb(out_dir / "animation.glb", mesh, positions.mapped(n_glb), fps=fps, frames_total=T,
+        write_glb(out_dir / "animation.glb", setup.file_mesh, positions.mapped(n_glb), fps=fps, frames_total=T,
                   morph_normals=opts.glb_normals)
         from vfa.export.viewer import write_viewer
 
-        write_viewer(out_dir, setup.camera, 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)), fps, n_glb, T,
-                     preview=opts.preview)
+        # the viewer shows the file's frame: the render camera and centre mapped into it
+        fr = setup.frame
+        file_camera = dataclasses.replace(setup.camera, R=setup.camera.R @ fr.R, t=setup.camera.t / fr.scale)
+        centre = fr.to_file(0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)))
+        write_viewer(out_dir, file_camera, centre, fps, n_glb, T, preview=opts.preview)
         with atomic_path(out_dir / "animation.npz") as tmp:
             write_npz_streaming(tmp, "positions", positions,
                                 faces=_source_faces(mesh), fps=np.float64(fps),
-                                rest=mesh.source_vertices.astype(np.float32))
+                                rest=setup.file_mesh.source_vertices.astype(np.float32))
     finally:
         positions.close()
     total_s = time.perf_counter() - t_start
@@ -399,6 +435,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         "retarget": {k: int(v) for k, v in retargeter.stats.items()},
         "eyes": None if eyes is None else eyes.stats,
         "controllers": len(retargeter.controllers),
+        "avatar_frame": setup.frame.to_dict(),
         "vertices": V_src,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
         "checkpoint": None if animator is None else str(opts.checkpoint or bundled_checkpoint()),
