@@ -1,7 +1,7 @@
 """The network against the landmark baseline on people it has never seen (issue: transfer).
 
     python benchmarks/heldout_people.py --checkpoint CKPT --photos-json WORLD/photos.json \
-        [--people 6] [--views crop wide] [--out runs/heldout]
+        [--people 6] [--views crop wide rgb] [--out runs/heldout]
 
 For each held-out person of a photo world (``vfa synth --photos``; its ``photos.json`` names the
 test split), that person's face performs a clip (neutral, jaw, smile, pucker, brows, blink,
@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--photos-json", required=True, help="photos.json of a vfa synth --photos world")
     p.add_argument("--people", type=int, default=6, help="held-out people to score (default 6)")
-    p.add_argument("--views", nargs="+", default=["crop"], choices=["crop", "wide"])
+    p.add_argument("--views", nargs="+", default=["crop"], choices=["crop", "wide", "rgb"])
     p.add_argument("--no-pose", action="store_true", help="expression-only clips alone")
     p.add_argument("--methods", nargs="+", default=["network", "landmarks", "oracle"],
                    choices=["network", "landmarks", "oracle"])

@@ -63,6 +63,7 @@ class AnimateOptions:
     rebase: bool = True  # motion relative to the network's own rendering of the reference frame
     threads: int | None = None  # torch CPU threads (None: torch's default)
     crop_face: bool | None = None  # None: off for dataset-layout clips (already crops), else on
+    crop_scale: float | None = None  # crop side / face landmark box (None: preprocess.CROP_SCALE, as training)
 
 
 def bundled_checkpoint() -> Path | None:
@@ -159,7 +160,7 @@ def _internal_front(mesh, opts: AnimateOptions) -> np.ndarray:
     return internal_front(mesh, front_given=opts.front is not None)
 
 
-def _preprocessor_for(stream, size: int, crop_face: bool | None):
+def _preprocessor_for(stream, size: int, crop_face: bool | None, crop_scale: float | None = None):
     """The clip's preprocessing, as the training datasets do it (:mod:`vfa.data.datasets`):
     dataset-layout clips are face crops already and carry their depth map in the meta."""
     from vfa.data.depthnorm import DepthNorm
@@ -171,7 +172,8 @@ def _preprocessor_for(stream, size: int, crop_face: bool | None):
     if is_clip and stream.meta.get("depth_norm"):
         norm = DepthNorm.from_dict(stream.meta["depth_norm"])
     crop = (not is_clip) if crop_face is None else crop_face
-    return ClipPreprocessor(size=size, crop_face=crop, remove_bg=not is_clip, depth_norm=norm)
+    scale = {} if crop_scale is None else {"crop_scale": float(crop_scale)}
+    return ClipPreprocessor(size=size, crop_face=crop, remove_bg=not is_clip, depth_norm=norm, **scale)
 
 
 def _depth_to_rgb(d: np.ndarray) -> np.ndarray:
@@ -289,7 +291,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
     timings = {"network_s": 0.0, "retarget_s": 0.0, "preview_s": 0.0, "read_s": 0.0}
     positions = _FrameStore(scratch, (V_src, 3))
     try:
-        pre = _preprocessor_for(stream, net_size, opts.crop_face)
+        pre = _preprocessor_for(stream, net_size, opts.crop_face, opts.crop_scale)
         preview_path = out_dir / "preview.mp4"
         pc2_path = out_dir / "animation.pc2"
         to_file = setup.frame.to_file  # outputs in the file's units and axes

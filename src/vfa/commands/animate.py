@@ -56,6 +56,21 @@ def add_common(p: argparse.ArgumentParser) -> None:
                         "network's output for the first driving frame (the reference pose)")
     p.add_argument("--no-crop", action="store_true",
                    help="driving frames are already face crops (default: crop, except dataset clips)")
+    p.add_argument("--crop-scale", type=_crop_scale, default=None, metavar="S",
+                   help="face crop side over MediaPipe's face box (default 1.34: the framing of the "
+                        "training clips)")
+
+
+def _crop_scale(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 1.0 <= v <= 4.0:
+        raise argparse.ArgumentTypeError(f"must be between 1 and 4, got {v}")
+    return v
 
 
 def options_from(args):
@@ -68,7 +83,7 @@ def options_from(args):
                           batch_size=args.batch_size,
                           device=args.device, preview=not args.no_preview, rebase=not args.no_rebase,
                           threads=args.threads,
-                          crop_face=False if args.no_crop else None)
+                          crop_face=False if args.no_crop else None, crop_scale=args.crop_scale)
 
 
 def describe_frame(f: dict) -> str:

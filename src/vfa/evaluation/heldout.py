@@ -16,7 +16,9 @@ definition). Scores: :mod:`vfa.evaluation.motion_scores`, overall and per expres
 ``view``: ``"crop"`` writes the driving clip in the dataset layout (face crops like training
 clips, no detection at run time); ``"wide"`` writes an RGBD image folder seen like a real
 capture (the face filling :data:`WIDE_FILL` of a 256-pixel frame), which ``vfa animate`` crops
-with MediaPipe as it does any folder or video.
+with MediaPipe as it does any folder or video; ``"rgb"`` writes the same frames as a plain RGB
+``.mp4`` with no depth, which ``vfa animate`` reads with depth estimated from MediaPipe's face
+mesh (:mod:`vfa.data.pseudo_depth`): against ``"wide"``, the cost of estimating the depth.
 """
 
 from __future__ import annotations
@@ -88,6 +90,28 @@ def write_wide_folder(root, head, expr: np.ndarray, pose: np.ndarray, size: int 
     return root
 
 
+def write_rgb_video(path, head, expr: np.ndarray, pose: np.ndarray, size: int = 256,
+                    fps: float = 30.0) -> Path:
+    """The frames of :func:`write_wide_folder` as a plain RGB video (H.264, no depth)."""
+    import av
+
+    from vfa.data.synthetic.clips import render_frames
+    from vfa.errors import atomic_path
+
+    path = Path(path)
+    cam = head.camera(size, fill=WIDE_FILL)
+    with atomic_path(path) as tmp:
+        with av.open(str(tmp), "w", format="mp4") as c:
+            s = c.add_stream("libx264", rate=int(round(fps)), options={"crf": "14"})
+            s.width, s.height, s.pix_fmt = size, size, "yuv420p"
+            for color, _, _ in render_frames(head, expr, pose, cam):
+                for pkt in s.encode(av.VideoFrame.from_ndarray(color, format="rgb24")):
+                    c.mux(pkt)
+            for pkt in s.encode():
+                c.mux(pkt)
+    return path
+
+
 def heldout_people(photos_json, max_people: int | None = None) -> list[str]:
     """One photo per held-out person of a photo world's ``photos.json`` (the first by name)."""
     d = json.loads(Path(photos_json).read_text())
@@ -137,8 +161,12 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
         driving = out_dir / "driving" / variant / name
         if not driving.exists():
             write_wide_folder(driving, driver, expr, pose)
+    elif view == "rgb":
+        driving = out_dir / "driving" / variant / f"{name}.mp4"
+        if not driving.exists():
+            write_rgb_video(driving, driver, expr, pose)
     else:
-        raise ValueError(f"view must be 'crop' or 'wide', got {view!r}")
+        raise ValueError(f"view must be 'crop', 'wide' or 'rgb', got {view!r}")
     res = {"rest": _score_all(np.broadcast_to(gt[0], gt.shape), gt, face, segments)}
     # the methods without a network do not change with the checkpoint: cached per person
     from vfa.data.preprocess import ClipPreprocessor
