@@ -28,13 +28,17 @@ def main(argv=None) -> int:
     p.add_argument("--people", type=int, default=6, help="held-out people to score (default 6)")
     p.add_argument("--views", nargs="+", default=["crop"], choices=["crop", "wide", "rgb"])
     p.add_argument("--no-pose", action="store_true", help="expression-only clips alone")
+    p.add_argument("--pose-only", action="store_true", help="clips with head motion alone")
     p.add_argument("--methods", nargs="+", default=["network", "landmarks", "oracle"],
                    choices=["network", "landmarks", "oracle"])
+    p.add_argument("--crop-scale", type=float, default=None,
+                   help="vfa animate --crop-scale for the wide and rgb views (default: the training framing)")
     p.add_argument("--out", default="runs/heldout")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     report = evaluate_heldout(a.checkpoint, a.photos_json, a.out, max_people=a.people, views=tuple(a.views),
-                              poses=(False,) if a.no_pose else (False, True), methods=tuple(a.methods))
+                              poses=(False,) if a.no_pose else ((True,) if a.pose_only else (False, True)), methods=tuple(a.methods),
+                              crop_scale=a.crop_scale)
     md = table(report)
     print(md)
     Path(a.out, "heldout.md").write_text(md + "\n")

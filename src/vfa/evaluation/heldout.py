@@ -137,7 +137,7 @@ def _score_all(P: np.ndarray, gt: np.ndarray, face: np.ndarray, segments: dict) 
 
 
 def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool, view: str = "crop",
-                    seed: int = 5, methods=METHODS, batch_size: int = 4) -> dict:
+                    seed: int = 5, methods=METHODS, batch_size: int = 4, crop_scale: float | None = None) -> dict:
     """Scores of every method for one held-out ``photo`` (see the module docstring)."""
     import tempfile
     import warnings
@@ -171,7 +171,7 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
     # the methods without a network do not change with the checkpoint: cached per person
     from vfa.data.preprocess import ClipPreprocessor
 
-    crop = ClipPreprocessor(size)
+    crop = ClipPreprocessor(size, **({} if crop_scale is None else {"crop_scale": crop_scale}))
     cache = out_dir / "baselines" / variant / f"{name}-{size}-crop{crop.crop_scale:g}-{crop.crop_shift_y:g}.json"
     cached = json.loads(cache.read_text()) if cache.exists() else {}
     with tempfile.TemporaryDirectory(prefix="vfa-heldout-") as tmp:
@@ -190,7 +190,7 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
                 continue
             motion = "vfa" if method == "network" else "landmarks"
             opts = AnimateOptions(checkpoint=str(checkpoint), motion=motion, eyes="network", preview=False,
-                                  batch_size=batch_size)
+                                  batch_size=batch_size, crop_scale=crop_scale)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 summary = animate(obj, driving, Path(tmp) / method, opts, progress=False)
@@ -206,7 +206,8 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
 
 
 def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people: int | None = 6,
-                     views=("crop",), poses=(False, True), methods=METHODS, log=print) -> dict:
+                     views=("crop",), poses=(False, True), methods=METHODS, crop_scale: float | None = None,
+                     log=print) -> dict:
     """:func:`evaluate_person` for every held-out person, view and pose setting; writes
     ``out_dir/heldout.json`` and returns the report."""
     from vfa.evaluation.retarget_eval import network_checkpoint
@@ -214,7 +215,7 @@ def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people
     out_dir = Path(out_dir)
     usable, info = network_checkpoint(checkpoint, out_dir / "work")
     people = heldout_people(photos_json, max_people)
-    report = {"checkpoint": info, "photos_json": str(photos_json), "people": people,
+    report = {"checkpoint": info, "photos_json": str(photos_json), "people": people, "crop_scale": crop_scale,
               "methods": list(methods), "results": {}}
     log(f"held-out people ({len(people)}): {', '.join(Path(p).name for p in people)}")
     for view in views:
@@ -222,7 +223,8 @@ def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people
             key = f"{'with_pose' if with_pose else 'expr_only'}/{view}"
             report["results"][key] = {}
             for p in people:
-                r = evaluate_person(p, usable, out_dir, info["size"], with_pose, view, methods=methods)
+                r = evaluate_person(p, usable, out_dir, info["size"], with_pose, view, methods=methods,
+                                    crop_scale=crop_scale)
                 report["results"][key][Path(p).name] = r
                 log(f"{key} {Path(p).name[:40]:40s} " + " | ".join(
                     f"{m} {100 * r[m]['all']['with_pose']:.0f}/{100 * r[m]['all']['expression']:.0f}/"
