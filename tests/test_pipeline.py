@@ -138,16 +138,20 @@ def test_trainer_checkpoint_drives_animate_like_its_model_file(world, tmp_path):
     np.testing.assert_array_equal(outs["pt"], outs["file"])
 
 
-@pytest.mark.parametrize("case", ["driving_type", "driving_missing", "checkpoint_missing",
+@pytest.mark.parametrize("case", ["driving_type", "driving_garbage_video", "driving_missing", "checkpoint_missing",
                                   "checkpoint_garbage", "avatar_no_face", "driving_no_face"])
 def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):
     import trimesh
 
     avatar, driving, ckpt = world["avatar"], world["clip"], world["ckpt"]
-    expect = {"driving_type": "unsupported", "driving_missing": "no such file",
+    expect = {"driving_type": "unsupported", "driving_garbage_video": "not a readable video",
+              "driving_missing": "no such file",
               "checkpoint_missing": "no such checkpoint", "checkpoint_garbage": "not a readable",
               "avatar_no_face": "found no face", "driving_no_face": "first frame: no face"}[case]
     if case == "driving_type":
+        driving = tmp_path / "clip.xyz"
+        driving.write_bytes(b"not a video")
+    elif case == "driving_garbage_video":  # a video suffix: read as plain RGB video, and refused
         driving = tmp_path / "clip.avi"
         driving.write_bytes(b"RIFF....AVI ")
     elif case == "driving_missing":

@@ -813,8 +813,13 @@ def test_clip_bad_inputs(tmp_path):
 def test_dispatch_errors(tmp_path):
     with pytest.raises(InputError, match="no such file or directory"):
         open_rgbd(tmp_path / "missing.mkv")
-    p = tmp_path / "clip.avi"
+    p = tmp_path / "clip.xyz"
     p.write_bytes(b"RIFF")
-    with pytest.raises(InputError, match=r"unsupported driving video type '\.avi'") as e:
+    with pytest.raises(InputError, match=r"unsupported driving video type '\.xyz'") as e:
         open_rgbd(p)
     assert str(e.value).startswith(str(p)) and "\n" not in str(e.value)
+    avi = tmp_path / "clip.avi"  # a video suffix: opened as a plain RGB video, refused if unreadable
+    avi.write_bytes(b"RIFF")
+    with pytest.raises(InputError, match="not a readable video") as e:
+        open_rgbd(avi)
+    assert str(e.value).startswith(str(avi)) and "\n" not in str(e.value)
