@@ -75,6 +75,13 @@ class MeshRetargeter:
         min_valid_fraction: below this fraction of trackable controllers the frame falls back to
             the previous output (counted in ``stats['frames_fallback']``), or raises if ``strict``.
         cache_dir: geodesic cache (True = default dir, None = no cache).
+        head: 'controllers' (default): per frame, the rigid motion of the controllers on the
+            skull (:data:`vfa.retarget.rigid.STABLE_LANDMARKS`, all controllers when there are
+            fewer than 6 of those; a robust fit, :func:`vfa.retarget.rigid.robust_rigid`) is
+            factored out: the controllers' remaining, non-rigid motion is blended in the head's
+            frame and the result moved rigidly. A blend of translations bends a rotating head
+            (each vertex gets the rotation's translation at its controllers, not at itself); this
+            keeps it rigid. None: the paper's blend of the raw translations.
     """
 
     def __init__(
@@ -94,11 +101,14 @@ class MeshRetargeter:
         strict: bool = False,
         cache_dir=True,
         controller_options: dict | None = None,
+        head: str | None = "controllers",
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
         if blend_mode not in ("translation", "rigid"):
             raise ValueError(f"blend_mode must be 'translation' or 'rigid', got {blend_mode!r}")
+        if head not in (None, "controllers"):
+            raise ValueError(f"head must be 'controllers' or None, got {head!r}")
         if not 0 < temporal_alpha <= 1:
             raise ValueError(f"temporal_alpha must be in (0, 1], got {temporal_alpha}")
         self.mesh, self.camera = mesh, camera
@@ -148,6 +158,12 @@ class MeshRetargeter:
             gknn = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir).knn(c.tri, c.bary, k=k)
             nbr = gknn.index[corner]
         self._neighbours = np.where(nbr >= 0, nbr, np.arange(K)[:, None])
+        from vfa.retarget.rigid import STABLE_LANDMARKS
+
+        self.head = head
+        stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
+        self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
+        self._rigid_tol = 0.004 * mesh.scale
         si = mesh.source_index
         self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
         self.reset()
@@ -158,6 +174,7 @@ class MeshRetargeter:
         self.rest_points, self.trackable = (a.copy() for a in self._source_rest)
         self._filtered = None
         self._last = None
+        self.last_head = (np.eye(3), np.zeros(3))  # the rigid head motion factored out of the last frame
         self.stats = {"frames": 0, "frames_fallback": 0, "vertices_without_controller": 0}
         self.stats.update({f"dropped_{r}": 0 for r in REASONS + ("outlier",)})
 
@@ -216,12 +233,25 @@ class MeshRetargeter:
         dev = np.linalg.norm(np.nan_to_num(t) - med, axis=1)
         return valid & enough & (dev > self.outlier_m)
 
-    def deform_cleaned(self, flow, animated_depth, offsets=None) -> np.ndarray:
+    def head_motion(self, X: np.ndarray, valid: np.ndarray):
+        """The rigid ``(R, t)`` (world) of the stable controllers from rest to ``X (K, 3)``
+        (robust, :func:`vfa.retarget.rigid.robust_rigid`); identity with fewer than 3 of them."""
+        from vfa.retarget.rigid import robust_rigid
+
+        fit = robust_rigid(self.rest_points, X, valid & self._stable, min_scale=self._rigid_tol)
+        if fit is None:
+            fit = robust_rigid(self.rest_points, X, valid, min_scale=self._rigid_tol)
+        return (np.eye(3), np.zeros(3)) if fit is None else fit[:2]
+
+    def deform_cleaned(self, flow, animated_depth, offsets=None, head_pose=None) -> np.ndarray:
         """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``.
 
         ``offsets = (offset (K, 3) world metres, mask (K,) bool)`` adds ``offset`` to the tracked
         motion of the masked controllers that are tracked in this frame (the eyelid motion of
-        :class:`vfa.retarget.landmarks.EyelidDriver`); None: the flow alone."""
+        :class:`vfa.retarget.landmarks.EyelidDriver`); None: the flow alone.
+        ``head_pose = (R (3,3), t (3,))``: the head's rigid motion from rest in world coordinates,
+        measured elsewhere (``vfa animate --head depth``): the controllers' own rigid motion is
+        factored out as with ``head='controllers'`` and this one applied instead."""
         tr = self.track(flow, animated_depth)
         self.stats["frames"] += 1
         for r, n in tr.counts.items():
@@ -255,6 +285,13 @@ class MeshRetargeter:
                 raise ValueError(f"offsets should be ({len(X)}, 3) with a ({len(X)},) mask, "
                                  f"got {off.shape} and {np.shape(mask)}")
             X = X + np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
+        R_h, t_h = np.eye(3), np.zeros(3)
+        if self.head is not None or head_pose is not None:
+            R_h, t_h = self.head_motion(X, valid)
+            X = np.where(valid[:, None], (X - t_h) @ R_h, X)  # R^T (X - t): the head's frame
+            if head_pose is not None:
+                R_h, t_h = (np.asarray(a, dtype=np.float64) for a in head_pose)
+        self.last_head = (R_h, t_h)
         t = np.where(valid[:, None], X - self.rest_points, 0.0)
         if self.blend_mode == "rigid":
             moved = np.where(valid[:, None], X, self.rest_points)
@@ -263,6 +300,8 @@ class MeshRetargeter:
         else:
             out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
         self.stats["vertices_without_controller"] += n_bad
+        if self.head is not None or head_pose is not None:
+            out = out @ R_h.T + t_h
         self._last = out
         return out
 

@@ -1,0 +1,154 @@
+"""Surface quality over a long synthetic clip with head motion (figures, not asserts).
+
+    python benchmarks/surface_quality.py [--frames 300] [--kind remeshed] [--methods oracle landmarks network]
+        [--checkpoint src/vfa/assets/checkpoints/default-small-128] [--out runs/surface_quality]
+
+A held-out (test-split) identity of world 0 performs a neutral first frame and then a seeded
+talking trajectory with head motion (``talking_trajectory``: yaw/pitch/roll, up to ~5 cm along the
+camera axis); the clip is written like ``vfa synth`` at the network's size. The avatar
+(``retarget_eval.eval_avatar``) is driven through ``vfa animate`` itself (``network``: the
+checkpoint, ``landmarks``: the baseline) and through the exact flow of its own ground truth fed to
+the same rig (``oracle``: a perfect network). Per frame, on the avatar's face vertices (mm):
+mean error, roughness ``|L(P_t) - L(T_t)|`` (umbrella Laplacian) and jitter ``|P_{t+1} - 2 P_t +
+P_{t-1}|`` next to the truth's own (:mod:`vfa.evaluation.surface`); each over all frames and the
+first / last ``--window`` frames. Writes ``report.json`` and ``curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+
+def clip_trajectory(n_frames: int, seed: int):
+    """``expr (T, E)``, ``pose (T, 6)``: a neutral, pose-free first frame, then talking with head
+    motion, eased in over the first ``ramp`` frames (no jump after the reference frame)."""
+    from vfa.data.synthetic.expressions import talking_trajectory
+
+    expr, pose = talking_trajectory(n_frames, seed=seed)
+    ramp = min(15, n_frames - 1)
+    w = np.ones(n_frames)
+    x = np.arange(ramp) / ramp
+    w[:ramp] = x * x * (3 - 2 * x)
+    return expr * w[:, None], pose * w[:, None]
+
+
+def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, window: int = 50,
+        animate_options: dict | None = None, log=print) -> dict:
+    from vfa.data.synthetic.identity import sample_identity
+    from vfa.data.synthetic.world import build_head
+    from vfa.evaluation.retarget_eval import _oracle_through_setup, eval_avatar, network_checkpoint, write_driving_clip
+    from vfa.evaluation.surface import surface_report, umbrella_operator
+    from vfa.pipeline import AnimateOptions, animate, setup_avatar
+
+    out.mkdir(parents=True, exist_ok=True)
+    usable, info = network_checkpoint(checkpoint, out / "work")
+    size = info["size"]
+    expr, pose = clip_trajectory(frames, seed)
+    driver = build_head(sample_identity(0, "test", 0))
+    t0 = time.perf_counter()
+    clip = write_driving_clip(out / "driving", driver, expr, pose, size, f"surface{frames}")
+    log(f"driving clip: {driver.identity.name}, {frames} frames at {size} px ({time.perf_counter() - t0:.0f} s)")
+    av = eval_avatar(kind)
+    gt = av.animate(expr, pose).astype(np.float64)
+    face = np.arange(av.head.n_face_vertices)
+    L = umbrella_operator(av.head.faces, av.n_vertices)
+    report = {"frames": frames, "kind": kind, "vertices": int(av.n_vertices), "face_vertices": int(len(face)),
+              "checkpoint": info, "driver": driver.identity.name, "trajectory_seed": seed,
+              "animate_options": animate_options or {}, "methods": {}}
+    extra = dict(animate_options or {})
+    with tempfile.TemporaryDirectory(prefix="vfa-surface-") as tmp:
+        obj = Path(tmp) / "avatar.obj"
+        av.export(obj)
+        for method in methods:
+            t = time.perf_counter()
+            if method == "oracle":
+                setup = setup_avatar(obj, size, AnimateOptions(**{k: v for k, v in extra.items()
+                                                                  if k in ("weights",)}))
+                _apply_retarget_overrides(setup.retargeter, extra)
+                P = _oracle_through_setup(setup, gt)
+            else:
+                opts = AnimateOptions(checkpoint=str(usable), motion="vfa" if method == "network" else "landmarks",
+                                      preview=False,
+                                      **{k: v for k, v in extra.items() if k in AnimateOptions.__dataclass_fields__})
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    animate(obj, clip, Path(tmp) / method, opts, progress=False)
+                with np.load(Path(tmp) / method / "animation.npz") as z:
+                    P = np.asarray(z["positions"], dtype=np.float64)
+            rep = surface_report(P, gt, av.head.faces, face, window=window, L=L)
+            rep["seconds"] = time.perf_counter() - t
+            report["methods"][method] = rep
+            log(_line(method, rep))
+    with open(out / "report.json", "w") as fh:
+        json.dump(report, fh)
+    _plot(report, out / "curves.png")
+    return report
+
+
+def _apply_retarget_overrides(rt, extra: dict) -> None:
+    for k, v in extra.items():
+        if k.startswith("rt_"):
+            setattr(rt, k[3:], v)
+
+
+def _line(method: str, rep: dict) -> str:
+    s = f"{method:10s}"
+    for k in ("error", "roughness", "jitter", "jitter_truth"):
+        r = rep[k]
+        s += f" | {k} {r['mean']:.3f} (first {r['first']:.3f}, last {r['last']:.3f})"
+    return s + f" | {rep['seconds']:.0f} s"
+
+
+def _plot(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for ax, key in zip(axes, ("error", "roughness", "jitter")):
+        for m, rep in report["methods"].items():
+            ax.plot(rep[key]["per_frame"], label=m, lw=1)
+        if key == "jitter":
+            first = next(iter(report["methods"].values()))
+            ax.plot(first["jitter_truth"]["per_frame"], label="truth", lw=1, color="k")
+        ax.set_title(f"{key} (mm), {report['kind']} avatar")
+        ax.set_xlabel("frame")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--kind", default="remeshed")
+    ap.add_argument("--methods", nargs="+", default=["oracle", "landmarks", "network"])
+    ap.add_argument("--checkpoint", default="src/vfa/assets/checkpoints/default-small-128")
+    ap.add_argument("--out", default="runs/surface_quality")
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--window", type=int, default=50)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an AnimateOptions field for the animate runs (e.g. head=network)")
+    a = ap.parse_args()
+    extra = {}
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        try:
+            extra[k] = json.loads(v)
+        except json.JSONDecodeError:
+            extra[k] = v
+    run(a.frames, a.kind, a.methods, a.checkpoint, Path(a.out), a.seed, a.window, extra)
+    print(f"wrote {a.out}/report.json, {a.out}/curves.png")
+
+
+if __name__ == "__main__":
+    main()

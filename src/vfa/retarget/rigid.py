@@ -1,0 +1,122 @@
+"""Rigid motion: weighted Kabsch fits, robust (IRLS) head-pose fits, and the stable landmarks.
+
+- :func:`kabsch`: the best rotation and translation (no scale, float64) taking points ``P`` onto
+  ``Q`` in the weighted least-squares sense.
+- :func:`robust_rigid`: :func:`kabsch` inside iteratively reweighted least squares with Tukey's
+  biweight (points moving unlike the rest -- a mouth, a wrong depth -- get weight 0), started from
+  a RANSAC-like best of a few minimal subsets so that up to about half the points may be outliers.
+- :data:`STABLE_LANDMARKS`: MediaPipe FaceMesh landmarks away from the mouth, the eyes and the
+  brows (nose bridge and dorsum, upper forehead, temples, upper cheekbones): what moves with the
+  skull when a face talks, blinks and smiles.
+
+Rigid transforms are ``(R (3,3), t (3,))`` acting as ``x -> R x + t`` on row vectors ``x @ R.T + t``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["kabsch", "robust_rigid", "apply_rigid", "invert_rigid", "STABLE_LANDMARKS", "rotation_angle_deg"]
+
+#: MediaPipe landmarks that move with the skull (nose bridge/dorsum, upper forehead, temples,
+#: upper cheekbones); none on the lips, lids or brows.
+STABLE_LANDMARKS = (
+    # nose bridge and dorsum, nose tip
+    6, 168, 197, 195, 5, 4, 1, 122, 351, 196, 419, 3, 248, 174, 399,
+    # upper forehead
+    10, 151, 9, 108, 337, 109, 338, 67, 297, 69, 299, 104, 333, 103, 332,
+    # temples and the sides of the head
+    21, 251, 54, 284, 71, 301, 162, 389, 127, 356, 139, 368, 34, 264,
+    # upper cheekbones below the eyes
+    116, 345, 117, 346, 118, 347, 119, 348, 100, 329, 47, 277, 126, 355, 143, 372,
+)
+
+
+def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Best rigid ``(R, t)`` with ``Q ~ P @ R.T + t`` for ``P, Q (N, 3)`` and weights ``w (N,)``
+    (None = equal), in float64. A proper rotation (det +1). Fewer than 3 points with positive
+    weight, or all of them on a line, give the best rotation the data allow (identity when none)."""
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    w = np.ones(len(P)) if w is None else np.asarray(w, dtype=np.float64)
+    sw = w.sum()
+    if sw <= 0 or len(P) == 0:
+        return np.eye(3), np.zeros(3)
+    cp = (w[:, None] * P).sum(0) / sw
+    cq = (w[:, None] * Q).sum(0) / sw
+    H = ((P - cp) * w[:, None]).T @ (Q - cq)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    d = 1.0 if d == 0 else d
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cq - R @ cp
+
+
+def apply_rigid(X: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``X (..., 3) -> X @ R.T + t``."""
+    return np.asarray(X, dtype=np.float64) @ np.asarray(R).T + np.asarray(t)
+
+
+def invert_rigid(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse transform ``(R.T, -R.T t)``."""
+    R = np.asarray(R, dtype=np.float64)
+    return R.T, -R.T @ np.asarray(t, dtype=np.float64)
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle of a rotation matrix in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def robust_rigid(P: np.ndarray, Q: np.ndarray, valid: np.ndarray | None = None, w0: np.ndarray | None = None,
+                 min_scale: float = 1e-3, iters: int = 15, n_starts: int = 16, seed: int = 0):
+    """Robust rigid fit ``Q ~ P @ R.T + t`` over the ``valid`` rows of ``P, Q (N, 3)``.
+
+    A few random minimal (4-point) subsets and the all-points fit are scored by the number of
+    points within ``3 * min_scale``; from the best, Tukey-biweight IRLS with the cut-off
+    ``4.685 * max(sigma, min_scale)``, ``sigma`` from the median residual norm (1.54 sigma for
+    3D Gaussian residuals). ``w0 (N,)``: prior weights.
+    Returns ``(R, t, weights (N,))`` (the final IRLS weights; 0 for invalid rows), or None with
+    fewer than 3 valid points.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    N = len(P)
+    ok = np.ones(N, bool) if valid is None else np.asarray(valid, bool).copy()
+    ok &= np.isfinite(P).all(1) & np.isfinite(Q).all(1)
+    prior = np.ones(N) if w0 is None else np.asarray(w0, dtype=np.float64)
+    ok &= prior > 0
+    idx = np.flatnonzero(ok)
+    if len(idx) < 3:
+        return None
+    Pi, Qi, wi = P[idx], Q[idx], prior[idx]
+    cands = [kabsch(Pi, Qi, wi)]
+    if len(idx) >= 8 and n_starts > 0:
+        rng = np.random.default_rng(seed)
+        for _ in range(n_starts):
+            s = rng.choice(len(idx), 4, replace=False)
+            cands.append(kabsch(Pi[s], Qi[s]))
+    tol = 3 * min_scale
+
+    def residual(Rt):
+        return np.linalg.norm(apply_rigid(Pi, *Rt) - Qi, axis=1)
+
+    scores = [((residual(c) < tol) * wi).sum() for c in cands]
+    R, t = cands[int(np.argmax(scores))]
+    w = wi.copy()
+    for _ in range(iters):
+        r = residual((R, t))
+        med = np.median(r[w > 0]) if (w > 0).any() else np.median(r)
+        c = 4.685 * max(med / 1.54, min_scale)  # the median norm of 3D Gaussian residuals is 1.54 sigma
+        u = r / c
+        w_new = wi * np.where(u < 1, (1 - u**2) ** 2, 0.0)
+        if (w_new > 0).sum() < 3:
+            break
+        R_new, t_new = kabsch(Pi, Qi, w_new)
+        done = np.abs(R_new - R).max() < 1e-10 and np.abs(t_new - t).max() < 1e-12
+        R, t, w = R_new, t_new, w_new
+        if done:
+            break
+    out_w = np.zeros(N)
+    out_w[idx] = w
+    return R, t, out_w
