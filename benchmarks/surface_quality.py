@@ -40,7 +40,8 @@ def clip_trajectory(n_frames: int, seed: int):
 
 
 def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, window: int = 50,
-        animate_options: dict | None = None, log=print) -> dict:
+        animate_options: dict | None = None, retarget_options: dict | None = None, save_positions: bool = False,
+        log=print) -> dict:
     from vfa.data.synthetic.identity import sample_identity
     from vfa.data.synthetic.world import build_head
     from vfa.evaluation.retarget_eval import _oracle_through_setup, eval_avatar, network_checkpoint, write_driving_clip
@@ -57,12 +58,25 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
     log(f"driving clip: {driver.identity.name}, {frames} frames at {size} px ({time.perf_counter() - t0:.0f} s)")
     av = eval_avatar(kind)
     gt = av.animate(expr, pose).astype(np.float64)
+    if save_positions:
+        np.save(out / "positions_truth.npy", gt.astype(np.float32))
     face = np.arange(av.head.n_face_vertices)
     L = umbrella_operator(av.head.faces, av.n_vertices)
     report = {"frames": frames, "kind": kind, "vertices": int(av.n_vertices), "face_vertices": int(len(face)),
               "checkpoint": info, "driver": driver.identity.name, "trajectory_seed": seed,
               "animate_options": animate_options or {}, "methods": {}}
     extra = dict(animate_options or {})
+    report["retarget_options"] = retarget_options or {}
+    if retarget_options:  # MeshRetargeter keyword arguments for every rig this run builds
+        import vfa.retarget.retarget as rr
+
+        base = rr.MeshRetargeter
+
+        class Patched(base):
+            def __init__(self, *a, **kw):
+                super().__init__(*a, **{**kw, **retarget_options})
+
+        rr.MeshRetargeter = Patched
     with tempfile.TemporaryDirectory(prefix="vfa-surface-") as tmp:
         obj = Path(tmp) / "avatar.obj"
         av.export(obj)
@@ -71,7 +85,6 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
             if method == "oracle":
                 setup = setup_avatar(obj, size, AnimateOptions(**{k: v for k, v in extra.items()
                                                                   if k in ("weights",)}))
-                _apply_retarget_overrides(setup.retargeter, extra)
                 P = _oracle_through_setup(setup, gt)
             else:
                 opts = AnimateOptions(checkpoint=str(usable), motion="vfa" if method == "network" else "landmarks",
@@ -82,6 +95,8 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
                     animate(obj, clip, Path(tmp) / method, opts, progress=False)
                 with np.load(Path(tmp) / method / "animation.npz") as z:
                     P = np.asarray(z["positions"], dtype=np.float64)
+            if save_positions:
+                np.save(out / f"positions_{method}.npy", P.astype(np.float32))
             rep = surface_report(P, gt, av.head.faces, face, window=window, L=L)
             rep["seconds"] = time.perf_counter() - t
             report["methods"][method] = rep
@@ -92,15 +107,9 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
     return report
 
 
-def _apply_retarget_overrides(rt, extra: dict) -> None:
-    for k, v in extra.items():
-        if k.startswith("rt_"):
-            setattr(rt, k[3:], v)
-
-
 def _line(method: str, rep: dict) -> str:
     s = f"{method:10s}"
-    for k in ("error", "roughness", "jitter", "jitter_truth"):
+    for k in ("error", "error_aligned", "roughness", "jitter", "jitter_truth"):
         r = rep[k]
         s += f" | {k} {r['mean']:.3f} (first {r['first']:.3f}, last {r['last']:.3f})"
     return s + f" | {rep['seconds']:.0f} s"
@@ -112,8 +121,8 @@ def _plot(report: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    for ax, key in zip(axes, ("error", "roughness", "jitter")):
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4))
+    for ax, key in zip(axes, ("error", "error_aligned", "roughness", "jitter")):
         for m, rep in report["methods"].items():
             ax.plot(rep[key]["per_frame"], label=m, lw=1)
         if key == "jitter":
@@ -138,15 +147,23 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=50)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="an AnimateOptions field for the animate runs (e.g. head=network)")
+    ap.add_argument("--save-positions", action="store_true", help="also write positions_<method>.npy (T, V, 3)")
+    ap.add_argument("--rt", action="append", default=[], metavar="KEY=VALUE",
+                    help="a MeshRetargeter keyword (JSON value) for every rig, e.g. smooth_vertices=[0.6,5]")
     a = ap.parse_args()
-    extra = {}
-    for kv in a.set:
-        k, v = kv.split("=", 1)
-        try:
-            extra[k] = json.loads(v)
-        except json.JSONDecodeError:
-            extra[k] = v
-    run(a.frames, a.kind, a.methods, a.checkpoint, Path(a.out), a.seed, a.window, extra)
+
+    def parse(items):
+        out = {}
+        for kv in items:
+            k, v = kv.split("=", 1)
+            try:
+                out[k] = json.loads(v)
+            except json.JSONDecodeError:
+                out[k] = v
+        return out
+
+    run(a.frames, a.kind, a.methods, a.checkpoint, Path(a.out), a.seed, a.window, parse(a.set), parse(a.rt),
+        a.save_positions)
     print(f"wrote {a.out}/report.json, {a.out}/curves.png")
 
 

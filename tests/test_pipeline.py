@@ -94,6 +94,50 @@ def test_eyes_option(world, tmp_path):
     assert proc.returncode == 2 and "--eyes" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_head_option(world, tmp_path):
+    """--head depth (default) moves the avatar rigidly as the driving depth says: over the clip's
+    head motion its face centroid follows the ground-truth pose to a few mm, which the untrained
+    network alone (--head network) does not; anything else is a clear error."""
+    from vfa.data.synthetic.expressions import pose_matrix
+    from vfa.errors import InputError
+    from vfa.pipeline import AnimateOptions, animate
+
+    from vfa.data.synthetic.expressions import EXPRESSIONS
+    from vfa.data.synthetic.identity import sample_identity
+    from vfa.data.synthetic.world import build_head
+    from vfa.evaluation.retarget_eval import write_driving_clip
+
+    # the head turns 8 degrees and comes 2 cm towards the camera (+z of the head frame)
+    pose = np.zeros((5, 6))
+    pose[:, 0] = np.linspace(0, 8, 5)
+    pose[:, 5] = np.linspace(0, 0.02, 5)
+    driver = build_head(sample_identity(3, "train", 0), n_vertices=2000)
+    clip = write_driving_clip(tmp_path / "drv", driver, np.zeros((5, len(EXPRESSIONS))), pose, 128, "head")
+    res = {}
+    for head in ("depth", "network"):
+        out = tmp_path / head
+        res[head] = animate(world["avatar"], clip, out,
+                            AnimateOptions(checkpoint=str(world["ckpt"]), head=head, preview=False), progress=False)
+        res[head]["positions"] = np.load(out / "animation.npz")["positions"].astype(np.float64)
+    assert res["depth"]["head"]["frames"] == res["depth"]["frames_network"]
+    assert res["network"]["head"] is None and res["network"]["options"]["head"] == "network"
+    rest = res["depth"]["positions"][0]
+    c = rest.mean(0)
+    M0 = pose_matrix(pose[0])
+    err = {}
+    for head, r in res.items():
+        e = []
+        for t in range(1, len(pose)):
+            M = pose_matrix(pose[t]) @ np.linalg.inv(M0)  # the head's motion since the reference frame
+            want = M[:3, :3] @ c + M[:3, 3]
+            e.append(np.linalg.norm(r["positions"][t].mean(0) - want))
+        err[head] = float(np.mean(e))
+    moved = np.linalg.norm(pose[1:, 3:] - pose[0, 3:], axis=1).mean()
+    assert err["depth"] < 0.002 and err["depth"] < 0.2 * min(err["network"], moved), (err, moved)
+    with pytest.raises(InputError, match="--head must be"):
+        animate(world["avatar"], world["clip"], tmp_path / "bad", AnimateOptions(head="neck"))
+
+
 def test_frames_without_face_hold_last_pose(world, tmp_path):
     """Frames 2-3 blacked out: counted, and their output equals the frame before."""
     from vfa.data.layout import ClipWriter, iter_clip, list_clips

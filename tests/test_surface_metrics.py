@@ -36,3 +36,17 @@ def test_umbrella_roughness_and_jitter_against_loops():
     assert np.allclose(frame_errors(P, T), np.linalg.norm(P - T, axis=-1).mean(1))
     rep = surface_report(P, T, F, np.arange(10), window=2)
     assert np.isclose(rep["error"]["first"], 1e3 * frame_errors(P[:2], T[:2], np.arange(10)).mean())
+
+
+def test_aligned_errors_ignore_rigid_motion():
+    from scipy.spatial.transform import Rotation
+
+    from vfa.evaluation.surface import aligned_errors
+
+    rng = np.random.default_rng(1)
+    T = rng.normal(size=(3, 50, 3)) * 0.05
+    R = Rotation.from_rotvec([0.1, 0.2, 0.0]).as_matrix()
+    assert np.allclose(aligned_errors(T @ R.T + 0.01, T), 0, atol=1e-12)
+    bumped = T.copy()
+    bumped[:, 0] += 0.01
+    assert (aligned_errors(bumped, T) > 0).all()

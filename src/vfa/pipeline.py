@@ -45,6 +45,7 @@ class AnimateOptions:
     checkpoint: str | None = None
     motion: str = "vfa"  # 'vfa' (network flow + depth) or 'landmarks' (baseline)
     eyes: str = "landmarks"  # --motion vfa: eyelids also from MediaPipe ('landmarks') or the flow alone ('network')
+    head: str = "depth"  # --motion vfa: rigid head motion from the driving depth ('depth') or the network's ('network')
     weights: str = "geodesic"  # or 'euclidean' (the paper's ablation)
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
     yaw_deg: float = 0.0
@@ -189,6 +190,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         raise InputError(f"--motion must be 'vfa' or 'landmarks', got {opts.motion!r}")
     if opts.eyes not in ("landmarks", "network"):
         raise InputError(f"--eyes must be 'landmarks' or 'network', got {opts.eyes!r}")
+    if opts.head not in ("depth", "network"):
+        raise InputError(f"--head must be 'depth' or 'network', got {opts.head!r}")
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError("exists and is not a directory", out_dir)
     stream = open_rgbd(driving)
@@ -230,12 +233,23 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         except ValueError as err:
             raise InputError(f"--motion landmarks: {err}", avatar) from None
 
+    retargeter.fps = fps
+    head = detector = None
+    if animator is not None and opts.head == "depth":
+        from vfa.retarget.headpose import DepthHeadPose, LastDetection
+
+        detector = LastDetection()
+        try:
+            head = DepthHeadPose(retargeter, detector)
+        except ValueError as err:  # controllers from a file, or too few on the skull
+            warnings.warn(f"--head depth is off for this avatar ({err}); the network's head motion", UserWarning)
+
     eyes = None
     if animator is not None and opts.eyes == "landmarks" and (retargeter.controllers.landmark >= 0).any():
         from vfa.retarget.landmarks import EyelidDriver
 
         try:
-            eyes = EyelidDriver(retargeter)
+            eyes = EyelidDriver(retargeter, detector)
         except ValueError as err:  # no face on the avatar's render for its scale: the flow alone
             warnings.warn(f"--eyes landmarks is off for this avatar ({err})", UserWarning)
         else:
@@ -315,7 +329,8 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
                 for i, (_, drv_color, drv_depth, drv_K) in enumerate(pending):
                     t = time.perf_counter()
                     off = None if eyes is None else eyes.offsets(drv_color, drv_depth, drv_K)
-                    clean = retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3], offsets=off)
+                    pose = None if head is None else head.observe(drv_color, drv_depth, drv_K)
+                    clean = retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3], offsets=off, head_pose=pose)
                     timings["retarget_s"] += time.perf_counter() - t
                     color = ((rgbd_np[i, :3].transpose(1, 2, 0) + 1) * 127.5).clip(0, 255).astype(np.uint8)
                     emit(clean, drv_color, color, _depth_to_rgb(rgbd_np[i, 3]))
@@ -387,6 +402,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         "timings_s": {k: round(v, 3) for k, v in {**setup.timings, **timings}.items()},
         "retarget": {k: int(v) for k, v in retargeter.stats.items()},
         "eyes": None if eyes is None else eyes.stats,
+        "head": None if head is None else head.stats,
         "controllers": len(retargeter.controllers),
         "vertices": V_src,
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},

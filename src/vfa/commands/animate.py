@@ -24,6 +24,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="--motion vfa: landmarks (default) adds MediaPipe's eyelid motion, relative to "
                         "the eye corners, to the network's on the eyelid controllers (not in the paper: "
                         "the bundled network does not carry blinks); network: the flow alone")
+    p.add_argument("--head", choices=["depth", "network"], default="depth",
+                   help="--motion vfa: the head's rigid motion from the driving depth (default; robust fit "
+                        "of depth-lifted MediaPipe landmarks on the skull, not in the paper) or from the "
+                        "network's flow and depth alone")
     p.add_argument("--weights", choices=["geodesic", "euclidean"], default="geodesic",
                    help="controller weights (euclidean is the paper's ablation)")
     p.add_argument("--controllers", default=None,
@@ -50,7 +54,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
 def options_from(args):
     from vfa.pipeline import AnimateOptions
 
-    return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, weights=args.weights,
+    return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, head=args.head,
+                          weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
                           front=args.front, max_frames=args.max_frames,
                           glb_max_frames=args.glb_max_frames, batch_size=args.batch_size,

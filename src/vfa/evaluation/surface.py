@@ -5,7 +5,8 @@
   adds that the truth does not have (a rigidly moved or smoothly deformed surface adds none);
 - **jitter**: per frame, the mean ``|P_{t+1} - 2 P_t + P_{t-1}|`` (second difference of vertex
   positions), reported next to the truth's own;
-- **error**: per frame, the mean vertex distance to the truth.
+- **error**: per frame, the mean vertex distance to the truth; **error_aligned** the same after the
+  best rigid alignment of the frame onto the truth (the non-rigid motion's error alone).
 
 All take ``(T, V, 3)`` arrays and an optional vertex subset; distances in the arrays' unit.
 """
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["umbrella_operator", "roughness", "jitter", "frame_errors", "surface_report"]
+__all__ = ["umbrella_operator", "roughness", "jitter", "frame_errors", "aligned_errors", "surface_report"]
 
 
 def umbrella_operator(faces: np.ndarray, n_vertices: int):
@@ -63,13 +64,28 @@ def frame_errors(P: np.ndarray, T: np.ndarray, vertices: np.ndarray | None = Non
     return np.linalg.norm(np.asarray(P, np.float64)[:, sel] - np.asarray(T, np.float64)[:, sel], axis=-1).mean(1)
 
 
+def aligned_errors(P: np.ndarray, T: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
+    """``(T,)`` per-frame mean vertex distance after the best rigid alignment (Kabsch over
+    ``vertices``) of each predicted frame onto the truth: the error of the non-rigid motion alone."""
+    from vfa.retarget.rigid import apply_rigid, kabsch
+
+    sel = slice(None) if vertices is None else vertices
+    out = np.empty(len(P))
+    for t in range(len(P)):
+        p, g = np.asarray(P[t], np.float64)[sel], np.asarray(T[t], np.float64)[sel]
+        out[t] = np.linalg.norm(apply_rigid(p, *kabsch(p, g)) - g, axis=1).mean()
+    return out
+
+
 def surface_report(P: np.ndarray, T: np.ndarray, faces: np.ndarray, vertices: np.ndarray | None = None,
                    window: int = 50, L=None) -> dict:
-    """Per-frame curves and summaries (mm, for arrays in metres): ``error``, ``roughness``,
+    """Per-frame curves and summaries (mm, for arrays in metres): ``error``, ``error_aligned``
+    (:func:`aligned_errors`), ``roughness``,
     ``jitter`` (with ``jitter_truth``), each as the mean over all frames, the first ``window`` and
     the last ``window`` frames."""
     L = umbrella_operator(faces, P.shape[1]) if L is None else L
-    curves = {"error": frame_errors(P, T, vertices), "roughness": roughness(P, T, L, vertices),
+    curves = {"error": frame_errors(P, T, vertices), "error_aligned": aligned_errors(P, T, vertices),
+              "roughness": roughness(P, T, L, vertices),
               "jitter": jitter(P, vertices), "jitter_truth": jitter(T, vertices)}
     out = {}
     for k, c in curves.items():

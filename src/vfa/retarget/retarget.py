@@ -82,6 +82,16 @@ class MeshRetargeter:
             frame and the result moved rigidly. A blend of translations bends a rotating head
             (each vertex gets the rotation's translation at its controllers, not at itself); this
             keeps it rigid. None: the paper's blend of the raw translations.
+        smooth_controllers: ``(lam, iters)``: Laplacian smoothing of the controllers' (head-frame)
+            displacements over their geodesic neighbourhoods (:func:`vfa.retarget.filters.smooth_on_graph`);
+            None = off.
+        smooth_vertices: ``(lam, iters)``: Laplacian smoothing of the blended vertex displacements
+            with the mesh's umbrella operator (:func:`vfa.retarget.filters.smooth_vertices`); None = off.
+        one_euro: ``(min_cutoff_hz, beta)``: One-Euro filtering of the controllers' head-frame
+            displacements over time (:class:`vfa.retarget.filters.OneEuro`, at ``self.fps``,
+            30 unless the caller sets it); None = off.
+        head_one_euro: ``(min_cutoff_hz, beta)``: the same for the rigid head motion (rotation
+            vector and translation); None = off.
     """
 
     def __init__(
@@ -102,6 +112,10 @@ class MeshRetargeter:
         cache_dir=True,
         controller_options: dict | None = None,
         head: str | None = "controllers",
+        smooth_controllers: tuple | None = None,
+        smooth_vertices: tuple | None = None,
+        one_euro: tuple | None = None,
+        head_one_euro: tuple | None = None,
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
@@ -161,6 +175,14 @@ class MeshRetargeter:
         from vfa.retarget.rigid import STABLE_LANDMARKS
 
         self.head = head
+        self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
+        self.one_euro, self.head_one_euro = one_euro, head_one_euro
+        self.fps = 30.0
+        self._L = None
+        if smooth_vertices is not None:
+            from vfa.evaluation.surface import umbrella_operator
+
+            self._L = umbrella_operator(mesh.faces, mesh.n_vertices).astype(np.float32)
         stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
         self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
         self._rigid_tol = 0.004 * mesh.scale
@@ -175,6 +197,8 @@ class MeshRetargeter:
         self._filtered = None
         self._last = None
         self.last_head = (np.eye(3), np.zeros(3))  # the rigid head motion factored out of the last frame
+        self._euro = None
+        self._head_euro = None
         self.stats = {"frames": 0, "frames_fallback": 0, "vertices_without_controller": 0}
         self.stats.update({f"dropped_{r}": 0 for r in REASONS + ("outlier",)})
 
@@ -243,6 +267,17 @@ class MeshRetargeter:
             fit = robust_rigid(self.rest_points, X, valid, min_scale=self._rigid_tol)
         return (np.eye(3), np.zeros(3)) if fit is None else fit[:2]
 
+    def _filter_head(self, R, t):
+        from scipy.spatial.transform import Rotation
+
+        from vfa.retarget.filters import OneEuro
+
+        if self._head_euro is None:
+            self._head_euro = OneEuro(self.fps, *self.head_one_euro)
+        x = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])[None]
+        y = self._head_euro(x)[0]
+        return Rotation.from_rotvec(y[:3]).as_matrix(), y[3:]
+
     def deform_cleaned(self, flow, animated_depth, offsets=None, head_pose=None) -> np.ndarray:
         """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``.
 
@@ -291,15 +326,32 @@ class MeshRetargeter:
             X = np.where(valid[:, None], (X - t_h) @ R_h, X)  # R^T (X - t): the head's frame
             if head_pose is not None:
                 R_h, t_h = (np.asarray(a, dtype=np.float64) for a in head_pose)
+        if self.head_one_euro is not None and (self.head is not None or head_pose is not None):
+            R_h, t_h = self._filter_head(R_h, t_h)
         self.last_head = (R_h, t_h)
         t = np.where(valid[:, None], X - self.rest_points, 0.0)
+        if self.one_euro is not None:
+            from vfa.retarget.filters import OneEuro
+
+            if self._euro is None:
+                self._euro = OneEuro(self.fps, *self.one_euro)
+            t = np.where(valid[:, None], self._euro(t, valid), 0.0)
+        if self.smooth_controllers is not None:
+            from vfa.retarget.filters import smooth_on_graph
+
+            t = np.where(valid[:, None], smooth_on_graph(t, self._neighbours, valid, *self.smooth_controllers), 0.0)
         if self.blend_mode == "rigid":
-            moved = np.where(valid[:, None], X, self.rest_points)
+            moved = self.rest_points + t
             R = kabsch_rotations(self.rest_points, moved, self._neighbours, valid)
             out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, rotations=R, centers=self.rest_points)
         else:
             out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
         self.stats["vertices_without_controller"] += n_bad
+        if self._L is not None:
+            from vfa.retarget.filters import smooth_vertices
+
+            rest = self.mesh.vertices
+            out = rest + smooth_vertices((out - rest).astype(np.float32), self._L, *self.smooth_vertices)
         if self.head is not None or head_pose is not None:
             out = out @ R_h.T + t_h
         self._last = out

@@ -1,0 +1,95 @@
+"""Spatial and temporal filters of controller motion (not in the paper).
+
+- :func:`smooth_on_graph`: Laplacian smoothing ``x <- x + lam (mean of neighbours - x)``, ``iters``
+  times, over the controllers' geodesic neighbourhoods (controllers not tracked this frame neither
+  give nor take): noise in single controllers (a wrong depth under one of them) is spread out.
+- :func:`smooth_vertices`: the same with the mesh's umbrella operator on a per-vertex field (the
+  authors' code smooths that way, lambda 0.6, 5 iterations): the mouth and eye openings are holes
+  of the mesh, so the lips do not mix.
+- :class:`OneEuro`: the One-Euro filter (Casiez et al., CHI 2012) on ``(K, 3)`` tracks, vectorised:
+  a low-pass whose cut-off grows with the speed, so slow motion is steadied and fast motion
+  (a jaw opening) keeps up. Rows not observed in a frame keep their state; a row seen again after a
+  gap starts afresh.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["smooth_on_graph", "smooth_vertices", "OneEuro"]
+
+
+def smooth_on_graph(x: np.ndarray, neighbours: np.ndarray, valid: np.ndarray, lam: float = 0.6,
+                    iters: int = 5) -> np.ndarray:
+    """``x (K, C)`` smoothed over ``neighbours (K, n)`` (indices; a row's own index is ignored)
+    among the ``valid (K,)`` rows; invalid rows are returned unchanged."""
+    x = np.asarray(x, dtype=np.float64).copy()
+    K = len(x)
+    nb = np.asarray(neighbours)
+    m = valid[nb] & (nb != np.arange(K)[:, None])
+    cnt = m.sum(1)
+    upd = valid & (cnt > 0)
+    for _ in range(iters):
+        mean = (np.where(m[..., None], x[nb], 0.0)).sum(1) / np.maximum(cnt, 1)[:, None]
+        x[upd] += lam * (mean[upd] - x[upd])
+    return x
+
+
+def smooth_vertices(x: np.ndarray, L, lam: float = 0.6, iters: int = 5) -> np.ndarray:
+    """``x (V, C)`` smoothed with ``x <- x - lam L x`` (``L`` the umbrella operator ``I - D^-1 A``,
+    :func:`vfa.evaluation.surface.umbrella_operator`), ``iters`` times."""
+    x = np.asarray(x)
+    for _ in range(iters):
+        x = x - lam * (L @ x)
+    return x
+
+
+class OneEuro:
+    """One-Euro filter of ``(K, C)`` tracks sampled at ``fps``.
+
+    ``min_cutoff`` (Hz) sets the smoothing at rest, ``beta`` (per unit of speed, 1/(unit/s)) how
+    fast the cut-off rises with speed, ``d_cutoff`` (Hz) the low-pass of the speed estimate.
+    ``__call__(x (K, C), valid (K,)) -> (K, C)``: invalid rows are passed through.
+    """
+
+    def __init__(self, fps: float = 30.0, min_cutoff: float = 1.0, beta: float = 0.0, d_cutoff: float = 1.0):
+        if fps <= 0 or min_cutoff <= 0 or d_cutoff <= 0 or beta < 0:
+            raise ValueError("OneEuro needs fps, min_cutoff, d_cutoff > 0 and beta >= 0")
+        self.fps, self.min_cutoff, self.beta, self.d_cutoff = float(fps), float(min_cutoff), float(beta), float(d_cutoff)
+        self.reset()
+
+    def reset(self) -> None:
+        self._x = None
+        self._dx = None
+        self._seen = None
+
+    def _alpha(self, cutoff):
+        tau = 1.0 / (2 * math.pi * cutoff)
+        return 1.0 / (1.0 + tau * self.fps)
+
+    def __call__(self, x: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        valid = np.ones(len(x), bool) if valid is None else np.asarray(valid, bool)
+        if self._x is None:
+            self._x = np.where(valid[:, None], x, 0.0)
+            self._dx = np.zeros_like(x)
+            self._seen = valid.copy()
+            return x.copy()
+        fresh = valid & ~self._seen
+        cont = valid & self._seen
+        dx = (x - self._x) * self.fps
+        a_d = self._alpha(self.d_cutoff)
+        dx_hat = a_d * dx + (1 - a_d) * self._dx
+        speed = np.linalg.norm(dx_hat, axis=1)
+        a = self._alpha(self.min_cutoff + self.beta * speed)[:, None]
+        x_hat = a * x + (1 - a) * self._x
+        out = x.copy()
+        out[cont] = x_hat[cont]
+        self._dx[cont] = dx_hat[cont]
+        self._x[cont] = x_hat[cont]
+        self._x[fresh] = x[fresh]
+        self._dx[fresh] = 0.0
+        self._seen = valid.copy()  # a row lost this frame starts afresh when seen again
+        return out

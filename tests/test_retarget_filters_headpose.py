@@ -1,0 +1,148 @@
+"""Controller filters (graph/mesh Laplacian smoothing, One-Euro) against loops, and the depth head pose."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vfa.retarget.filters import OneEuro, smooth_on_graph, smooth_vertices
+
+
+def test_smooth_on_graph_against_loop():
+    rng = np.random.default_rng(0)
+    K = 12
+    x = rng.normal(size=(K, 3))
+    nb = np.stack([np.roll(np.arange(K), s) for s in (0, 1, -1, 2)], axis=1)
+    valid = np.ones(K, bool)
+    valid[4] = False
+    got = smooth_on_graph(x, nb, valid, lam=0.5, iters=3)
+    ref = x.copy()
+    for _ in range(3):
+        new = ref.copy()
+        for k in range(K):
+            if not valid[k]:
+                continue
+            ns = [j for j in nb[k] if j != k and valid[j]]
+            new[k] = ref[k] + 0.5 * (np.mean([ref[j] for j in ns], axis=0) - ref[k])
+        ref = new
+    assert np.allclose(got, ref)
+    assert np.array_equal(got[4], x[4])
+
+
+def test_smooth_vertices_keeps_linear_fields_on_a_closed_mesh_and_damps_noise():
+    import trimesh
+
+    from vfa.evaluation.surface import umbrella_operator
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    L = umbrella_operator(m.faces, len(m.vertices))
+    const = np.tile([0.1, -0.2, 0.3], (len(m.vertices), 1))
+    assert np.allclose(smooth_vertices(const, L), const)
+    noise = np.random.default_rng(1).normal(size=(len(m.vertices), 3))
+    assert np.abs(smooth_vertices(noise, L)).mean() < 0.5 * np.abs(noise).mean()
+    ref = noise.copy()
+    for _ in range(5):
+        ref = ref - 0.6 * (L @ ref)
+    assert np.allclose(smooth_vertices(noise, L, 0.6, 5), ref)
+
+
+def _one_euro_scalar(xs, fps, min_cutoff, beta, d_cutoff):
+    """The One-Euro filter as published (Casiez et al. 2012), one scalar track."""
+    def alpha(c):
+        te = 1.0 / fps
+        tau = 1.0 / (2 * math.pi * c)
+        return 1.0 / (1.0 + tau / te)
+
+    out, x_prev, dx_prev = [], None, 0.0
+    for x in xs:
+        if x_prev is None:
+            x_prev = x
+            out.append(x)
+            continue
+        dx = (x - x_prev) * fps
+        dx_hat = alpha(d_cutoff) * dx + (1 - alpha(d_cutoff)) * dx_prev
+        a = alpha(min_cutoff + beta * abs(dx_hat))
+        x_hat = a * x + (1 - a) * x_prev
+        out.append(x_hat)
+        x_prev, dx_prev = x_hat, dx_hat
+    return np.array(out)
+
+
+def test_one_euro_against_the_published_scalar_filter_and_gaps():
+    rng = np.random.default_rng(2)
+    xs = np.cumsum(rng.normal(size=40)) * 0.01
+    f = OneEuro(fps=30, min_cutoff=1.0, beta=5.0, d_cutoff=1.0)
+    got = np.array([f(np.array([[x, 0.0, 0.0]]))[0, 0] for x in xs])
+    assert np.allclose(got, _one_euro_scalar(xs, 30, 1.0, 5.0, 1.0))
+    # a row lost for a frame passes through, and starts afresh when seen again
+    f = OneEuro(fps=30, min_cutoff=1.0)
+    f(np.zeros((2, 3)))
+    y = f(np.ones((2, 3)), np.array([True, False]))
+    assert 0 < y[0, 0] < 1 and y[1, 0] == 1
+    y = f(np.full((2, 3), 2.0))
+    assert y[1, 0] == 2.0 and y[0, 0] < 2.0
+    with pytest.raises(ValueError):
+        OneEuro(fps=0)
+
+
+def _fake_retargeter(points, ids):
+    from vfa.geometry.camera import Camera
+
+    R = Rotation.from_euler("y", 180, degrees=True).as_matrix()  # a camera looking along -z of the world
+    cam = Camera(K=np.array([[300.0, 0, 64], [0, 300.0, 64], [0, 0, 1]]), width=128, height=128, R=R,
+                 t=np.array([0.0, 0.0, 0.6]))
+    return SimpleNamespace(controllers=SimpleNamespace(landmark=ids, points=points), camera=cam)
+
+
+def test_depth_head_pose_maps_the_driving_motion_into_the_avatar_world(monkeypatch):
+    from vfa.retarget.headpose import DepthHeadPose
+    from vfa.retarget.rigid import STABLE_LANDMARKS, apply_rigid
+
+    rng = np.random.default_rng(3)
+    ids = np.array(STABLE_LANDMARKS[:20])
+    avatar_world = rng.normal(size=(20, 3)) * 0.04
+    rt = _fake_retargeter(avatar_world, ids)
+    cam = rt.camera
+    A_cam = avatar_world @ cam.R.T + cam.t
+    D0 = 0.5 * A_cam + np.array([0.01, 0.0, 0.1])  # a driving face half the avatar's size, elsewhere
+    R_c = Rotation.from_euler("yxz", [10, -4, 3], degrees=True).as_matrix()
+    t_c = np.array([0.004, -0.002, -0.015])
+    frames = [D0, apply_rigid(D0, R_c, t_c), None, "no-depth"]
+    hp = DepthHeadPose(rt, detector=lambda img: None)
+
+    def lift(color, depth, K):
+        X = frames[color]
+        if X is None:
+            return None
+        if isinstance(X, str):
+            return np.full((20, 3), np.nan)
+        out = np.full((478, 3), np.nan)
+        out[ids] = X
+        return out[ids]
+
+    monkeypatch.setattr(hp, "_lift", lift)
+    R0, t0 = hp.observe(0, None, None)
+    assert np.allclose(R0, np.eye(3)) and np.allclose(t0, 0)
+    assert hp.scale == pytest.approx(2.0)
+    R_w, t_w = hp.observe(1, None, None)
+    # expected in the avatar camera: the driving motion about the skull centroid, its displacement x 2
+    c_d, c_a = D0.mean(0), A_cam.mean(0)
+    delta = R_c @ c_d + t_c - c_d
+    want_cam = (A_cam - c_a) @ R_c.T + c_a + 2 * delta
+    got_cam = apply_rigid(avatar_world, R_w, t_w) @ cam.R.T + cam.t
+    assert np.abs(got_cam - want_cam).max() < 1e-9
+    # missed face and missing depth: hold the last pose, counted
+    for i in (2, 3):
+        R_h, t_h = hp.observe(i, None, None)
+        assert np.allclose(R_h, R_w) and np.allclose(t_h, t_w)
+    assert hp.stats["frames_held_no_face"] == 1 and hp.stats["frames_held_no_depth"] == 1
+
+
+def test_depth_head_pose_needs_skull_controllers():
+    from vfa.retarget.headpose import DepthHeadPose
+
+    rt = _fake_retargeter(np.zeros((3, 3)), np.array([-1, -1, 13]))
+    with pytest.raises(ValueError, match="--head depth needs"):
+        DepthHeadPose(rt, detector=lambda img: None)
