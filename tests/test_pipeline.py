@@ -107,12 +107,14 @@ def test_head_option(world, tmp_path):
     from vfa.data.synthetic.world import build_head
     from vfa.evaluation.retarget_eval import write_driving_clip
 
-    # the head turns 8 degrees and comes 2 cm towards the camera (+z of the head frame)
-    pose = np.zeros((5, 6))
-    pose[:, 0] = np.linspace(0, 8, 5)
-    pose[:, 5] = np.linspace(0, 0.02, 5)
+    # the head turns 8 degrees and comes 2 cm towards the camera (+z of the head frame), then holds
+    # still (the head pose's temporal filter catches up)
+    n = 10
+    pose = np.zeros((n, 6))
+    pose[:, 0] = np.minimum(np.arange(n) / 4, 1) * 8
+    pose[:, 5] = np.minimum(np.arange(n) / 4, 1) * 0.02
     driver = build_head(sample_identity(3, "train", 0), n_vertices=2000)
-    clip = write_driving_clip(tmp_path / "drv", driver, np.zeros((5, len(EXPRESSIONS))), pose, 128, "head")
+    clip = write_driving_clip(tmp_path / "drv", driver, np.zeros((n, len(EXPRESSIONS))), pose, 128, "head")
     res = {}
     for head in ("depth", "network"):
         out = tmp_path / head
@@ -127,7 +129,7 @@ def test_head_option(world, tmp_path):
     err = {}
     for head, r in res.items():
         e = []
-        for t in range(1, len(pose)):
+        for t in range(n - 3, n):  # held still
             M = pose_matrix(pose[t]) @ np.linalg.inv(M0)  # the head's motion since the reference frame
             want = M[:3, :3] @ c + M[:3, 3]
             e.append(np.linalg.norm(r["positions"][t].mean(0) - want))

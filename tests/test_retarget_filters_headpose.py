@@ -146,3 +146,29 @@ def test_depth_head_pose_needs_skull_controllers():
     rt = _fake_retargeter(np.zeros((3, 3)), np.array([-1, -1, 13]))
     with pytest.raises(ValueError, match="--head depth needs"):
         DepthHeadPose(rt, detector=lambda img: None)
+
+
+def test_smoothed_weights_equal_smoothing_the_blended_displacements():
+    import trimesh
+
+    from vfa.evaluation.surface import umbrella_operator
+    from vfa.geometry.skinning import SkinWeights, blend
+    from vfa.retarget.filters import smoothed_weights
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    rng = np.random.default_rng(4)
+    K = 30
+    ctrl = V[rng.choice(len(V), K, replace=False)]
+    d = np.linalg.norm(V[:, None] - ctrl[None], axis=-1)
+    idx = np.argsort(d, axis=1)[:, :6]
+    skin = SkinWeights.from_knn(idx, np.take_along_axis(d, idx, 1), K, eps=1e-6)
+    t = rng.normal(size=(K, 3)) * 0.01
+    raw, _ = blend(V, skin, t)
+    ref = V + smooth_vertices(raw - V, umbrella_operator(F, len(V)), 0.6, 4)
+    sm = smoothed_weights(skin, F, 0.6, 4, prune=0.0)
+    got, _ = blend(V, sm, t)
+    assert np.abs(got - ref).max() < 1e-6  # float32 blend
+    assert np.allclose(sm.weight.sum(1), 1)
+    pruned, _ = blend(V, smoothed_weights(skin, F, 0.6, 4), t)
+    assert np.abs(pruned - ref).max() < 2e-5

@@ -122,8 +122,10 @@ def setup_avatar(mesh_path, net_size: int, opts: AnimateOptions) -> AvatarSetup:
     depth_norm = DepthNorm.from_reference(src.depth)
     t1 = time.perf_counter()
     controllers = None if opts.controllers is None else controllers_from_file(opts.controllers, mesh)
+    from vfa.retarget.retarget import NETWORK_FILTERS
+
     retargeter = MeshRetargeter(mesh, camera, controllers=controllers, weights=opts.weights,
-                                depth_norm=depth_norm)
+                                depth_norm=depth_norm, **(NETWORK_FILTERS if opts.motion == "vfa" else {}))
     t2 = time.perf_counter()
     return AvatarSetup(mesh, camera, net_camera, src.color, src.depth, depth_norm, retargeter,
                        {"load_render_s": t1 - t0, "rig_s": t2 - t1})

@@ -459,10 +459,13 @@ def _network_figure(path, driver, drv_expr, drv_pose, av, gt, preds: dict, frame
 def _oracle_through_setup(setup, gt: np.ndarray) -> np.ndarray:
     """The exact flow and depth of each ground-truth frame ``gt (T, V_src, 3)`` fed to the retargeter
     ``vfa animate`` builds (:func:`vfa.pipeline.setup_avatar`: its camera, controllers and depth
-    normalisation): what a perfect network would give through the same path. ``(T, V_src, 3)``."""
+    normalisation; its spatial smoothing, not its temporal filters): what a perfect network would
+    give through the same path. ``(T, V_src, 3)``."""
     mesh, rt = setup.mesh, setup.retargeter
     idx = mesh.source_index
     keep = idx >= 0
+    filters = rt.one_euro, rt.head_one_euro
+    rt.one_euro = rt.head_one_euro = None  # temporal filters are for noisy input: exact flow needs none
     rt.reset()
     out = []
     for v in gt:
@@ -470,6 +473,7 @@ def _oracle_through_setup(setup, gt: np.ndarray) -> np.ndarray:
         cleaned[idx[keep]] = v[keep]
         flow, depth = oracle_flow(mesh.vertices, mesh.with_vertices(cleaned), rt.camera)
         out.append(mesh.to_source_order(rt.deform_cleaned(flow, setup.depth_norm.normalize(depth))))
+    rt.one_euro, rt.head_one_euro = filters
     rt.reset()
     return np.stack(out).astype(np.float64)
 

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-__all__ = ["smooth_on_graph", "smooth_vertices", "OneEuro"]
+__all__ = ["smooth_on_graph", "smooth_vertices", "smoothed_weights", "OneEuro"]
 
 
 def smooth_on_graph(x: np.ndarray, neighbours: np.ndarray, valid: np.ndarray, lam: float = 0.6,
@@ -44,6 +44,39 @@ def smooth_vertices(x: np.ndarray, L, lam: float = 0.6, iters: int = 5) -> np.nd
     for _ in range(iters):
         x = x - lam * (L @ x)
     return x
+
+
+def smoothed_weights(skin, faces: np.ndarray, lam: float = 0.6, iters: int = 5, prune: float = 1e-3):
+    """Skin weights with :func:`smooth_vertices` folded in: ``S W`` for ``S = (I - lam L)^iters``
+    (``L`` the umbrella operator of ``faces``), so that blending with them gives the smoothed
+    displacements of blending with ``skin`` (:class:`vfa.geometry.skinning.SkinWeights`). Entries
+    below ``prune`` x their row's largest are dropped and the rows renormalised (rows sum to 1
+    as before: ``L`` annihilates constants)."""
+    from vfa.evaluation.surface import umbrella_operator
+    from vfa.geometry.skinning import SkinWeights
+
+    W = skin.matrix.tocsr().astype(np.float64)
+    V, K = W.shape
+    L = umbrella_operator(faces, V)
+    for _ in range(int(iters)):
+        W = (W - lam * (L @ W)).tocsr()
+    W.eliminate_zeros()
+    rowmax = np.zeros(V)
+    np.maximum.at(rowmax, np.repeat(np.arange(V), np.diff(W.indptr)), np.abs(W.data))
+    keep = np.abs(W.data) >= prune * np.repeat(rowmax, np.diff(W.indptr))
+    W.data = np.where(keep, W.data, 0.0)
+    W.eliminate_zeros()
+    n = np.diff(W.indptr)
+    k = max(int(n.max()) if len(n) else 1, 1)
+    index = np.full((V, k), -1, dtype=np.int64)
+    weight = np.zeros((V, k))
+    rows = np.repeat(np.arange(V), n)
+    cols = np.arange(len(W.data)) - np.repeat(W.indptr[:-1], n)
+    index[rows, cols] = W.indices
+    weight[rows, cols] = W.data
+    s = weight.sum(1, keepdims=True)
+    weight = np.divide(weight, s, out=np.zeros_like(weight), where=np.abs(s) > 1e-12)
+    return SkinWeights(index, weight, K)
 
 
 class OneEuro:

@@ -26,7 +26,12 @@ from vfa.geometry.skinning import SkinWeights, blend, kabsch_rotations
 from vfa.retarget.controllers import Controllers, find_controllers
 from vfa.retarget.track import REASONS, track_controllers
 
-__all__ = ["MeshRetargeter", "to_numpy_frame"]
+__all__ = ["MeshRetargeter", "to_numpy_frame", "NETWORK_FILTERS"]
+
+#: The filters ``vfa animate --motion vfa`` rigs with (not in the paper), chosen on the synthetic
+#: ground truth (``benchmarks/surface_quality.py``): each lowered the network path's error as
+#: well as its roughness or jitter. The exact flow needs none (temporal filters only add lag).
+NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "one_euro": (1.0, 50.0), "head_one_euro": (1.0, 5.0)}
 
 
 def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:
@@ -86,7 +91,11 @@ class MeshRetargeter:
             displacements over their geodesic neighbourhoods (:func:`vfa.retarget.filters.smooth_on_graph`);
             None = off.
         smooth_vertices: ``(lam, iters)``: Laplacian smoothing of the blended vertex displacements
-            with the mesh's umbrella operator (:func:`vfa.retarget.filters.smooth_vertices`); None = off.
+            with the mesh's umbrella operator, ``d <- d - lam L d`` ``iters`` times (the authors'
+            code: 0.6 x 5). Linear, so it is folded into the weights once (``S W``, entries
+            below 1e-3 of their row dropped and the rows renormalised): the same result as
+            smoothing every frame's displacements when all controllers are tracked, at the cost
+            of a blend with more controllers per vertex. None = off (the paper).
         one_euro: ``(min_cutoff_hz, beta)``: One-Euro filtering of the controllers' head-frame
             displacements over time (:class:`vfa.retarget.filters.OneEuro`, at ``self.fps``,
             30 unless the caller sets it); None = off.
@@ -148,6 +157,10 @@ class MeshRetargeter:
             knn = knn_euclidean(mesh.vertices, c.points, k=k)
         self.knn = knn
         self.skin = SkinWeights.from_knn(knn.index, knn.dist, K, eps=(eps_rel * mesh.scale) ** 2)
+        if smooth_vertices is not None:
+            from vfa.retarget.filters import smoothed_weights
+
+            self.skin = smoothed_weights(self.skin, mesh.faces, *smooth_vertices)
         self.source_uv = camera.project(c.points.astype(np.float64))[:, :2]
         # rest positions read through the same path as the frames (bilinear depth of the source
         # render at the controller pixel, unprojected), so that an identity flow with the source
@@ -178,11 +191,6 @@ class MeshRetargeter:
         self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
         self.one_euro, self.head_one_euro = one_euro, head_one_euro
         self.fps = 30.0
-        self._L = None
-        if smooth_vertices is not None:
-            from vfa.evaluation.surface import umbrella_operator
-
-            self._L = umbrella_operator(mesh.faces, mesh.n_vertices).astype(np.float32)
         stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
         self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
         self._rigid_tol = 0.004 * mesh.scale
@@ -347,11 +355,6 @@ class MeshRetargeter:
         else:
             out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
         self.stats["vertices_without_controller"] += n_bad
-        if self._L is not None:
-            from vfa.retarget.filters import smooth_vertices
-
-            rest = self.mesh.vertices
-            out = rest + smooth_vertices((out - rest).astype(np.float32), self._L, *self.smooth_vertices)
         if self.head is not None or head_pose is not None:
             out = out @ R_h.T + t_h
         self._last = out
