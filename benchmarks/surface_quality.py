@@ -45,7 +45,7 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
     from vfa.data.synthetic.identity import sample_identity
     from vfa.data.synthetic.world import build_head
     from vfa.evaluation.retarget_eval import _oracle_through_setup, eval_avatar, network_checkpoint, write_driving_clip
-    from vfa.evaluation.surface import surface_report, umbrella_operator
+    from vfa.evaluation.surface import frame_errors, rigidity_errors, surface_report, umbrella_operator
     from vfa.pipeline import AnimateOptions, animate, setup_avatar
 
     out.mkdir(parents=True, exist_ok=True)
@@ -62,6 +62,7 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
         np.save(out / "positions_truth.npy", gt.astype(np.float32))
     face = np.arange(av.head.n_face_vertices)
     L = umbrella_operator(av.head.faces, av.n_vertices)
+    parts = rigid_parts(av.head)
     report = {"frames": frames, "kind": kind, "vertices": int(av.n_vertices), "face_vertices": int(len(face)),
               "checkpoint": info, "driver": driver.identity.name, "trajectory_seed": seed,
               "animate_options": animate_options or {}, "methods": {}}
@@ -98,6 +99,10 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
             if save_positions:
                 np.save(out / f"positions_{method}.npy", P.astype(np.float32))
             rep = surface_report(P, gt, av.head.faces, face, window=window, L=L)
+            rep["rigid_parts"] = {name: {"vertices": int(len(v)),
+                                         "rigidity_mm": _stats(rigidity_errors(P, gt[0], v) * 1e3),
+                                         "error_mm": _stats(frame_errors(P, gt, v) * 1e3)}
+                                  for name, v in parts.items()}
             rep["seconds"] = time.perf_counter() - t
             report["methods"][method] = rep
             log(_line(method, rep))
@@ -107,12 +112,40 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
     return report
 
 
+def rigid_parts(head) -> dict:
+    """The synthetic head's rigid interior parts: ``{'upper_teeth', 'lower_teeth', 'eyeball_*'}`` ->
+    vertex indices (connected components other than the face: the teeth are the two 50-vertex
+    strips, upper one higher; eyeballs the two largest closed spheres)."""
+    from vfa.geometry.mesh import connected_components
+
+    lab = connected_components(head.n_vertices, head.faces)
+    comps = [np.flatnonzero(lab == i) for i in np.unique(lab)]
+    comps = [c for c in comps if c.min() >= head.n_face_vertices]  # not connected to the face
+    V = head.vertices()
+    teeth = sorted([c for c in comps if len(c) == 50], key=lambda c: -V[c, 1].mean())
+    out = {}
+    if len(teeth) == 2:
+        out["upper_teeth"], out["lower_teeth"] = teeth
+    balls = sorted([c for c in comps if len(c) != 50], key=lambda c: -len(c))[:2]
+    for c in sorted(balls, key=lambda c: V[c, 0].mean()):
+        out[f"eyeball_{'right' if not any(k.startswith('eyeball') for k in out) else 'left'}"] = c
+    return out
+
+
+def _stats(x: np.ndarray) -> dict:
+    return {"mean": float(np.mean(x)), "max": float(np.max(x))}
+
+
 def _line(method: str, rep: dict) -> str:
     s = f"{method:10s}"
     for k in ("error", "error_aligned", "roughness", "jitter", "jitter_truth"):
         r = rep[k]
         s += f" | {k} {r['mean']:.3f} (first {r['first']:.3f}, last {r['last']:.3f})"
-    return s + f" | {rep['seconds']:.0f} s"
+    s += f" | {rep['seconds']:.0f} s"
+    for name, r in rep.get("rigid_parts", {}).items():
+        s += (f"\n    {name:12s} rigidity mean {r['rigidity_mm']['mean']:.4f} max {r['rigidity_mm']['max']:.4f} mm,"
+              f" error mean {r['error_mm']['mean']:.3f} mm")
+    return s
 
 
 def _plot(report: dict, path: Path) -> None:

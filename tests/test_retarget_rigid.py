@@ -100,3 +100,45 @@ def test_retargeter_keeps_a_rotating_head_rigid():
     assert np.linalg.norm(out - gt, axis=1).mean() > 3e-3
     with pytest.raises(ValueError):
         MeshRetargeter(mesh, cam, controllers=ctrl, cache_dir=None, head="skull")
+
+
+def test_a_part_without_controllers_moves_rigidly():
+    """A small plate behind the dome (its own component, no controller on it, like teeth): under a
+    non-rigid motion of the dome it follows the best rigid fit of its nearest controllers, exactly
+    rigid; blended per vertex it bends."""
+    from test_retarget import dome, grid_controllers
+
+    from vfa.evaluation.retarget_eval import oracle_flow
+    from vfa.evaluation.surface import rigidity_errors
+    from vfa.geometry.camera import frame_mesh
+    from vfa.geometry.mesh import Mesh
+    from vfa.retarget.retarget import MeshRetargeter
+
+    d = dome()
+    g = np.linspace(-0.02, 0.02, 6)
+    X, Y = np.meshgrid(g, g)
+    plate = np.c_[X.ravel(), Y.ravel() - 0.02, np.full(X.size, -0.02)]
+    idx = np.arange(36).reshape(6, 6) + d.n_vertices
+    pf = np.array([[idx[i, j], idx[i, j + 1], idx[i + 1, j + 1]] for i in range(5) for j in range(5)]
+                  + [[idx[i, j], idx[i + 1, j + 1], idx[i + 1, j]] for i in range(5) for j in range(5)])
+    mesh = Mesh.from_arrays(np.concatenate([d.vertices, plate]), np.concatenate([d.faces, pf]))
+    cam = frame_mesh(mesh.vertices, 128, 128, front=(0, 0, 1))
+    ctrl = grid_controllers(d)
+    V = mesh.vertices
+    # a jaw-like bend: the lower half rotates about a horizontal axis, the upper half stays
+    ang = np.radians(6.0) * np.clip(-V[:, 1] / 0.05, 0, 1)
+    gt = V.copy()
+    gt[:, 1] = V[:, 1] * np.cos(ang) - V[:, 2] * np.sin(ang)
+    gt[:, 2] = V[:, 1] * np.sin(ang) + V[:, 2] * np.cos(ang)
+    flow, depth = oracle_flow(V, mesh.with_vertices(gt), cam)
+    plate_v = np.flatnonzero(mesh.component_labels != mesh.component_labels[0])
+    assert len(plate_v) == 36
+    out = {}
+    for rp in (True, False):
+        rt = MeshRetargeter(mesh, cam, controllers=ctrl, cache_dir=None, rigid_parts=rp)
+        out[rp] = rt.deform_cleaned(flow, depth)
+    rig = {rp: rigidity_errors(o[None], V, plate_v)[0] for rp, o in out.items()}
+    assert rig[True] < 1e-9 and rig[False] > 1e-5, rig
+    # the plate is driven by its 10 nearest controllers, weights normalised
+    verts, cidx, w = MeshRetargeter(mesh, cam, controllers=ctrl, cache_dir=None)._rigid_parts[0]
+    assert np.array_equal(np.sort(verts), plate_v) and len(cidx) == 10 and np.isclose(w.sum(), 1)

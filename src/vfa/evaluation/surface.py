@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["umbrella_operator", "roughness", "jitter", "frame_errors", "aligned_errors", "surface_report"]
+__all__ = ["umbrella_operator", "roughness", "jitter", "frame_errors", "aligned_errors", "rigidity_errors",
+           "surface_report"]
 
 
 def umbrella_operator(faces: np.ndarray, n_vertices: int):
@@ -74,6 +75,19 @@ def aligned_errors(P: np.ndarray, T: np.ndarray, vertices: np.ndarray | None = N
     for t in range(len(P)):
         p, g = np.asarray(P[t], np.float64)[sel], np.asarray(T[t], np.float64)[sel]
         out[t] = np.linalg.norm(apply_rigid(p, *kabsch(p, g)) - g, axis=1).mean()
+    return out
+
+
+def rigidity_errors(P: np.ndarray, rest: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """``(T,)`` per-frame mean distance of ``P[t, vertices]`` from the best rigid motion of
+    ``rest[vertices]`` onto them (0 for a part that moves rigidly)."""
+    from vfa.retarget.rigid import apply_rigid, kabsch
+
+    r = np.asarray(rest, np.float64)[vertices]
+    out = np.empty(len(P))
+    for t in range(len(P)):
+        p = np.asarray(P[t], np.float64)[vertices]
+        out[t] = np.linalg.norm(apply_rigid(r, *kabsch(r, p)) - p, axis=1).mean()
     return out
 
 

@@ -101,6 +101,14 @@ class MeshRetargeter:
             30 unless the caller sets it); None = off.
         head_one_euro: ``(min_cutoff_hz, beta)``: the same for the rigid head motion (rotation
             vector and translation); None = off.
+        rigid_parts: True (default) or a count n (True: 10): a connected component of the mesh
+            that holds no controller (teeth, eyeballs) moves rigidly, by the best rigid fit
+            (weighted Kabsch, float64, weights ``1/d^2``) of the motion of the n controllers
+            nearest to its centroid: upper teeth with the upper lip, lower teeth with the lower
+            lip and chin; not by per-vertex blending, which stretches them. On the synthetic
+            ground truth (oracle flow, ``benchmarks/surface_quality.py``) this also lowers the
+            teeth's error (upper 2.0 -> 1.5 mm, lower 1.6 -> 1.3 mm; 20 or 40 controllers, or
+            per-vertex nearest ones, were worse). False = blended like the rest.
     """
 
     def __init__(
@@ -125,6 +133,7 @@ class MeshRetargeter:
         smooth_vertices: tuple | None = None,
         one_euro: tuple | None = None,
         head_one_euro: tuple | None = None,
+        rigid_parts: bool | int = True,
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
@@ -194,9 +203,37 @@ class MeshRetargeter:
         stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
         self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
         self._rigid_tol = 0.004 * mesh.scale
+        self._rigid_k = 10 if rigid_parts is True else int(rigid_parts)
+        self._rigid_parts = self._find_rigid_parts(k) if rigid_parts else []
         si = mesh.source_index
         self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
         self.reset()
+
+    def _find_rigid_parts(self, k: int) -> list:
+        """``[(vertices (n,), controllers (m,), weights (m,))]`` of the components without a controller."""
+        mesh, c = self.mesh, self.controllers
+        labels = mesh.component_labels
+        held = np.unique(labels[mesh.faces[c.tri, 0]])
+        parts = []
+        for lab in np.setdiff1d(np.unique(labels[mesh.faces.ravel()]), held):
+            verts = np.flatnonzero(labels == lab)
+            centre = mesh.vertices[verts].mean(0, keepdims=True)
+            kn = knn_euclidean(centre, c.points, k=min(self._rigid_k, len(c)))
+            ctrl = kn.index[0]
+            w = 1.0 / (kn.dist[0] ** 2 + (1e-3 * mesh.scale) ** 2)
+            parts.append((verts, ctrl, w / w.sum()))
+        return parts
+
+    def _move_rigid_parts(self, out: np.ndarray, moved: np.ndarray, valid: np.ndarray) -> None:
+        """Overwrite ``out``'s rigid parts with the best rigid fit of their controllers (in place)."""
+        from vfa.retarget.rigid import apply_rigid, kabsch
+
+        for verts, ctrl, w in self._rigid_parts:
+            ok = valid[ctrl]
+            if ok.sum() < 3:
+                continue
+            R, t = kabsch(self.rest_points[ctrl[ok]], moved[ctrl[ok]], w[ok])
+            out[verts] = apply_rigid(self.mesh.vertices[verts], R, t)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -355,6 +392,8 @@ class MeshRetargeter:
         else:
             out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
         self.stats["vertices_without_controller"] += n_bad
+        if self._rigid_parts:
+            self._move_rigid_parts(out, self.rest_points + t, valid)
         if self.head is not None or head_pose is not None:
             out = out @ R_h.T + t_h
         self._last = out
