@@ -116,11 +116,10 @@ def test_depth_head_pose_maps_the_driving_motion_into_the_avatar_world(monkeypat
         X = frames[color]
         if X is None:
             return None
-        if isinstance(X, str):
-            return np.full((20, 3), np.nan)
         out = np.full((478, 3), np.nan)
-        out[ids] = X
-        return out[ids]
+        if not isinstance(X, str):  # "no-depth": every landmark without depth
+            out[ids] = X
+        return out[hp._ids]
 
     monkeypatch.setattr(hp, "_lift", lift)
     R0, t0 = hp.observe(0, None, None)

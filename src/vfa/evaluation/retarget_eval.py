@@ -379,6 +379,9 @@ def _score(P: np.ndarray, gt: np.ndarray, face: np.ndarray, upper: np.ndarray, o
            if len(open_frames) and len(upper) else None,
            "neutral_frame_mm": float(err[0].mean() * 1e3),
            "depth_axis_mean_mm": float(np.abs(P[:, face, 2] - gt[:, face, 2]).mean() * 1e3),
+           # the face's motion along z (towards the avatar's camera) since the first frame, at the
+           # frame where the truth's is largest: truth and prediction
+           "peak_depth_motion_mm": _peak_z(P[:, face], gt[:, face]),
            "per_frame_mean_mm": [round(float(x) * 1e3, 3) for x in err.mean(1)]}
     # the motion alone: the prediction's own first (neutral) frame taken as the rest pose
     Pm = P - P[:1] + gt[:1]
@@ -389,6 +392,14 @@ def _score(P: np.ndarray, gt: np.ndarray, face: np.ndarray, upper: np.ndarray, o
     if eyelids is not None:
         out["eyelids_blink"] = eyelids
     return out
+
+
+def _peak_z(P: np.ndarray, gt: np.ndarray) -> dict:
+    """Mean z-displacement of ``(T, V, 3)`` since frame 0 at the frame where the truth's is largest."""
+    gz = (gt[:, :, 2] - gt[:1, :, 2]).mean(1)
+    t = int(np.argmax(np.abs(gz)))
+    pz = (P[t, :, 2] - P[0, :, 2]).mean()
+    return {"frame": t, "truth": float(gz[t] * 1e3), "pred": float(pz * 1e3)}
 
 
 def _panel(img: np.ndarray, label: str, size: int = 256):
@@ -555,11 +566,13 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                 res = {"rest": _score(np.broadcast_to(gt[0], gt.shape), gt, face, upper, open_frames, fw, blink),
                        "oracle_clip": _score(_oracle_through_setup(setup, gt), gt, face, upper, open_frames, fw,
                                              blink)}
-                for method, motion, eyes in (("network", "vfa", "landmarks"), ("network_flow_only", "vfa", "network"),
-                                             ("landmarks_clip", "landmarks", "network")):
+                for method, motion, eyes, head_mode in (("network", "vfa", "landmarks", "depth"),
+                                                        ("network_head_network", "vfa", "landmarks", "network"),
+                                                        ("network_flow_only", "vfa", "network", "depth"),
+                                                        ("landmarks_clip", "landmarks", "network", "depth")):
                     want_frames = figure and kind == kinds[0] and variant == "expr_only" and method == "network"
-                    opts = AnimateOptions(checkpoint=str(usable), motion=motion, eyes=eyes, preview=want_frames,
-                                          device=device, batch_size=batch_size)
+                    opts = AnimateOptions(checkpoint=str(usable), motion=motion, eyes=eyes, head=head_mode,
+                                          preview=want_frames, device=device, batch_size=batch_size)
                     run_dir = Path(tmp) / f"{variant}-{method}"
                     try:
                         with warnings.catch_warnings():
@@ -583,7 +596,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                     if "controllers_after_rebase" in summary:
                         r["controllers_after_rebase"] = summary["controllers_after_rebase"]
                     res[method] = r
-                    if variant == "expr_only" and method != "network_flow_only":
+                    if variant == "expr_only" and method in ("network", "landmarks_clip"):
                         preds_fig[method] = P
                     if want_frames:  # the network's animated frames, from the preview's 2nd panel
                         net_frames = _preview_panels(run_dir / "preview.mp4", 1)
@@ -594,7 +607,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
         report["avatars"][kind] = entry
         ex = entry["expr_only"]
         line = f"{kind:14s} V={head.n_vertices:6d}"
-        for m in ("network", "network_flow_only", "landmarks_clip", "rest"):
+        for m in ("network", "network_head_network", "network_flow_only", "landmarks_clip", "rest"):
             if "all" in ex.get(m, {}):
                 line += f" | {m}: mean {ex[m]['all']['mean_mm']:.2f} p95 {ex[m]['all']['p95_mm']:.2f} mm"
         log(line)
@@ -635,7 +648,8 @@ def _table(report: dict) -> str:
             if m in e:
                 row(kind, "own+pose", label, e[m])
         for variant, r in (("expr_only", e), ("with_pose", e.get("with_pose", {}))):
-            for m, label in (("network", "network (eyes: landmarks)"), ("network_flow_only", "network (flow only)"),
+            for m, label in (("network", "network (eyes: landmarks)"), ("network_head_network", "network (--head network)"),
+                             ("network_flow_only", "network (flow only)"),
                              ("landmarks_clip", "landmarks (clip)"),
                              ("oracle_clip", "oracle flow (animate rig)"), ("rest", "rest (no motion)")):
                 if m in r:

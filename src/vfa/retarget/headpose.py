@@ -57,17 +57,21 @@ class DepthHeadPose:
     ``observe(color, depth_m, K) -> (R (3,3), t (3,))`` world rigid motion of the avatar from rest.
     """
 
-    def __init__(self, retargeter, detector=None, min_points: int = 8, outlier_m: float = 0.002):
+    def __init__(self, retargeter, detector=None, min_points: int = 8, outlier_m: float = 0.002,
+                 landmarks=STABLE_LANDMARKS):
         self.rt = retargeter
         self.detect = detector or LastDetection()
         c = retargeter.controllers
-        stable = np.isin(c.landmark, STABLE_LANDMARKS)
+        self._ids = np.asarray(landmarks, dtype=np.int64)  # fitted on the driving frames
+        stable = np.isin(c.landmark, self._ids)
         if stable.sum() < min_points:
             raise ValueError(f"--head depth needs at least {min_points} controllers on MediaPipe's skull "
                              f"landmarks, this avatar has {int(stable.sum())}")
         cam = retargeter.camera
         self._R_a, self._t_a = np.asarray(cam.R, np.float64), np.asarray(cam.t, np.float64)
-        self._ids = c.landmark[stable]
+        # the avatar's skull points (its controllers on those landmarks), in its camera's frame
+        pos = {int(i): j for j, i in enumerate(self._ids)}
+        self._common = np.array([pos[int(i)] for i in c.landmark[stable]], dtype=np.int64)
         self._avatar_cam = c.points[stable].astype(np.float64) @ self._R_a.T + self._t_a  # (S, 3)
         self.min_points, self.outlier_m = int(min_points), float(outlier_m)
         self.reset()
@@ -122,7 +126,8 @@ class DepthHeadPose:
 
     def _set_reference(self, X, ok):
         self._ref, self._ref_ok = np.where(ok[:, None], X, 0.0), ok
-        A, D = self._avatar_cam[ok], X[ok]
+        both = ok[self._common]
+        A, D = self._avatar_cam[both], X[self._common[both]]
         spread = lambda P: np.sqrt(((P - P.mean(0)) ** 2).sum(1).mean())  # noqa: E731
         self.scale = float(spread(A) / max(spread(D), 1e-12))
         self._c_d = D.mean(0)
