@@ -139,6 +139,6 @@ def test_a_part_without_controllers_moves_rigidly():
         out[rp] = rt.deform_cleaned(flow, depth)
     rig = {rp: rigidity_errors(o[None], V, plate_v)[0] for rp, o in out.items()}
     assert rig[True] < 1e-9 and rig[False] > 1e-5, rig
-    # the plate is driven by its 10 nearest controllers, weights normalised
+    # the plate is driven by its nearest controller and that one's geodesic neighbours, weights normalised
     verts, cidx, w = MeshRetargeter(mesh, cam, controllers=ctrl, cache_dir=None)._rigid_parts[0]
-    assert np.array_equal(np.sort(verts), plate_v) and len(cidx) == 10 and np.isclose(w.sum(), 1)
+    assert np.array_equal(np.sort(verts), plate_v) and 3 <= len(cidx) <= 11 and np.isclose(w.sum(), 1)

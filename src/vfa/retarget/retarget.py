@@ -101,14 +101,13 @@ class MeshRetargeter:
             30 unless the caller sets it); None = off.
         head_one_euro: ``(min_cutoff_hz, beta)``: the same for the rigid head motion (rotation
             vector and translation); None = off.
-        rigid_parts: True (default) or a count n (True: 10): a connected component of the mesh
-            that holds no controller (teeth, eyeballs) moves rigidly, by the best rigid fit
-            (weighted Kabsch, float64, weights ``1/d^2``) of the motion of the n controllers
-            nearest to its centroid: upper teeth with the upper lip, lower teeth with the lower
-            lip and chin; not by per-vertex blending, which stretches them. On the synthetic
-            ground truth (oracle flow, ``benchmarks/surface_quality.py``) this also lowers the
-            teeth's error (upper 2.0 -> 1.5 mm, lower 1.6 -> 1.3 mm; 20 or 40 controllers, or
-            per-vertex nearest ones, were worse). False = blended like the rest.
+        rigid_parts: True (default): a connected component of the mesh that holds no controller
+            (teeth, eyeballs) moves rigidly, by the best rigid fit (weighted Kabsch, float64,
+            weights ``1/d^2`` from its centroid) of the motion of the controller nearest to its
+            centroid and that controller's geodesic neighbours, which stay on one side of an
+            opening: upper teeth with the upper lip and nose, lower teeth with the lower lip and
+            chin; not by per-vertex blending, which stretches them. An int n: the n controllers
+            nearest to the centroid instead (they straddle the lips). False: blended like the rest.
     """
 
     def __init__(
@@ -133,7 +132,7 @@ class MeshRetargeter:
         smooth_vertices: tuple | None = None,
         one_euro: tuple | None = None,
         head_one_euro: tuple | None = None,
-        rigid_parts: bool | int = True,
+        rigid_parts: bool | int | str = True,
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
@@ -203,7 +202,7 @@ class MeshRetargeter:
         stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
         self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
         self._rigid_tol = 0.004 * mesh.scale
-        self._rigid_k = 10 if rigid_parts is True else int(rigid_parts)
+        self._rigid_k = "geodesic" if rigid_parts in (True, "geodesic") else int(rigid_parts)
         self._rigid_parts = self._find_rigid_parts(k) if rigid_parts else []
         si = mesh.source_index
         self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
@@ -217,10 +216,13 @@ class MeshRetargeter:
         parts = []
         for lab in np.setdiff1d(np.unique(labels[mesh.faces.ravel()]), held):
             verts = np.flatnonzero(labels == lab)
-            centre = mesh.vertices[verts].mean(0, keepdims=True)
-            kn = knn_euclidean(centre, c.points, k=min(self._rigid_k, len(c)))
-            ctrl = kn.index[0]
-            w = 1.0 / (kn.dist[0] ** 2 + (1e-3 * mesh.scale) ** 2)
+            centre = mesh.vertices[verts].mean(0)
+            if self._rigid_k == "geodesic":  # the nearest controller and its geodesic neighbours
+                near = int(np.argmin(np.linalg.norm(c.points - centre, axis=1)))
+                ctrl = np.unique(np.r_[near, self._neighbours[near]])
+            else:
+                ctrl = knn_euclidean(centre[None], c.points, k=min(self._rigid_k, len(c))).index[0]
+            w = 1.0 / (np.linalg.norm(c.points[ctrl] - centre, axis=1) ** 2 + (1e-3 * mesh.scale) ** 2)
             parts.append((verts, ctrl, w / w.sum()))
         return parts
 
