@@ -118,9 +118,12 @@ def bench_deform(V, F, K, frames: int):
     tri, bary = controllers_on(mesh.vertices, mesh.faces, K)
     pts = surface_points(mesh.vertices, mesh.faces, tri, bary)
     ctrl = Controllers(tri, bary, pts, np.arange(K))
+    from vfa.retarget.retarget import NETWORK_FILTERS
+
     t0 = time.perf_counter()
-    rts = {m: MeshRetargeter(mesh, cam, controllers=ctrl, blend_mode=m, cache_dir=None)
-           for m in ("translation", "rigid")}
+    configs = {"paper": {"head": None, "rigid_parts": False}, "translation": {}, "network": NETWORK_FILTERS,
+               "rigid": {"blend_mode": "rigid"}}
+    rts = {m: MeshRetargeter(mesh, cam, controllers=ctrl, cache_dir=None, **kw) for m, kw in configs.items()}
     t_build = time.perf_counter() - t0
     depth = rts["translation"].rest_depth
     v, u = np.mgrid[0:256, 0:256].astype(np.float64)
@@ -140,10 +143,12 @@ def bench_deform(V, F, K, frames: int):
     for _ in range(frames):
         rts["translation"].track(flow, depth)
     t_track = (time.perf_counter() - t0) / frames
-    print(f"  per-frame deform at 256x256, V={mesh.n_vertices:,}, K={K} (built both retargeters in {t_build:.1f} s): "
-          f"translation {1e3 * np.median(out['translation']):.1f} ms (p90 {1e3 * np.percentile(out['translation'], 90):.1f}), "
-          f"rigid {1e3 * np.median(out['rigid']):.1f} ms; of which tracking {1e3 * t_track:.2f} ms; "
-          f"{int(tr.valid.sum())}/{K} controllers tracked")
+    print(f"  per-frame deform at 256x256, V={mesh.n_vertices:,}, K={K} (built {len(rts)} retargeters in "
+          f"{t_build:.1f} s): the paper's blend of translations {1e3 * np.median(out['paper']):.1f} ms; "
+          f"default (head factored out, rigid parts) {1e3 * np.median(out['translation']):.1f} ms "
+          f"(p90 {1e3 * np.percentile(out['translation'], 90):.1f}); with vfa animate's NETWORK_FILTERS "
+          f"{1e3 * np.median(out['network']):.1f} ms; per-controller rigid blend {1e3 * np.median(out['rigid']):.1f} ms; "
+          f"of which tracking {1e3 * t_track:.2f} ms; {int(tr.valid.sum())}/{K} controllers tracked")
 
 
 def main(argv=None):
@@ -152,12 +157,13 @@ def main(argv=None):
     p.add_argument("--controllers", type=int, default=478)
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--no-authors", action="store_true", help="skip the per-vertex heat baseline")
+    p.add_argument("--deform-only", action="store_true", help="only the per-frame deform timings")
     a = p.parse_args(argv)
     import os
 
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (timings scale with it)")
     print("weights (geodesic k=10):")
-    for n in a.sizes:
+    for n in ([] if a.deform_only else a.sizes):
         V, F = cap_mesh(n)
         bench_weights(V, F, a.controllers, authors=(not a.no_authors and n <= 20000))
     print("per-frame deform:")

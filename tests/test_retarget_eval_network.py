@@ -28,7 +28,7 @@ def test_retarget_eval_network_report(tmp_path, capsys):
     assert T == 2 + 1 + 5 + 3  # talking, neutral, mouth opening, blink
     assert rep["network"]["driving"]["blink_frames"] == [8, 9, 10]
     assert e["eyelid_vertices"] > 0
-    for m in ("network", "network_flow_only", "landmarks_clip", "oracle_clip", "rest"):
+    for m in ("network", "network_head_network", "network_flow_only", "landmarks_clip", "oracle_clip", "rest"):
         assert set(e[m]["all"]) == {"mean_mm", "p95_mm", "mean_pct_face", "p95_pct_face"}
         assert np.isfinite(e[m]["all"]["mean_mm"])
         assert e[m]["upper_lip_open"]["mean_mm"] >= 0

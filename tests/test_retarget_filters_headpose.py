@@ -171,3 +171,23 @@ def test_smoothed_weights_equal_smoothing_the_blended_displacements():
     assert np.allclose(sm.weight.sum(1), 1)
     pruned, _ = blend(V, smoothed_weights(skin, F, 0.6, 4), t)
     assert np.abs(pruned - ref).max() < 2e-5
+
+
+def test_offsets_bypass_the_temporal_filters():
+    """Measured eyelid offsets are added after the One-Euro filter: a blink is not lagged."""
+    from test_retarget import dome, grid_controllers
+
+    from vfa.evaluation.retarget_eval import oracle_flow
+    from vfa.geometry.camera import frame_mesh
+    from vfa.retarget.retarget import NETWORK_FILTERS, MeshRetargeter
+
+    mesh = dome()
+    cam = frame_mesh(mesh.vertices, 128, 128, front=(0, 0, 1))
+    rt = MeshRetargeter(mesh, cam, controllers=grid_controllers(mesh), cache_dir=None, **NETWORK_FILTERS)
+    flow, depth = oracle_flow(mesh.vertices, mesh, cam)
+    rt.deform_cleaned(flow, depth)
+    K = len(rt.controllers)
+    d = np.array([0.0, -0.002, 0.0])
+    out = rt.deform_cleaned(flow, depth, offsets=(np.tile(d, (K, 1)), np.ones(K, bool)))
+    inner = np.linalg.norm(mesh.vertices[:, :2], axis=1) < 0.05
+    assert np.abs((out - mesh.vertices)[inner] - d).max() < 2e-4

@@ -330,7 +330,8 @@ class MeshRetargeter:
 
         ``offsets = (offset (K, 3) world metres, mask (K,) bool)`` adds ``offset`` to the tracked
         motion of the masked controllers that are tracked in this frame (the eyelid motion of
-        :class:`vfa.retarget.landmarks.EyelidDriver`); None: the flow alone.
+        :class:`vfa.retarget.landmarks.EyelidDriver`), after the temporal and controller filters
+        (in the head's frame); None: the flow alone.
         ``head_pose = (R (3,3), t (3,))``: the head's rigid motion from rest in world coordinates,
         measured elsewhere (``vfa animate --head depth``): the controllers' own rigid motion is
         factored out as with ``head='controllers'`` and this one applied instead."""
@@ -366,10 +367,12 @@ class MeshRetargeter:
             if off.shape != X.shape or np.shape(mask) != (len(X),):
                 raise ValueError(f"offsets should be ({len(X)}, 3) with a ({len(X)},) mask, "
                                  f"got {off.shape} and {np.shape(mask)}")
-            X = X + np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
+            added = np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
         R_h, t_h = np.eye(3), np.zeros(3)
+        R_in = R_h
         if self.head is not None or head_pose is not None:
             R_h, t_h = self.head_motion(X, valid)
+            R_in = R_h
             X = np.where(valid[:, None], (X - t_h) @ R_h, X)  # R^T (X - t): the head's frame
             if head_pose is not None:
                 R_h, t_h = (np.asarray(a, dtype=np.float64) for a in head_pose)
@@ -387,6 +390,8 @@ class MeshRetargeter:
             from vfa.retarget.filters import smooth_on_graph
 
             t = np.where(valid[:, None], smooth_on_graph(t, self._neighbours, valid, *self.smooth_controllers), 0.0)
+        if offsets is not None:  # measured motion (eyelids): after the filters, which would lag a blink
+            t = t + added @ R_in
         if self.blend_mode == "rigid":
             moved = self.rest_points + t
             R = kabsch_rotations(self.rest_points, moved, self._neighbours, valid)
