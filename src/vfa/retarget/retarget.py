@@ -64,11 +64,10 @@ class MeshRetargeter:
             network's normalised channel; None when it is in metres (mesh units).
         blend_mode: 'translation' (default, the paper's blend of translations) or 'rigid'
             (per-controller rotation, Kabsch-fitted to the motion of its geodesic neighbours,
-            plus its translation: LBS with rigid transforms). On the synthetic-world ground truth
-            with oracle flows 'rigid' lowers the mean vertex error by 10-30% on every avatar kind
-            (``python -m vfa.evaluation.retarget_eval``), but costs ~2.5x per frame (12 ms vs
-            4.4 ms at 100k vertices, ``benchmarks/bench_retarget.py``), past the 5 ms budget, and
-            the gain (~0.1-0.3 mm) is far below a network's flow error: an option, not the default.
+            plus its translation: LBS with rigid transforms). Before the head's motion was
+            factored out (``head``) it lowered the oracle-flow error by 10-30 %; since, it is
+            within -0.01..+0.1 mm of 'translation' (``python -m vfa.evaluation.retarget_eval``)
+            and costs ~2.5x per frame (``benchmarks/bench_retarget.py``): an option, not the default.
         temporal_alpha: exponential smoothing of controller positions (1 = off).
         depth_jump_rel: a controller whose 2x2 depth footprint varies more than this fraction of
             the mesh size is dropped for the frame.
