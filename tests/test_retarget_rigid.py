@@ -36,6 +36,18 @@ def test_kabsch_exact_and_against_slow_reference():
     assert np.linalg.det(R) == pytest.approx(1.0)
 
 
+def test_batched_kabsch_equals_kabsch():
+    from vfa.retarget.rigid import _kabsch_batch
+
+    rng = np.random.default_rng(5)
+    P = rng.normal(size=(6, 4, 3))
+    Q = rng.normal(size=(6, 4, 3))
+    Rs, ts = _kabsch_batch(P, Q)
+    for k in range(6):
+        R, t = kabsch(P[k], Q[k])
+        assert np.allclose(Rs[k], R) and np.allclose(ts[k], t)
+
+
 def test_kabsch_never_reflects():
     rng = np.random.default_rng(1)
     P = rng.normal(size=(10, 3))

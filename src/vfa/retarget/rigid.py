@@ -52,6 +52,19 @@ def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> tuple[n
     return R, cq - R @ cp
 
 
+def _kabsch_batch(P: np.ndarray, Q: np.ndarray):
+    """:func:`kabsch` (equal weights) of ``(S, n, 3)`` point sets at once -> ``R (S,3,3)``, ``t (S,3)``."""
+    cp, cq = P.mean(1), Q.mean(1)
+    H = np.einsum("sni,snj->sij", P - cp[:, None], Q - cq[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("sji,skj->sik", Vt, U)))
+    d = np.where(d == 0, 1.0, d)
+    D = np.ones((len(P), 3))
+    D[:, 2] = d
+    R = np.einsum("sji,sj,skj->sik", Vt, D, U)  # V diag(d) U^T
+    return R, cq - np.einsum("sij,sj->si", R, cp)
+
+
 def apply_rigid(X: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``X (..., 3) -> X @ R.T + t``."""
     return np.asarray(X, dtype=np.float64) @ np.asarray(R).T + np.asarray(t)
@@ -69,7 +82,7 @@ def rotation_angle_deg(R: np.ndarray) -> float:
 
 
 def robust_rigid(P: np.ndarray, Q: np.ndarray, valid: np.ndarray | None = None, w0: np.ndarray | None = None,
-                 min_scale: float = 1e-3, iters: int = 15, n_starts: int = 16, seed: int = 0):
+                 min_scale: float = 1e-3, iters: int = 8, n_starts: int = 16, seed: int = 0):
     """Robust rigid fit ``Q ~ P @ R.T + t`` over the ``valid`` rows of ``P, Q (N, 3)``.
 
     A few random minimal (4-point) subsets and the all-points fit are scored by the number of
@@ -90,19 +103,22 @@ def robust_rigid(P: np.ndarray, Q: np.ndarray, valid: np.ndarray | None = None, 
     if len(idx) < 3:
         return None
     Pi, Qi, wi = P[idx], Q[idx], prior[idx]
-    cands = [kabsch(Pi, Qi, wi)]
-    if len(idx) >= 8 and n_starts > 0:
-        rng = np.random.default_rng(seed)
-        for _ in range(n_starts):
-            s = rng.choice(len(idx), 4, replace=False)
-            cands.append(kabsch(Pi[s], Qi[s]))
     tol = 3 * min_scale
 
     def residual(Rt):
         return np.linalg.norm(apply_rigid(Pi, *Rt) - Qi, axis=1)
 
-    scores = [((residual(c) < tol) * wi).sum() for c in cands]
-    R, t = cands[int(np.argmax(scores))]
+    R, t = kabsch(Pi, Qi, wi)
+    best = ((residual((R, t)) < tol) * wi).sum()
+    if len(idx) >= 8 and n_starts > 0:  # minimal subsets, all at once
+        rng = np.random.default_rng(seed)
+        sub = np.argsort(rng.random((n_starts, len(idx))), axis=1)[:, :4]
+        Rs, ts = _kabsch_batch(Pi[sub], Qi[sub])
+        res = np.linalg.norm(np.einsum("sij,nj->sni", Rs, Pi) + ts[:, None] - Qi[None], axis=2)
+        scores = ((res < tol) * wi).sum(1)
+        k = int(np.argmax(scores))
+        if scores[k] > best:
+            R, t = Rs[k], ts[k]
     w = wi.copy()
     for _ in range(iters):
         r = residual((R, t))
@@ -113,7 +129,7 @@ def robust_rigid(P: np.ndarray, Q: np.ndarray, valid: np.ndarray | None = None, 
         if (w_new > 0).sum() < 3:
             break
         R_new, t_new = kabsch(Pi, Qi, w_new)
-        done = np.abs(R_new - R).max() < 1e-10 and np.abs(t_new - t).max() < 1e-12
+        done = np.abs(R_new - R).max() < 1e-7 and np.abs(t_new - t).max() < 1e-4 * min_scale
         R, t, w = R_new, t_new, w_new
         if done:
             break
