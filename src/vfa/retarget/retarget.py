@@ -26,7 +26,12 @@ from vfa.geometry.skinning import SkinWeights, blend, kabsch_rotations
 from vfa.retarget.controllers import Controllers, find_controllers
 from vfa.retarget.track import REASONS, track_controllers
 
-__all__ = ["MeshRetargeter", "to_numpy_frame"]
+__all__ = ["MeshRetargeter", "to_numpy_frame", "NETWORK_FILTERS"]
+
+#: The filters ``vfa animate --motion vfa`` rigs with (not in the paper), chosen on the synthetic
+#: ground truth (``benchmarks/surface_quality.py``): each lowered the network path's error as
+#: well as its roughness or jitter. The exact flow needs none (temporal filters only add lag).
+NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "one_euro": (1.0, 50.0), "head_one_euro": (1.0, 5.0)}
 
 
 def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:
@@ -59,11 +64,10 @@ class MeshRetargeter:
             network's normalised channel; None when it is in metres (mesh units).
         blend_mode: 'translation' (default, the paper's blend of translations) or 'rigid'
             (per-controller rotation, Kabsch-fitted to the motion of its geodesic neighbours,
-            plus its translation: LBS with rigid transforms). On the synthetic-world ground truth
-            with oracle flows 'rigid' lowers the mean vertex error by 10-30% on every avatar kind
-            (``python -m vfa.evaluation.retarget_eval``), but costs ~2.5x per frame (12 ms vs
-            4.4 ms at 100k vertices, ``benchmarks/bench_retarget.py``), past the 5 ms budget, and
-            the gain (~0.1-0.3 mm) is far below a network's flow error: an option, not the default.
+            plus its translation: LBS with rigid transforms). Before the head's motion was
+            factored out (``head``) it lowered the oracle-flow error by 10-30 %; since, it is
+            within -0.01..+0.1 mm of 'translation' (``python -m vfa.evaluation.retarget_eval``)
+            and costs ~2.5x per frame (``benchmarks/bench_retarget.py``): an option, not the default.
         temporal_alpha: exponential smoothing of controller positions (1 = off).
         depth_jump_rel: a controller whose 2x2 depth footprint varies more than this fraction of
             the mesh size is dropped for the frame.
@@ -75,6 +79,34 @@ class MeshRetargeter:
         min_valid_fraction: below this fraction of trackable controllers the frame falls back to
             the previous output (counted in ``stats['frames_fallback']``), or raises if ``strict``.
         cache_dir: geodesic cache (True = default dir, None = no cache).
+        head: 'controllers' (default): per frame, the rigid motion of the controllers on the
+            skull (:data:`vfa.retarget.rigid.STABLE_LANDMARKS`, all controllers when there are
+            fewer than 6 of those; a robust fit, :func:`vfa.retarget.rigid.robust_rigid`) is
+            factored out: the controllers' remaining, non-rigid motion is blended in the head's
+            frame and the result moved rigidly. A blend of translations bends a rotating head
+            (each vertex gets the rotation's translation at its controllers, not at itself); this
+            keeps it rigid. None: the paper's blend of the raw translations.
+        smooth_controllers: ``(lam, iters)``: Laplacian smoothing of the controllers' (head-frame)
+            displacements over their geodesic neighbourhoods (:func:`vfa.retarget.filters.smooth_on_graph`);
+            None = off.
+        smooth_vertices: ``(lam, iters)``: Laplacian smoothing of the blended vertex displacements
+            with the mesh's umbrella operator, ``d <- d - lam L d`` ``iters`` times (the authors'
+            code: 0.6 x 5). Linear, so it is folded into the weights once (``S W``, entries
+            below 1e-3 of their row dropped and the rows renormalised): the same result as
+            smoothing every frame's displacements when all controllers are tracked, at the cost
+            of a blend with more controllers per vertex. None = off (the paper).
+        one_euro: ``(min_cutoff_hz, beta)``: One-Euro filtering of the controllers' head-frame
+            displacements over time (:class:`vfa.retarget.filters.OneEuro`, at ``self.fps``,
+            30 unless the caller sets it); None = off.
+        head_one_euro: ``(min_cutoff_hz, beta)``: the same for the rigid head motion (rotation
+            vector and translation); None = off.
+        rigid_parts: True (default): a connected component of the mesh that holds no controller
+            (teeth, eyeballs) moves rigidly, by the best rigid fit (weighted Kabsch, float64,
+            weights ``1/d^2`` from its centroid) of the motion of the controller nearest to its
+            centroid and that controller's geodesic neighbours, which stay on one side of an
+            opening: upper teeth with the upper lip and nose, lower teeth with the lower lip and
+            chin; not by per-vertex blending, which stretches them. An int n: the n controllers
+            nearest to the centroid instead (they straddle the lips). False: blended like the rest.
     """
 
     def __init__(
@@ -94,11 +126,19 @@ class MeshRetargeter:
         strict: bool = False,
         cache_dir=True,
         controller_options: dict | None = None,
+        head: str | None = "controllers",
+        smooth_controllers: tuple | None = None,
+        smooth_vertices: tuple | None = None,
+        one_euro: tuple | None = None,
+        head_one_euro: tuple | None = None,
+        rigid_parts: bool | int | str = True,
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
         if blend_mode not in ("translation", "rigid"):
             raise ValueError(f"blend_mode must be 'translation' or 'rigid', got {blend_mode!r}")
+        if head not in (None, "controllers"):
+            raise ValueError(f"head must be 'controllers' or None, got {head!r}")
         if not 0 < temporal_alpha <= 1:
             raise ValueError(f"temporal_alpha must be in (0, 1], got {temporal_alpha}")
         self.mesh, self.camera = mesh, camera
@@ -124,6 +164,10 @@ class MeshRetargeter:
             knn = knn_euclidean(mesh.vertices, c.points, k=k)
         self.knn = knn
         self.skin = SkinWeights.from_knn(knn.index, knn.dist, K, eps=(eps_rel * mesh.scale) ** 2)
+        if smooth_vertices is not None:
+            from vfa.retarget.filters import smoothed_weights
+
+            self.skin = smoothed_weights(self.skin, mesh.faces, *smooth_vertices)
         self.source_uv = camera.project(c.points.astype(np.float64))[:, :2]
         # rest positions read through the same path as the frames (bilinear depth of the source
         # render at the controller pixel, unprojected), so that an identity flow with the source
@@ -148,9 +192,49 @@ class MeshRetargeter:
             gknn = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir).knn(c.tri, c.bary, k=k)
             nbr = gknn.index[corner]
         self._neighbours = np.where(nbr >= 0, nbr, np.arange(K)[:, None])
+        from vfa.retarget.rigid import STABLE_LANDMARKS
+
+        self.head = head
+        self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
+        self.one_euro, self.head_one_euro = one_euro, head_one_euro
+        self.fps = 30.0
+        stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
+        self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
+        self._rigid_tol = 0.004 * mesh.scale
+        self._rigid_k = "geodesic" if rigid_parts in (True, "geodesic") else int(rigid_parts)
+        self._rigid_parts = self._find_rigid_parts(k) if rigid_parts else []
         si = mesh.source_index
         self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
         self.reset()
+
+    def _find_rigid_parts(self, k: int) -> list:
+        """``[(vertices (n,), controllers (m,), weights (m,))]`` of the components without a controller."""
+        mesh, c = self.mesh, self.controllers
+        labels = mesh.component_labels
+        held = np.unique(labels[mesh.faces[c.tri, 0]])
+        parts = []
+        for lab in np.setdiff1d(np.unique(labels[mesh.faces.ravel()]), held):
+            verts = np.flatnonzero(labels == lab)
+            centre = mesh.vertices[verts].mean(0)
+            if self._rigid_k == "geodesic":  # the nearest controller and its geodesic neighbours
+                near = int(np.argmin(np.linalg.norm(c.points - centre, axis=1)))
+                ctrl = np.unique(np.r_[near, self._neighbours[near]])
+            else:
+                ctrl = knn_euclidean(centre[None], c.points, k=min(self._rigid_k, len(c))).index[0]
+            w = 1.0 / (np.linalg.norm(c.points[ctrl] - centre, axis=1) ** 2 + (1e-3 * mesh.scale) ** 2)
+            parts.append((verts, ctrl, w / w.sum()))
+        return parts
+
+    def _move_rigid_parts(self, out: np.ndarray, moved: np.ndarray, valid: np.ndarray) -> None:
+        """Overwrite ``out``'s rigid parts with the best rigid fit of their controllers (in place)."""
+        from vfa.retarget.rigid import apply_rigid, kabsch
+
+        for verts, ctrl, w in self._rigid_parts:
+            ok = valid[ctrl]
+            if ok.sum() < 3:
+                continue
+            R, t = kabsch(self.rest_points[ctrl[ok]], moved[ctrl[ok]], w[ok])
+            out[verts] = apply_rigid(self.mesh.vertices[verts], R, t)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -158,6 +242,9 @@ class MeshRetargeter:
         self.rest_points, self.trackable = (a.copy() for a in self._source_rest)
         self._filtered = None
         self._last = None
+        self.last_head = (np.eye(3), np.zeros(3))  # the rigid head motion factored out of the last frame
+        self._euro = None
+        self._head_euro = None
         self.stats = {"frames": 0, "frames_fallback": 0, "vertices_without_controller": 0}
         self.stats.update({f"dropped_{r}": 0 for r in REASONS + ("outlier",)})
 
@@ -216,12 +303,37 @@ class MeshRetargeter:
         dev = np.linalg.norm(np.nan_to_num(t) - med, axis=1)
         return valid & enough & (dev > self.outlier_m)
 
-    def deform_cleaned(self, flow, animated_depth, offsets=None) -> np.ndarray:
+    def head_motion(self, X: np.ndarray, valid: np.ndarray):
+        """The rigid ``(R, t)`` (world) of the stable controllers from rest to ``X (K, 3)``
+        (robust, :func:`vfa.retarget.rigid.robust_rigid`); identity with fewer than 3 of them."""
+        from vfa.retarget.rigid import robust_rigid
+
+        fit = robust_rigid(self.rest_points, X, valid & self._stable, min_scale=self._rigid_tol)
+        if fit is None:
+            fit = robust_rigid(self.rest_points, X, valid, min_scale=self._rigid_tol)
+        return (np.eye(3), np.zeros(3)) if fit is None else fit[:2]
+
+    def _filter_head(self, R, t):
+        from scipy.spatial.transform import Rotation
+
+        from vfa.retarget.filters import OneEuro
+
+        if self._head_euro is None:
+            self._head_euro = OneEuro(self.fps, *self.head_one_euro)
+        x = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])[None]
+        y = self._head_euro(x)[0]
+        return Rotation.from_rotvec(y[:3]).as_matrix(), y[3:]
+
+    def deform_cleaned(self, flow, animated_depth, offsets=None, head_pose=None) -> np.ndarray:
         """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``.
 
         ``offsets = (offset (K, 3) world metres, mask (K,) bool)`` adds ``offset`` to the tracked
         motion of the masked controllers that are tracked in this frame (the eyelid motion of
-        :class:`vfa.retarget.landmarks.EyelidDriver`); None: the flow alone."""
+        :class:`vfa.retarget.landmarks.EyelidDriver`), after the temporal and controller filters
+        (in the head's frame); None: the flow alone.
+        ``head_pose = (R (3,3), t (3,))``: the head's rigid motion from rest in world coordinates,
+        measured elsewhere (``vfa animate --head depth``): the controllers' own rigid motion is
+        factored out as with ``head='controllers'`` and this one applied instead."""
         tr = self.track(flow, animated_depth)
         self.stats["frames"] += 1
         for r, n in tr.counts.items():
@@ -254,15 +366,42 @@ class MeshRetargeter:
             if off.shape != X.shape or np.shape(mask) != (len(X),):
                 raise ValueError(f"offsets should be ({len(X)}, 3) with a ({len(X)},) mask, "
                                  f"got {off.shape} and {np.shape(mask)}")
-            X = X + np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
+            added = np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
+        R_h, t_h = np.eye(3), np.zeros(3)
+        R_in = R_h
+        if self.head is not None or head_pose is not None:
+            R_h, t_h = self.head_motion(X, valid)
+            R_in = R_h
+            X = np.where(valid[:, None], (X - t_h) @ R_h, X)  # R^T (X - t): the head's frame
+            if head_pose is not None:
+                R_h, t_h = (np.asarray(a, dtype=np.float64) for a in head_pose)
+        if self.head_one_euro is not None and (self.head is not None or head_pose is not None):
+            R_h, t_h = self._filter_head(R_h, t_h)
+        self.last_head = (R_h, t_h)
         t = np.where(valid[:, None], X - self.rest_points, 0.0)
+        if self.one_euro is not None:
+            from vfa.retarget.filters import OneEuro
+
+            if self._euro is None:
+                self._euro = OneEuro(self.fps, *self.one_euro)
+            t = np.where(valid[:, None], self._euro(t, valid), 0.0)
+        if self.smooth_controllers is not None:
+            from vfa.retarget.filters import smooth_on_graph
+
+            t = np.where(valid[:, None], smooth_on_graph(t, self._neighbours, valid, *self.smooth_controllers), 0.0)
+        if offsets is not None:  # measured motion (eyelids): after the filters, which would lag a blink
+            t = t + added @ R_in
         if self.blend_mode == "rigid":
-            moved = np.where(valid[:, None], X, self.rest_points)
+            moved = self.rest_points + t
             R = kabsch_rotations(self.rest_points, moved, self._neighbours, valid)
             out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, rotations=R, centers=self.rest_points)
         else:
             out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
         self.stats["vertices_without_controller"] += n_bad
+        if self._rigid_parts:
+            self._move_rigid_parts(out, self.rest_points + t, valid)
+        if self.head is not None or head_pose is not None:
+            out = out @ R_h.T + t_h
         self._last = out
         return out
 
