@@ -119,8 +119,8 @@ def test_interrupted_clip_leaves_nothing_and_rerun_completes(tmp_path, monkeypat
 
     real = clips_mod.render_frames
 
-    def dying(head, expr, pose, camera):
-        for t, frame in enumerate(real(head, expr, pose, camera)):
+    def dying(head, expr, pose, camera, *look):
+        for t, frame in enumerate(real(head, expr, pose, camera, *look)):
             if t == 2:
                 raise KeyboardInterrupt
             yield frame
