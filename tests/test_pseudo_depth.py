@@ -95,3 +95,11 @@ def test_rgb_video_stream_estimates_depth(tmp_path):
     # relief: depth differences over the face agree with the truth to within ~1 cm
     rel = (est[both] - np.median(est[both])) - (true[both] - np.median(true[both]))
     assert np.abs(rel).mean() < 0.01
+
+
+def test_animate_crop_scale_is_range_checked(capsys):
+    from vfa.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["animate", "--avatar", "a.obj", "--driving", "d.mp4", "--out", "o", "--crop-scale", "9"])
+    assert e.value.code == 2 and "must be between 1 and 4" in capsys.readouterr().err

@@ -60,21 +60,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
                         "network's output for the first driving frame (the reference pose)")
     p.add_argument("--no-crop", action="store_true",
                    help="driving frames are already face crops (default: crop, except dataset clips)")
-    p.add_argument("--crop-scale", type=_crop_scale, default=None, metavar="S",
+    p.add_argument("--crop-scale", type=float_range(1.0, 4.0), default=None, metavar="S",
                    help="face crop side over MediaPipe's face box (default 1.34: the framing of the "
                         "training clips)")
-
-
-def _crop_scale(text: str) -> float:
-    import argparse
-
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 1.0 <= v <= 4.0:
-        raise argparse.ArgumentTypeError(f"must be between 1 and 4, got {v}")
-    return v
 
 
 def options_from(args):
