@@ -44,7 +44,7 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
         log=print) -> dict:
     from vfa.data.synthetic.identity import sample_identity
     from vfa.data.synthetic.world import build_head
-    from vfa.evaluation.retarget_eval import _oracle_through_setup, eval_avatar, network_checkpoint, write_driving_clip
+    from vfa.evaluation.retarget_eval import oracle_through_setup, eval_avatar, network_checkpoint, write_driving_clip
     from vfa.evaluation.surface import frame_errors, rigidity_errors, surface_report, umbrella_operator
     from vfa.pipeline import AnimateOptions, animate, setup_avatar
 
@@ -86,7 +86,7 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
             if method == "oracle":
                 setup = setup_avatar(obj, size, AnimateOptions(**{k: v for k, v in extra.items()
                                                                   if k in ("weights",)}))
-                P = _oracle_through_setup(setup, gt)
+                P = oracle_through_setup(setup, gt)
             else:
                 opts = AnimateOptions(checkpoint=str(usable), motion="vfa" if method == "network" else "landmarks",
                                       preview=False,

@@ -144,7 +144,7 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
 
     from vfa.data.synthetic.avatars import make_avatar
     from vfa.data.synthetic.world import template_head
-    from vfa.evaluation.retarget_eval import _oracle_through_setup, write_driving_clip
+    from vfa.evaluation.retarget_eval import oracle_through_setup, write_driving_clip
     from vfa.pipeline import AnimateOptions, animate, setup_avatar
 
     driver = template_head(photo, 10000)
@@ -180,7 +180,7 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
         if "oracle" in methods:
             if "oracle" not in cached:
                 setup = setup_avatar(obj, size, AnimateOptions())
-                cached["oracle"] = _score_all(_oracle_through_setup(setup, gt), gt, face, segments)
+                cached["oracle"] = _score_all(oracle_through_setup(setup, gt), gt, face, segments)
             res["oracle"] = cached["oracle"]
         for method in methods:
             if method == "oracle":

@@ -467,7 +467,7 @@ def _network_figure(path, driver, drv_expr, drv_pose, av, gt, preds: dict, frame
         out.save(tmp, format="PNG")
 
 
-def _oracle_through_setup(setup, gt: np.ndarray) -> np.ndarray:
+def oracle_through_setup(setup, gt: np.ndarray) -> np.ndarray:
     """The exact flow and depth of each ground-truth frame ``gt (T, V_src, 3)`` fed to the retargeter
     ``vfa animate`` builds (:func:`vfa.pipeline.setup_avatar`: its camera, controllers and depth
     normalisation; its spatial smoothing, not its temporal filters): what a perfect network would
@@ -564,7 +564,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                 blink = (lids, blink_frames)
                 entry["eyelid_vertices"] = int(len(lids))
                 res = {"rest": _score(np.broadcast_to(gt[0], gt.shape), gt, face, upper, open_frames, fw, blink),
-                       "oracle_clip": _score(_oracle_through_setup(setup, gt), gt, face, upper, open_frames, fw,
+                       "oracle_clip": _score(oracle_through_setup(setup, gt), gt, face, upper, open_frames, fw,
                                              blink)}
                 for method, motion, eyes, head_mode in (("network", "vfa", "landmarks", "depth"),
                                                         ("network_head_network", "vfa", "landmarks", "network"),

@@ -62,11 +62,11 @@ class PhotoCheck:
 def face_measures(lm: np.ndarray) -> dict:
     """Size, turn, mouth and eye opening of MediaPipe landmarks ``(478, 3)`` in the photo frame
     (pixels; z in pixels of the width, smaller = nearer)."""
-    from vfa.data.synthetic.template import _photo_to_head
+    from vfa.data.synthetic.template import photo_to_head
 
     lm = np.asarray(lm, dtype=np.float64)
     width = float(np.linalg.norm(lm[454, :2] - lm[234, :2]))
-    rot = _photo_to_head(lm)[:3, :3]
+    rot = photo_to_head(lm)[:3, :3]
     normal = rot[2] / np.linalg.norm(rot[2])  # the head's +z (out of the face) in photo coordinates
     toward = -normal[2]  # photo z grows away from the camera
     yaw = float(np.degrees(np.arctan2(normal[0], toward)))

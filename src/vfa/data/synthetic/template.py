@@ -202,7 +202,7 @@ class FaceTemplate:
         return float(np.linalg.norm(self.vertices[454] - self.vertices[234]))
 
 
-def _photo_to_head(lm: np.ndarray) -> np.ndarray:
+def photo_to_head(lm: np.ndarray) -> np.ndarray:
     """Similarity (4, 4) from MediaPipe's photo frame to the metric head frame."""
     x = sum(lm[b] - lm[a] for a, b in _SYM_PAIRS)
     x /= np.linalg.norm(x)
@@ -237,7 +237,7 @@ def face_template(name: str = "astronaut") -> FaceTemplate:
     lm = photo_landmarks(name)
     photo = load_photo(name)
     h, w = photo.shape[:2]
-    m = _photo_to_head(lm)
+    m = photo_to_head(lm)
     pts = lm @ m[:3, :3].T + m[:3, 3]
     verts = pts[:N_LANDMARKS]
     faces = orient_faces(verts, tesselation_triangles(), np.array([0.0, 0.0, 1.0]))
