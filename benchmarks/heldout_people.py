@@ -41,7 +41,10 @@ def main(argv=None) -> int:
                               crop_scale=a.crop_scale)
     md = table(report)
     print(md)
-    Path(a.out, "heldout.md").write_text(md + "\n")
+    from vfa.errors import atomic_path
+
+    with atomic_path(Path(a.out, "heldout.md")) as tmp:
+        tmp.write_text(md + "\n")
     print(f"\n{time.perf_counter() - t0:.0f} s")
     return 0
 

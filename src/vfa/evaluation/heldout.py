@@ -126,6 +126,14 @@ def heldout_people(photos_json, max_people: int | None = None) -> list[str]:
     return out[:max_people] if max_people else out
 
 
+def _write_json(path, obj, indent=None) -> None:
+    """``obj`` as JSON at ``path``, written whole or not at all."""
+    from vfa.errors import atomic_path
+
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(json.dumps(obj, indent=indent))
+
+
 def _score_all(P: np.ndarray, gt: np.ndarray, face: np.ndarray, segments: dict) -> dict:
     from vfa.evaluation.motion_scores import motion_scores
 
@@ -200,8 +208,7 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
             res[method]["frames_without_face"] = summary["frames_without_face"]
             if method != "network":
                 cached[method] = res[method]
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps(cached))
+    _write_json(cache, cached)
     return res
 
 
@@ -229,8 +236,7 @@ def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people
                 log(f"{key} {Path(p).name[:40]:40s} " + " | ".join(
                     f"{m} {100 * r[m]['all']['with_pose']:.0f}/{100 * r[m]['all']['expression']:.0f}/"
                     f"{100 * r[m]['all']['deforming']:.0f}%" for m in methods if m in r))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "heldout.json").write_text(json.dumps(report, indent=1))
+    _write_json(out_dir / "heldout.json", report, indent=1)
     return report
 
 
