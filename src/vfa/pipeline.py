@@ -325,7 +325,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         with contextlib.ExitStack() as stack:
             pc2 = stack.enter_context(PC2Writer(pc2_path, V_src, sample_rate=1.0))
             video = stack.enter_context(VideoWriter(preview_path, fps=fps)) if opts.preview else None
-            desc = "animate (depth estimated)" if getattr(stream, "depth_estimated", False) else "animate"
+            desc = "animate (depth estimated)" if stream.depth_estimated else "animate"
             bar = stack.enter_context(tqdm(total=cap, unit="frame", desc=desc, disable=not progress,
                                            dynamic_ncols=True))
             pending: list = []  # (frame tensor, color, depth, K) of the crop, waiting for a network batch
@@ -440,7 +440,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         "avatar": str(avatar),
         "driving": str(driving),
         "driving_format": stream.format_name,
-        "driving_depth": "estimated" if getattr(stream, "depth_estimated", False) else "measured",
+        "driving_depth": "estimated" if stream.depth_estimated else "measured",
         "frames": counts["frames"],
         "frames_without_face": counts["no_face"],
         "frames_network": counts["network_frames"],

@@ -62,6 +62,7 @@ class RGBDStream:
     K: np.ndarray
     n_frames: int | None = None
     format_name: str = "rgbd"
+    depth_estimated: bool = False  # True: depth is an estimate, not a measurement (plain RGB video)
 
     def _raw(self) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:  # pragma: no cover
         raise NotImplementedError

@@ -177,10 +177,10 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
         raise ValueError(f"view must be 'crop', 'wide' or 'rgb', got {view!r}")
     res = {"rest": _score_all(np.broadcast_to(gt[0], gt.shape), gt, face, segments)}
     # the methods without a network do not change with the checkpoint: cached per person
-    from vfa.data.preprocess import ClipPreprocessor
+    from vfa.data.preprocess import CROP_SCALE
 
-    crop = ClipPreprocessor(size, **({} if crop_scale is None else {"crop_scale": crop_scale}))
-    cache = out_dir / "baselines" / variant / f"{name}-{size}-crop{crop.crop_scale:g}-{crop.crop_shift_y:g}.json"
+    scale = CROP_SCALE if crop_scale is None else crop_scale
+    cache = out_dir / "baselines" / variant / f"{name}-{size}-crop{scale:g}-0.json"
     cached = json.loads(cache.read_text()) if cache.exists() else {}
     with tempfile.TemporaryDirectory(prefix="vfa-heldout-") as tmp:
         obj = Path(tmp) / "avatar.obj"

@@ -10,7 +10,6 @@ there, as for any frame without a face.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,6 @@ from vfa.data.rgbd_io import RGBDStream, warn_stopped
 from vfa.errors import InputError
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".webm", ".mpg", ".mpeg")
-NOMINAL_FOV_DEG = 60.0
 
 
 class RGBVideoStream(RGBDStream):
@@ -46,9 +44,11 @@ class RGBVideoStream(RGBDStream):
             raise InputError("video has no frame size", self.path)
         self.size = (int(w), int(h))
         self.fps = float(fps) if fps else (float(rate) if rate else 30.0)
-        if K is None:
-            f = 0.5 * h / math.tan(math.radians(NOMINAL_FOV_DEG) / 2)
-            K = [[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]]
+        if K is None:  # the image folders' nominal camera
+            from vfa.data.layout import nominal_K
+            from vfa.data.readers.folder import NOMINAL_FOV_DEG
+
+            K = nominal_K(w, h, NOMINAL_FOV_DEG)
         self.K = np.asarray(K, dtype=np.float64)
 
     def _raw(self):

@@ -46,9 +46,16 @@ def is_bundled(name: str) -> bool:
     return name in PHOTOS
 
 
+@functools.lru_cache(maxsize=4)  # a photo is read for its landmarks, embedding and texture in turn
 def load_photo(name: str) -> np.ndarray:
-    """The photo ``name`` as ``(H, W, 3) uint8`` RGB: one of :data:`PHOTOS`, or a path to an
-    image file (EXIF orientation applied, scaled to :data:`MAX_PHOTO_SIDE` at most)."""
+    """The photo ``name`` as ``(H, W, 3) uint8`` RGB, read-only: one of :data:`PHOTOS`, or a path
+    to an image file (EXIF orientation applied, scaled to :data:`MAX_PHOTO_SIDE` at most)."""
+    img = _read_photo(name)
+    img.setflags(write=False)
+    return img
+
+
+def _read_photo(name: str) -> np.ndarray:
     if not is_bundled(name):
         from PIL import Image, ImageOps
 
