@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vfa.data.synthetic.avatars import make_avatar
+from vfa.synthetic.avatars import make_avatar
 from vfa.export.gltf import _png_bytes, glb_vertex_layout, write_glb
 from vfa.geometry.mesh import Mesh
 

@@ -23,9 +23,9 @@ def expression_response(model, identity: int = 0, world_seed: int = 0, amount: f
     """``{expression: (|dz|, |dA|)}`` for a held-out identity, each expression at ``amount``."""
     from vfa.data.depthnorm import DepthNorm
     from vfa.data.preprocess import to_tensor
-    from vfa.data.synthetic.expressions import EXPRESSIONS
-    from vfa.data.synthetic.identity import sample_identity
-    from vfa.data.synthetic.world import build_head
+    from vfa.synthetic.expressions import EXPRESSIONS
+    from vfa.synthetic.identity import sample_identity
+    from vfa.synthetic.world import build_head
 
     head = build_head(sample_identity(world_seed, "test", identity))
     cam = head.camera(model.config.size)
@@ -52,7 +52,7 @@ def expression_response(model, identity: int = 0, world_seed: int = 0, amount: f
 def probe_report(ckpt: dict, model, data: str, split: str, pairs: int) -> list[tuple[str, float, float]]:
     """``[(code name, correlation, rmse)]`` of the checkpoint's motion-code read-out on ``split``."""
     from vfa.data.datasets import PairDataset
-    from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
+    from vfa.synthetic.expressions import MOTION_CODE_NAMES
     from vfa.training.losses import MotionCodeProbe
 
     sd = ckpt["motion_probe"]

@@ -29,7 +29,7 @@ import numpy as np
 def clip_trajectory(n_frames: int, seed: int):
     """``expr (T, E)``, ``pose (T, 6)``: a neutral, pose-free first frame, then talking with head
     motion, eased in over the first ``ramp`` frames (no jump after the reference frame)."""
-    from vfa.data.synthetic.expressions import talking_trajectory
+    from vfa.synthetic.expressions import talking_trajectory
 
     expr, pose = talking_trajectory(n_frames, seed=seed)
     ramp = min(15, n_frames - 1)
@@ -42,8 +42,8 @@ def clip_trajectory(n_frames: int, seed: int):
 def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, window: int = 50,
         animate_options: dict | None = None, retarget_options: dict | None = None, save_positions: bool = False,
         log=print) -> dict:
-    from vfa.data.synthetic.identity import sample_identity
-    from vfa.data.synthetic.world import build_head
+    from vfa.synthetic.identity import sample_identity
+    from vfa.synthetic.world import build_head
     from vfa.evaluation.retarget_eval import oracle_through_setup, eval_avatar, network_checkpoint, write_driving_clip
     from vfa.evaluation.surface import frame_errors, rigidity_errors, surface_report, umbrella_operator
     from vfa.pipeline import AnimateOptions, animate, setup_avatar

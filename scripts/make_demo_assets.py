@@ -26,8 +26,8 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "src/vfa/assets/demo"))
     args = ap.parse_args()
 
-    from vfa.data.synthetic.avatars import make_avatar
-    from vfa.data.synthetic.clips import synthesize
+    from vfa.synthetic.avatars import make_avatar
+    from vfa.synthetic.clips import synthesize
     from vfa.export.obj import write_obj
 
     out = Path(args.out)

@@ -17,7 +17,7 @@ def _single_thread():
 @pytest.fixture(scope="session")
 def tiny_world(tmp_path_factory):
     """A one-clip synthetic dataset (64 px, 8 frames, with ground truth) shared by the tests."""
-    from vfa.data.synthetic.clips import synthesize
+    from vfa.synthetic.clips import synthesize
 
     root = tmp_path_factory.mktemp("flowworld")
     # 3 fps: 8 frames span 2.7 s of talking and head motion, so pairs move by 1-4 px

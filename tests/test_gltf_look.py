@@ -227,7 +227,7 @@ def test_animate_writes_a_textured_exact_glb_the_viewer_and_the_rate(tmp_path):
 
     from vfa.animation.model import RGBDAnimator
     from vfa.animation.persist import save_model
-    from vfa.data.synthetic.clips import synthesize
+    from vfa.synthetic.clips import synthesize
     from vfa.pipeline import AnimateOptions, animate
 
     synthesize(tmp_path / "clips", people=1, clips_per_person=1, frames=5, size=128, seed=3,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from vfa.data.synthetic.expressions import (EXPRESSIONS, MOTION_CODE_NAMES, POSE_CODE_UNITS,
+from vfa.synthetic.expressions import (EXPRESSIONS, MOTION_CODE_NAMES, POSE_CODE_UNITS,
                                             motion_code)
 
 
@@ -35,7 +35,7 @@ def test_mirrored_code_is_the_mirrored_head():
     mirror image of the head posed by the code (nearest-point distance over the vertices)."""
     from scipy.spatial import cKDTree
 
-    from vfa.data.synthetic.world import template_head
+    from vfa.synthetic.world import template_head
 
     h = template_head(n_vertices=2000)
     e = np.zeros(len(EXPRESSIONS))

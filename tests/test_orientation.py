@@ -187,7 +187,7 @@ def test_six_orientations_three_units_animate_to_the_same_motion(tmp_path):
 def test_camera_frame_avatar_of_another_identity_is_upright(kind):
     """The issue's reproduction 3: camera-frame meshes (y down, facing -z) came out upside down, and
     for another identity MediaPipe found no face at all."""
-    from vfa.data.synthetic.avatars import make_avatar
+    from vfa.synthetic.avatars import make_avatar
 
     a = make_avatar(kind, n_vertices=3000, seed=1) if kind == "remeshed" else make_avatar(kind, seed=1)
     mesh = a.head.mesh()

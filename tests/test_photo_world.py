@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from vfa.data.synthetic import look as looks
-from vfa.data.synthetic.expressions import (EXPRESSION_RANGE, EXPRESSIONS, TrajectoryConfig,
+from vfa.synthetic import look as looks
+from vfa.synthetic.expressions import (EXPRESSION_RANGE, EXPRESSIONS, TrajectoryConfig,
                                             talking_trajectory)
-from vfa.data.synthetic.photos import check_photo, face_measures, group_people, split_photos, holdout_rank
-from vfa.data.synthetic.template import load_photo, photo_landmarks
+from vfa.synthetic.photos import check_photo, face_measures, group_people, split_photos, holdout_rank
+from vfa.synthetic.template import load_photo, photo_landmarks
 from vfa.evaluation import motion_scores as ms
 
 FACES = Path(__file__).resolve().parents[2] / "shared" / "data" / "faces" / "images"
@@ -117,8 +117,8 @@ def test_world_from_photo_files(tmp_path):
     """An identity from a photo file renders as a face with the photo's texture, and clips of a
     photo world record the photo and the look."""
     from vfa.data.layout import ClipRef
-    from vfa.data.synthetic.clips import synthesize
-    from vfa.data.synthetic.photos import PhotoSplit
+    from vfa.synthetic.clips import synthesize
+    from vfa.synthetic.photos import PhotoSplit
 
     photos = tmp_path / "photos"
     photos.mkdir()
@@ -296,7 +296,7 @@ def test_synth_photos_cli_resumes_with_its_split(tmp_path, capsys):
 
 
 def test_shards_write_the_world_between_them(tmp_path):
-    from vfa.data.synthetic.clips import synthesize
+    from vfa.synthetic.clips import synthesize
 
     kw = dict(people=3, clips_per_person=1, frames=2, size=32, seed=2, test_people=1, n_vertices=2000,
               progress=False)

@@ -14,8 +14,8 @@ import torch
 def world(tmp_path_factory):
     from vfa.animation.model import RGBDAnimator
     from vfa.animation.persist import save_model
-    from vfa.data.synthetic.avatars import make_avatar
-    from vfa.data.synthetic.clips import synthesize
+    from vfa.synthetic.avatars import make_avatar
+    from vfa.synthetic.clips import synthesize
 
     root = tmp_path_factory.mktemp("pipeline")
     synthesize(root / "clips", people=1, clips_per_person=1, frames=6, size=128, seed=3,
@@ -98,13 +98,13 @@ def test_head_option(world, tmp_path):
     """--head depth (default) moves the avatar rigidly as the driving depth says: over the clip's
     head motion its face centroid follows the ground-truth pose to a few mm, which the untrained
     network alone (--head network) does not; anything else is a clear error."""
-    from vfa.data.synthetic.expressions import pose_matrix
+    from vfa.synthetic.expressions import pose_matrix
     from vfa.errors import InputError
     from vfa.pipeline import AnimateOptions, animate
 
-    from vfa.data.synthetic.expressions import EXPRESSIONS
-    from vfa.data.synthetic.identity import sample_identity
-    from vfa.data.synthetic.world import build_head
+    from vfa.synthetic.expressions import EXPRESSIONS
+    from vfa.synthetic.identity import sample_identity
+    from vfa.synthetic.world import build_head
     from vfa.evaluation.retarget_eval import write_driving_clip
 
     # the head turns 8 degrees and comes 2 cm towards the camera (+z of the head frame), then holds
@@ -229,7 +229,7 @@ def test_bad_input_exit_2_and_nothing_written(world, tmp_path, case):
 def test_stylised_avatar_gets_controllers_from_its_untextured_geometry():
     """MediaPipe finds no face on the stylised head's striped texture; the controllers then come
     from a render of the bare geometry (same surface, so valid points)."""
-    from vfa.data.synthetic.avatars import make_avatar
+    from vfa.synthetic.avatars import make_avatar
     from vfa.geometry.camera import frame_mesh
     from vfa.geometry.render import Renderer
     from vfa.retarget.controllers import detect_landmarks, find_controllers

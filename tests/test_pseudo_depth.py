@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from vfa.data import pseudo_depth as pd
-from vfa.data.synthetic.template import face_template
+from vfa.synthetic.template import face_template
 
 
 def _camera_face(z0=0.6, f=500.0, W=320, H=320):
@@ -68,7 +68,7 @@ def test_rgb_video_stream_estimates_depth(tmp_path):
     import av
 
     from vfa.data.rgbd_io import open_rgbd
-    from vfa.data.synthetic.world import template_head
+    from vfa.synthetic.world import template_head
 
     head = template_head("astronaut", 2000)
     cam = head.camera(192, fill=0.5)

@@ -15,7 +15,7 @@ from vfa.retarget.controllers import (LOWER_LIDS, UPPER_LIDS, Controllers, _crow
 
 @pytest.fixture(scope="module")
 def head():
-    world = pytest.importorskip("vfa.data.synthetic.world")
+    world = pytest.importorskip("vfa.synthetic.world")
     h = world.template_head("astronaut", 3000)
     return h, h.mesh(), h.camera(256)
 

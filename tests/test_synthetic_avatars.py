@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from vfa.data.synthetic.avatars import make_avatar
-from vfa.data.synthetic.expressions import EXPRESSIONS, talking_trajectory
-from vfa.data.synthetic.template import boundary_loops, face_template
+from vfa.synthetic.avatars import make_avatar
+from vfa.synthetic.expressions import EXPRESSIONS, talking_trajectory
+from vfa.synthetic.template import boundary_loops, face_template
 
 
 def _frames():
@@ -53,7 +53,7 @@ def test_remeshed_avatar_is_a_new_triangulation_whose_motion_matches_the_templat
     assert err.max() < 0.01 * width
     # against a coarser, independently refined template (2k vertices; its surface differs from
     # the 10k reference by up to ~0.6 mm): most points still agree within 1 % of face width
-    from vfa.data.synthetic.world import template_head
+    from vfa.synthetic.world import template_head
 
     err2, _, _ = transfer_error(av, template_head("astronaut", 2000), max_dist=0.001, q=99)
     print(f"remeshed vs 2k template: 99th percentile error {err2.max() * 1000:.3f} mm")
@@ -70,7 +70,7 @@ def test_stylised_avatar_has_exaggerated_proportions_and_a_non_skin_texture():
     r, b = av.head.rest_face, base.reference.rest_face
     assert av.head.n_face_vertices > 6000
     # bigger eye openings relative to the face width, narrower chin region, longer nose
-    from vfa.data.synthetic.interior import hole_loops
+    from vfa.synthetic.interior import hole_loops
 
     def eye_width(v, f):
         loops = hole_loops(v, f)
@@ -126,7 +126,7 @@ def test_avatar_export_keeps_vertex_order_and_texture(tmp_path):
 
 
 def test_avatar_animates_like_a_synthetic_clip(tmp_path):
-    from vfa.data.synthetic.clips import plan_clips, write_clip
+    from vfa.synthetic.clips import plan_clips, write_clip
 
     ref = write_clip(tmp_path, plan_clips(1, 1, 1, 0)[0], seed=1, n_frames=3, size=64, n_vertices=2000)
     av = make_avatar("remeshed")

@@ -5,12 +5,12 @@ import itertools
 import numpy as np
 import pytest
 
-from vfa.data.synthetic.expressions import (EXPRESSIONS, ExpressionRig, TrajectoryConfig,
+from vfa.synthetic.expressions import (EXPRESSIONS, ExpressionRig, TrajectoryConfig,
                                             geodesic_from, talking_trajectory)
-from vfa.data.synthetic.identity import identity_shape, sample_identity
-from vfa.data.synthetic.interior import split_loop
-from vfa.data.synthetic.refine import build_refinement, split_for, vertex_count
-from vfa.data.synthetic.template import (FACE_WIDTH_M, N_LANDMARKS, PHOTOS, boundary_loops,
+from vfa.synthetic.identity import identity_shape, sample_identity
+from vfa.synthetic.interior import split_loop
+from vfa.synthetic.refine import build_refinement, split_for, vertex_count
+from vfa.synthetic.template import (FACE_WIDTH_M, N_LANDMARKS, PHOTOS, boundary_loops,
                                          face_template, photo_landmarks, tesselation_triangles)
 
 
@@ -120,7 +120,7 @@ def test_inner_lips_far_apart_on_the_surface_close_in_space(photo):
 
 
 def _template_rig(photo="astronaut"):
-    from vfa.data.synthetic.interior import Interior
+    from vfa.synthetic.interior import Interior
 
     t = face_template(photo)
     loops = {"outer": t.outer, "mouth": t.mouth, "eye_right": t.eye_right, "eye_left": t.eye_left}
@@ -190,7 +190,7 @@ def test_talking_trajectory_is_seeded_smooth_and_speech_like():
     np.testing.assert_array_equal(e1, e2)
     np.testing.assert_array_equal(p1, p2)
     assert not np.allclose(e1, e3)
-    from vfa.data.synthetic.expressions import EXPRESSION_RANGE
+    from vfa.synthetic.expressions import EXPRESSION_RANGE
 
     for k, name in enumerate(EXPRESSIONS):
         lo, hi = EXPRESSION_RANGE[name]

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vfa.data.synthetic.clips import plan_clips, synthesize, write_clip
-from vfa.data.synthetic.expressions import EXPRESSIONS
-from vfa.data.synthetic.interior import hole_loops
-from vfa.data.synthetic.world import build_head, sample_identity, template_head
+from vfa.synthetic.clips import plan_clips, synthesize, write_clip
+from vfa.synthetic.expressions import EXPRESSIONS
+from vfa.synthetic.interior import hole_loops
+from vfa.synthetic.world import build_head, sample_identity, template_head
 
 SMALL = 2000  # face vertices for fast tests
 
@@ -82,7 +82,7 @@ def test_head_layout_and_identity_variation():
     rest = a.vertices()
     np.testing.assert_allclose(rest[: a.n_face_vertices], a.rest_face)
     # landmark vertices 0..467 of the refined head are the identity's template vertices
-    from vfa.data.synthetic.identity import identity_shape
+    from vfa.synthetic.identity import identity_shape
 
     np.testing.assert_allclose(a.rest_face[:468], identity_shape(a.identity), atol=1e-12)
     ca, cb = a.render(a.camera(128)), b.render(b.camera(128))
@@ -115,7 +115,7 @@ def test_same_seed_same_files_and_resume(tmp_path):
 
 
 def test_interrupted_clip_leaves_nothing_and_rerun_completes(tmp_path, monkeypatch):
-    import vfa.data.synthetic.clips as clips_mod
+    import vfa.synthetic.clips as clips_mod
 
     real = clips_mod.render_frames
 

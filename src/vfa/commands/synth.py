@@ -77,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vfa.data.synthetic.clips import default_test_people, synthesize
+    from vfa.synthetic.clips import default_test_people, synthesize
     from vfa.errors import InputError
     from vfa.outputs import check_out_dir
 
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     photos = None
     split_file = Path(args.out) / "photos.json"
     if args.photos is not None and split_file.is_file():
-        from vfa.data.synthetic.photos import PhotoSplit
+        from vfa.synthetic.photos import PhotoSplit
 
         # resuming: the world's identities stand on the split it was started with
         try:
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"vfa synth: resuming with the photo split in {split_file} "
               f"({len(photos.train)} train, {len(photos.test)} test photos)")
     elif args.photos is not None:
-        from vfa.data.synthetic.photos import split_photos
+        from vfa.synthetic.photos import split_photos
 
         if not 0.0 < args.test_fraction < 1.0:
             raise InputError(f"--test-fraction must be between 0 and 1, got {args.test_fraction}")

@@ -346,7 +346,7 @@ class PairDataset(torch.utils.data.Dataset):
     get ``flow_valid`` all False.
 
     ``motion_targets=True`` adds ``motion (2,K)`` float32, the ground-truth motion codes of the
-    source and driving frames (:func:`vfa.data.synthetic.expressions.motion_code`: expression
+    source and driving frames (:func:`vfa.synthetic.expressions.motion_code`: expression
     parameters and scaled pose, mirrored with a flipped pair), and ``motion_valid`` bool (False,
     codes zero, for clips without ``gt/<clip>.npz``).
     """
@@ -480,7 +480,7 @@ class PairDataset(torch.utils.data.Dataset):
         if self.motion_targets:
             codes = self.motion_codes(k, self.augment and flip)
             if codes is None:
-                from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
+                from vfa.synthetic.expressions import MOTION_CODE_NAMES
 
                 item["motion"] = torch.zeros(2, len(MOTION_CODE_NAMES))
                 item["motion_valid"] = torch.tensor(False)
@@ -495,7 +495,7 @@ class PairDataset(torch.utils.data.Dataset):
             codes = None
             clip = self.clips[k]
             if clip.kind == "layout" and clip.ref.gt_path.is_file():
-                from vfa.data.synthetic.expressions import motion_code
+                from vfa.synthetic.expressions import motion_code
 
                 with np.load(clip.ref.gt_path) as gt:
                     expr, pose = gt["expression"], gt["pose"]

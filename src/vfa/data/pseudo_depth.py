@@ -30,7 +30,7 @@ HOLE_DEPTH_M = (0.012, 0.003, 0.003)
 def _closed_faces() -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
     """MediaPipe's 852 triangles plus fans closing the mouth and eyes: ``(faces (F, 3), loops)``;
     fan ``k`` uses the extra vertex ``468 + k`` (the centre of ``loops[k]``)."""
-    from vfa.data.synthetic.template import face_template
+    from vfa.synthetic.template import face_template
 
     t = face_template("astronaut")  # the topology only: every photo's template shares it
     faces = [t.faces]

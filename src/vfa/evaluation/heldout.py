@@ -1,9 +1,9 @@
 """Held-out people: the network against the landmark baseline on faces it has never seen.
 
 For each held-out photo (the test split of a photo world's ``photos.json``, one photo per person),
-the performer is that photo's face (:func:`~vfa.data.synthetic.world.template_head`) rendered as
+the performer is that photo's face (:func:`~vfa.synthetic.world.template_head`) rendered as
 an RGBD clip, and the avatar is the same face remeshed to another topology
-(:func:`~vfa.data.synthetic.avatars.make_avatar`, ``"remeshed"``) whose ground truth is the
+(:func:`~vfa.synthetic.avatars.make_avatar`, ``"remeshed"``) whose ground truth is the
 same expression rig. The clip (:func:`heldout_sequence`) is a neutral frame, one segment per
 expression (jaw, smile, pucker, brows, blink, each rising and falling) and talking; ``with_pose``
 adds a seated performer's head motion (turns and up to a few cm along the camera axis).
@@ -42,7 +42,7 @@ def heldout_sequence(seed: int = 5, talk_frames: int = 30, with_pose: bool = Fal
     and back), then ``talk_frames`` of talking (segment ``"talk"``). ``with_pose``: the talking
     trajectory's head pose over the whole clip, relative to its first frame (frame 0 stays the
     rest pose); else the pose is zero."""
-    from vfa.data.synthetic.expressions import EXPRESSIONS, TrajectoryConfig, talking_trajectory
+    from vfa.synthetic.expressions import EXPRESSIONS, TrajectoryConfig, talking_trajectory
 
     E = len(EXPRESSIONS)
     rise = np.sin(np.linspace(0, np.pi, SEGMENT_FRAMES + 2)[1:-1])
@@ -73,7 +73,7 @@ def write_wide_folder(root, head, expr: np.ndarray, pose: np.ndarray, size: int 
     PNG millimetres, ``meta.json`` with ``K`` and ``fps``), the face filling :data:`WIDE_FILL`."""
     from PIL import Image
 
-    from vfa.data.synthetic.clips import render_frames
+    from vfa.synthetic.clips import render_frames
     from vfa.errors import atomic_path
 
     root = Path(root)
@@ -95,7 +95,7 @@ def write_rgb_video(path, head, expr: np.ndarray, pose: np.ndarray, size: int = 
     """The frames of :func:`write_wide_folder` as a plain RGB video (H.264, no depth)."""
     import av
 
-    from vfa.data.synthetic.clips import render_frames
+    from vfa.synthetic.clips import render_frames
     from vfa.errors import atomic_path
 
     path = Path(path)
@@ -150,8 +150,8 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
     import tempfile
     import warnings
 
-    from vfa.data.synthetic.avatars import make_avatar
-    from vfa.data.synthetic.world import template_head
+    from vfa.synthetic.avatars import make_avatar
+    from vfa.synthetic.world import template_head
     from vfa.evaluation.retarget_eval import oracle_through_setup, write_driving_clip
     from vfa.pipeline import AnimateOptions, animate, setup_avatar
 

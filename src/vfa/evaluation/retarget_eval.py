@@ -122,7 +122,7 @@ def _avatar_lips(avatar) -> np.ndarray:
 
 def _sequence(n_frames: int, seed: int):
     """A neutral first frame, a talking trajectory, then the mouth opening wide (head still)."""
-    from vfa.data.synthetic.expressions import EXPRESSIONS, talking_trajectory
+    from vfa.synthetic.expressions import EXPRESSIONS, talking_trajectory
 
     E = len(EXPRESSIONS)
     expr, pose = talking_trajectory(n_frames, seed=seed)
@@ -140,7 +140,7 @@ BLINK_FRAMES = (0.5, 1.0, 0.5)
 
 def _with_blink(expr: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(expr, pose)`` followed by a blink (:data:`BLINK_FRAMES`); returns them and the blink's frames."""
-    from vfa.data.synthetic.expressions import EXPRESSIONS
+    from vfa.synthetic.expressions import EXPRESSIONS
 
     blink = np.zeros((len(BLINK_FRAMES), expr.shape[1]))
     for name in ("blink_right", "blink_left"):
@@ -213,8 +213,8 @@ def eval_avatar(kind: str, n_vertices: int | None = None):
     """The evaluation's avatar of ``kind``: ``"same_topology"`` is the astronaut template head itself
     (every face vertex its own reference point), the others :func:`make_avatar` (``n_vertices``
     overrides their default size; the template head keeps its 10k)."""
-    from vfa.data.synthetic.avatars import Avatar, make_avatar
-    from vfa.data.synthetic.world import template_head
+    from vfa.synthetic.avatars import Avatar, make_avatar
+    from vfa.synthetic.world import template_head
 
     if kind != "same_topology":
         return make_avatar(kind) if n_vertices is None else make_avatar(kind, n_vertices)
@@ -235,7 +235,7 @@ def evaluate_world(kinds=("same_topology", "remeshed", "dense", "stylised"), n_f
     import time
     import warnings
 
-    from vfa.data.synthetic.expressions import EXPRESSIONS
+    from vfa.synthetic.expressions import EXPRESSIONS
     from vfa.errors import InputError
     from vfa.retarget.controllers import find_controllers
     from vfa.retarget.landmarks import LandmarkRetargeter
@@ -348,10 +348,10 @@ def network_checkpoint(path, work_dir) -> tuple:
 
 def write_driving_clip(root, head, expr: np.ndarray, pose: np.ndarray, size: int, clip: str, fps: float = 30.0):
     """Render ``head`` through ``expr``/``pose`` with its face-crop camera like ``vfa synth``
-    (:func:`vfa.data.synthetic.clips.render_frames`) and write a dataset-layout clip; returns its
+    (:func:`vfa.synthetic.clips.render_frames`) and write a dataset-layout clip; returns its
     :class:`~vfa.data.layout.ClipRef`."""
     from vfa.data.layout import ClipWriter
-    from vfa.data.synthetic.clips import render_frames
+    from vfa.synthetic.clips import render_frames
 
     cam = head.camera(size)
     extra = {"synthetic": {"identity": head.identity.to_dict(), "camera": cam.to_dict(),
@@ -514,9 +514,9 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
     import warnings
     from pathlib import Path
 
-    from vfa.data.synthetic.expressions import EXPRESSIONS
-    from vfa.data.synthetic.identity import sample_identity
-    from vfa.data.synthetic.world import build_head
+    from vfa.synthetic.expressions import EXPRESSIONS
+    from vfa.synthetic.identity import sample_identity
+    from vfa.synthetic.world import build_head
     from vfa.errors import InputError
     from vfa.pipeline import AnimateOptions, animate, setup_avatar
 

@@ -131,7 +131,7 @@ class MotionCodeProbe(nn.Module):
     """A linear read-out of ground-truth motion codes from the motion magnitudes, and its loss.
 
     Not in the paper (off by default; ``TrainConfig.lambda_motion``). With synthetic data the
-    motion of every frame is known (:func:`vfa.data.synthetic.expressions.motion_code`). Asking
+    motion of every frame is known (:func:`vfa.synthetic.expressions.motion_code`). Asking
     the motion magnitudes ``A`` to predict it makes the motion latent carry small motions such as
     blinks, which the image losses alone let it drop. The read-out is
 

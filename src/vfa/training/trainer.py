@@ -335,7 +335,7 @@ class Trainer:
     def _build_motion_probe(self):
         """The motion-code read-out (:class:`vfa.training.losses.MotionCodeProbe`), its per-entry
         spread measured on the training clips' ground truth (floor 0.05)."""
-        from vfa.data.synthetic.expressions import MOTION_CODE_NAMES
+        from vfa.synthetic.expressions import MOTION_CODE_NAMES
         from vfa.training.losses import MotionCodeProbe
 
         codes = []

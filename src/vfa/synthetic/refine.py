@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from vfa.data.synthetic.template import N_LANDMARKS, boundary_loops
+from vfa.synthetic.template import N_LANDMARKS, boundary_loops
 
 
 def vertex_count(n: int, n_vertices: int = N_LANDMARKS, n_edges: int = 1322, n_faces: int = 852) -> int:
@@ -175,7 +175,7 @@ def build_refinement(template_faces: np.ndarray, n: int) -> Refinement:
 @functools.lru_cache(maxsize=8)
 def refinement(n: int) -> Refinement:
     """Cached :func:`build_refinement` of the (oriented) template triangles."""
-    from vfa.data.synthetic.template import face_template
+    from vfa.synthetic.template import face_template
 
     return build_refinement(face_template(PHOTO_FOR_FACES).faces, n)
 

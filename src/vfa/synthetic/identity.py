@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from vfa.data.synthetic.template import PHOTOS, face_template
+from vfa.synthetic.template import PHOTOS, face_template
 
 SPLITS = ("train", "test")
 
@@ -50,7 +50,7 @@ class Identity:
 def sample_identity(seed: int, split: str, index: int, photos: tuple[str, ...] | None = None) -> Identity:
     """Identity ``index`` of ``split`` ('train' or 'test') for the world ``seed``.
 
-    ``photos``: the split's photo pool (paths; see :mod:`vfa.data.synthetic.photos`): identity
+    ``photos``: the split's photo pool (paths; see :mod:`vfa.synthetic.photos`): identity
     ``i`` takes photo ``i mod len(photos)`` and blends its shape towards another photo of the same
     pool. None: the two bundled photos (:data:`PHOTOS`), the test split starting on the other one.
     """

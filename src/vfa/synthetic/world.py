@@ -19,12 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vfa.data.synthetic.expressions import EXPRESSIONS, ExpressionRig, apply_pose
-from vfa.data.synthetic.identity import (Identity, color_balance, identity_shape, identity_texture,
+from vfa.synthetic.expressions import EXPRESSIONS, ExpressionRig, apply_pose
+from vfa.synthetic.identity import (Identity, color_balance, identity_shape, identity_texture,
                                          sample_identity)
-from vfa.data.synthetic.interior import Interior, atlas_with_strip, hole_loops
-from vfa.data.synthetic.refine import refinement, split_for
-from vfa.data.synthetic.template import N_LANDMARKS, face_template
+from vfa.synthetic.interior import Interior, atlas_with_strip, hole_loops
+from vfa.synthetic.refine import refinement, split_for
+from vfa.synthetic.template import N_LANDMARKS, face_template
 
 DEFAULT_VERTICES = 10000
 CROP_FILL = 0.8
@@ -153,7 +153,7 @@ def template_head(photo: str = "astronaut", n_vertices: int = DEFAULT_VERTICES) 
     identity variation."""
     from pathlib import Path
 
-    from vfa.data.synthetic.template import is_bundled
+    from vfa.synthetic.template import is_bundled
 
     label = photo if is_bundled(photo) else "".join(c if c.isalnum() or c in "-_" else "_"
                                                       for c in Path(photo).stem)

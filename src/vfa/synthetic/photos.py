@@ -1,6 +1,6 @@
 """Identities from a folder of photos: quality filter and a train/test split by photo.
 
-Every photo that passes the filter becomes a face template (:func:`~vfa.data.synthetic.template.face_template`:
+Every photo that passes the filter becomes a face template (:func:`~vfa.synthetic.template.face_template`:
 MediaPipe's mesh on the photo's own landmarks, the photo as texture). The filter keeps a photo when
 
 - MediaPipe finds a face;
@@ -62,7 +62,7 @@ class PhotoCheck:
 def face_measures(lm: np.ndarray) -> dict:
     """Size, turn, mouth and eye opening of MediaPipe landmarks ``(478, 3)`` in the photo frame
     (pixels; z in pixels of the width, smaller = nearer)."""
-    from vfa.data.synthetic.template import photo_to_head
+    from vfa.synthetic.template import photo_to_head
 
     lm = np.asarray(lm, dtype=np.float64)
     width = float(np.linalg.norm(lm[454, :2] - lm[234, :2]))
@@ -198,7 +198,7 @@ def split_photos(folder, test_fraction: float = 0.2, min_test: int = 1, progress
     """
     from tqdm import tqdm
 
-    from vfa.data.synthetic.template import load_photo, photo_landmarks
+    from vfa.synthetic.template import load_photo, photo_landmarks
 
     checks, embeddings, models = [], {}, _dlib_models()
     for p in tqdm(list_photos(folder), desc="photos", unit="photo", disable=not progress):

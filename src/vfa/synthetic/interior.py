@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vfa.data.synthetic.template import boundary_loops
+from vfa.synthetic.template import boundary_loops
 
 STRIP_PX = 128  # height of the atlas strip; patches are STRIP_PX squared
 _EYE_PATCH, _CAVITY_PATCH, _TEETH_PATCH = 0, 1, 2
@@ -52,7 +52,7 @@ def split_loop(vertices: np.ndarray, faces: np.ndarray, loop: np.ndarray) -> tup
     Which half is upper is decided on the surface, not by the loop's own heights (closed lips
     overlap): the half whose geodesic neighbourhood (within 8 mm) lies higher is the upper one.
     """
-    from vfa.data.synthetic.expressions import geodesic_from
+    from vfa.synthetic.expressions import geodesic_from
 
     v = np.asarray(vertices)
     loop = np.asarray(loop)

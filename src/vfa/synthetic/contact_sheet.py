@@ -1,4 +1,4 @@
-"""Contact sheet of the synthetic world: ``python -m vfa.data.synthetic.contact_sheet [OUT.png]``.
+"""Contact sheet of the synthetic world: ``python -m vfa.synthetic.contact_sheet [OUT.png]``.
 
 Rows: identities (train and held-out test) at rest and in talking frames, the expressions one by
 one, head motion, the avatars (remeshed, dense, stylised). Each tile shows colour above depth
@@ -41,9 +41,9 @@ def _tile(head, camera, expr, pose, text):
 def make_contact_sheet(path: str | Path = "docs/synthetic_contact_sheet.png", seed: int = 0) -> Path:
     from PIL import Image
 
-    from vfa.data.synthetic.avatars import make_avatar
-    from vfa.data.synthetic.expressions import EXPRESSIONS, talking_trajectory
-    from vfa.data.synthetic.world import build_head, sample_identity, template_head
+    from vfa.synthetic.avatars import make_avatar
+    from vfa.synthetic.expressions import EXPRESSIONS, talking_trajectory
+    from vfa.synthetic.world import build_head, sample_identity, template_head
 
     def one(name, value=1.0):
         e = np.zeros(len(EXPRESSIONS))

@@ -137,7 +137,7 @@ class ExpressionRig:
         n = len(v)
         width = float(np.linalg.norm(v[_EAR_SIDES[1]] - v[_EAR_SIDES[0]]))
         mouth = np.asarray(loops["mouth"])
-        from vfa.data.synthetic.interior import split_loop
+        from vfa.synthetic.interior import split_loop
 
         upper, lower = split_loop(v, f, mouth)
         corners = [int(upper[0]), int(upper[-1])]

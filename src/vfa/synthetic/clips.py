@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vfa.data.synthetic.expressions import EXPRESSIONS, POSE_NAMES, TrajectoryConfig, talking_trajectory
-from vfa.data.synthetic.identity import sample_identity, stream_seed
-from vfa.data.synthetic.world import DEFAULT_VERTICES, build_head
+from vfa.synthetic.expressions import EXPRESSIONS, POSE_NAMES, TrajectoryConfig, talking_trajectory
+from vfa.synthetic.identity import sample_identity, stream_seed
+from vfa.synthetic.world import DEFAULT_VERTICES, build_head
 
 WORLD_VERSION = 1
 
@@ -42,7 +42,7 @@ class ClipSpec:
 def plan_clips(seed: int, people: int, clips_per_person: int, test_people: int,
                pools: dict | None = None) -> list[ClipSpec]:
     """The clips of a world: ``people - test_people`` train identities, ``test_people`` held out.
-    ``pools``: ``{split: photo paths}`` (:meth:`vfa.data.synthetic.photos.PhotoSplit.pool`), or
+    ``pools``: ``{split: photo paths}`` (:meth:`vfa.synthetic.photos.PhotoSplit.pool`), or
     None for the bundled photos."""
     if not 0 <= test_people <= people:
         raise ValueError(f"test_people must be in [0, people={people}], got {test_people}")
@@ -58,9 +58,9 @@ def plan_clips(seed: int, people: int, clips_per_person: int, test_people: int,
 
 def render_frames(head, expr: np.ndarray, pose: np.ndarray, camera, look=None, rng=None):
     """Yield ``(color (H,W,3) uint8, depth (H,W) float32 m, vertices (V,3) float64)`` per frame.
-    ``look``: a :class:`vfa.data.synthetic.look.ClipLook` (light, colour and sensor depth; its
+    ``look``: a :class:`vfa.synthetic.look.ClipLook` (light, colour and sensor depth; its
     framing is the caller's ``camera``) drawn with ``rng``; None renders exactly."""
-    from vfa.data.synthetic import look as looks
+    from vfa.synthetic import look as looks
     from vfa.geometry.render import Light
 
     light = None if look is None else Light(direction=look.light_direction, ambient=look.ambient,
@@ -87,10 +87,10 @@ def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, 
     """Render and write one clip atomically; returns its :class:`vfa.data.layout.ClipRef`.
 
     ``pools``: the world's photo pools (see :func:`plan_clips`); ``randomize``: draw the clip's
-    :class:`~vfa.data.synthetic.look.ClipLook` (framing, light, colour, sensor depth) from its
+    :class:`~vfa.synthetic.look.ClipLook` (framing, light, colour, sensor depth) from its
     own seed stream."""
     from vfa.data.layout import ClipWriter
-    from vfa.data.synthetic.look import sample_look
+    from vfa.synthetic.look import sample_look
 
     ident = sample_identity(seed, spec.split, spec.identity_index, (pools or {}).get(spec.split))
     head = build_head(ident, n_vertices)
@@ -136,10 +136,10 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
     """Write a whole synthetic world under ``out``; clips already complete are skipped (resume).
 
     ``blink_interval_s``: ``(min, max)`` seconds between blinks (default: the world's 2-6 s).
-    ``photos``: a :class:`~vfa.data.synthetic.photos.PhotoSplit` whose photos give the identities
+    ``photos``: a :class:`~vfa.synthetic.photos.PhotoSplit` whose photos give the identities
     (its split is written to ``out/photos.json`` unless one is there; train identities cycle through the train
     photos, test identities through the test photos); None: the two bundled photos.
-    ``randomize``: a random look per clip (:mod:`vfa.data.synthetic.look`) and the wider
+    ``randomize``: a random look per clip (:mod:`vfa.synthetic.look`) and the wider
     trajectories of :data:`RANDOM_TRAJECTORY`.
     ``shard``: ``(i, n)`` writes only the clips whose index in the world's plan is ``i`` mod ``n``
     (n processes with i = 0..n-1 write the whole world between them, each clip once).

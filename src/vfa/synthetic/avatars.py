@@ -9,7 +9,7 @@ Kinds (:data:`AVATAR_KINDS`):
   wide forehead, small chin, ~1.5x expressions) with a non-skin, painted texture.
 
 Every avatar vertex knows its surface point on the reference head (``ref_tri``, ``ref_bary``), and
-its :class:`~vfa.data.synthetic.expressions.ExpressionRig` carries the reference's fields at those
+its :class:`~vfa.synthetic.expressions.ExpressionRig` carries the reference's fields at those
 points, so ``avatar.animate(expr, pose)`` is the ground-truth animation for any trajectory.
 
 >>> av = make_avatar("remeshed")
@@ -25,9 +25,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from vfa.data.synthetic.expressions import EXPRESSIONS
-from vfa.data.synthetic.interior import Interior, STRIP_PX, hole_loops
-from vfa.data.synthetic.world import SyntheticHead, template_head
+from vfa.synthetic.expressions import EXPRESSIONS
+from vfa.synthetic.interior import Interior, STRIP_PX, hole_loops
+from vfa.synthetic.world import SyntheticHead, template_head
 
 AVATAR_KINDS = ("remeshed", "dense", "stylised")
 _DEFAULT_VERTICES = {"remeshed": 3000, "dense": 60000, "stylised": 8000}
