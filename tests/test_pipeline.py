@@ -67,6 +67,9 @@ def test_animate_writes_every_output_in_user_order(world, tmp_path):
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     assert len(frames) == 6 and frames[0].shape == (256, 1024, 3)
     assert not list(out.glob(".*")), "scratch files left behind"
+    # the page's `vfa view` hint names the folder the user asked for, not the scratch folder
+    html = (out / "viewer.html").read_text()
+    assert f'"out_dir": {json.dumps(str(out))}' in html and ".partial" not in html
 
 
 def test_eyes_option(world, tmp_path):

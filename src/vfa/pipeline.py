@@ -206,12 +206,12 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
     from vfa.outputs import OutputSet
 
     with OutputSet(out_dir, ANIMATE_OUTPUTS) as out:
-        summary = _animate(avatar, driving, out.dir, opts, progress)
+        summary = _animate(avatar, driving, out.dir, opts, progress, shown_dir=out_dir)
         out.commit()
     return summary
 
 
-def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progress: bool) -> dict:
+def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progress: bool, shown_dir=None) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -428,7 +428,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         fr = setup.frame
         file_camera = dataclasses.replace(setup.camera, R=setup.camera.R @ fr.R, t=setup.camera.t / fr.scale)
         centre = fr.to_file(0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)))
-        write_viewer(out_dir, file_camera, centre, fps, n_glb, T, preview=opts.preview)
+        write_viewer(out_dir, file_camera, centre, fps, n_glb, T, preview=opts.preview, shown_dir=shown_dir)
         with atomic_path(out_dir / "animation.npz") as tmp:
             write_npz_streaming(tmp, "positions", positions,
                                 faces=_source_faces(mesh), fps=np.float64(fps),

@@ -76,13 +76,16 @@ def viewer_html(config: dict, note: str = "") -> str:
 
 
 def write_viewer(out_dir, camera, center, fps: float, frames: int, frames_total: int | None = None,
-                 preview: bool = True, glb: str = "animation.glb", note: str = "") -> Path:
+                 preview: bool = True, glb: str = "animation.glb", note: str = "",
+                 shown_dir=None) -> Path:
     """Write ``out_dir/viewer.html`` (atomically) for the ``glb`` (``frames`` morph targets at
-    ``fps``) and, if ``preview``, ``preview.mp4`` beside it. Returns its path."""
+    ``fps``) and, if ``preview``, ``preview.mp4`` beside it. ``shown_dir`` is the folder the page
+    names in its ``vfa view`` hint (default ``out_dir``; the final folder when ``out_dir`` is a
+    scratch folder moved into place later). Returns its path."""
     config = {
         "glb": glb, "preview": "preview.mp4" if preview else None, "fps": float(fps), "frames": int(frames),
         "frames_total": int(frames_total or frames), "camera": viewer_camera(camera, center),
-        "out_dir": str(out_dir),
+        "out_dir": str(out_dir if shown_dir is None else shown_dir),
     }
     path = Path(out_dir) / VIEWER_NAME
     with atomic_path(path) as tmp:
