@@ -82,9 +82,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    from vfa.training.trainer import load_model_weights
+    from vfa.animation.persist import load_pretrained
 
-    model = load_model_weights(a.model).eval()
+    model = load_pretrained(a.model).eval()
     print(f"{'expression (0.8)':18s} {'|dz|':>7s} {'|dA|':>7s}")
     for name, (dz, da) in expression_response(model).items():
         print(f"{name:18s} {dz:7.3f} {da:7.3f}")

@@ -44,12 +44,12 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
         log=print) -> dict:
     from vfa.synthetic.identity import sample_identity
     from vfa.synthetic.world import build_head
-    from vfa.evaluation.retarget_eval import oracle_through_setup, eval_avatar, network_checkpoint, write_driving_clip
+    from vfa.evaluation.retarget_eval import oracle_through_setup, eval_avatar, checkpoint_info, write_driving_clip
     from vfa.evaluation.surface import frame_errors, rigidity_errors, surface_report, umbrella_operator
     from vfa.pipeline import AnimateOptions, animate, setup_avatar
 
     out.mkdir(parents=True, exist_ok=True)
-    usable, info = network_checkpoint(checkpoint, out / "work")
+    info = checkpoint_info(checkpoint)
     size = info["size"]
     expr, pose = clip_trajectory(frames, seed)
     driver = build_head(sample_identity(0, "test", 0))
@@ -88,7 +88,7 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
                                                                   if k in ("weights",)}))
                 P = oracle_through_setup(setup, gt)
             else:
-                opts = AnimateOptions(checkpoint=str(usable), motion="vfa" if method == "network" else "landmarks",
+                opts = AnimateOptions(checkpoint=str(checkpoint), motion="vfa" if method == "network" else "landmarks",
                                       preview=False,
                                       **{k: v for k, v in extra.items() if k in AnimateOptions.__dataclass_fields__})
                 with warnings.catch_warnings():

@@ -116,13 +116,14 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4, device="cpu
 
 
 def cmd_eval(a):
-    from vfa.training.trainer import list_checkpoints, load_checkpoint, load_model_weights
+    from vfa.animation.persist import load_pretrained
+    from vfa.training.trainer import list_checkpoints, load_checkpoint
 
     torch.set_num_threads(a.threads)
     paths = list_checkpoints(Path(a.checkpoints)) if a.checkpoints else [Path(a.model)]
     for p in paths:
         t = time.time()
-        m = load_model_weights(p)
+        m = load_pretrained(p)
         step = None
         if p.suffix == ".pt":
             step = load_checkpoint(p)["step"]

@@ -214,7 +214,7 @@ def test_paper_256_forward_backward():
 def test_session_matches_one_shot_animate_in_both_modes(model):
     """Regression: vfa animate re-encoded the source and reference for every batch; a session
     encodes them once and must give exactly the frames one animate() call gives."""
-    from vfa.animation.model import Animator
+    from vfa.animation.inference import Animator
 
     g = torch.Generator().manual_seed(3)
     src, ref = torch.rand(1, 4, 64, 64, generator=g) * 2 - 1, torch.rand(1, 4, 64, 64, generator=g) * 2 - 1

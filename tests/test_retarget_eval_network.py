@@ -42,21 +42,23 @@ def test_retarget_eval_network_report(tmp_path, capsys):
     assert "network" in capsys.readouterr().out
 
 
-def test_network_checkpoint_from_trainer_pt(tmp_path):
-    """A trainer checkpoint (.pt) is converted to a model file Animator.from_pretrained reads."""
+def test_checkpoint_info_and_animator_read_a_trainer_pt(tmp_path):
+    """A trainer checkpoint (.pt): its step and size are reported, and Animator.from_pretrained
+    (the one loader) reads its weights bit for bit."""
     import torch
 
-    from vfa.animation.model import Animator, RGBDAnimator
-    from vfa.evaluation.retarget_eval import network_checkpoint
-    from vfa.training.trainer import CKPT_FORMAT
+    from vfa.animation.inference import Animator
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import TRAIN_CHECKPOINT_FORMAT
+    from vfa.evaluation.retarget_eval import checkpoint_info
 
     m = RGBDAnimator("tiny-64")
     pt = tmp_path / "step-00000005.pt"
-    torch.save({"format": CKPT_FORMAT, "step": 5, "model": m.state_dict(),
+    torch.save({"format": TRAIN_CHECKPOINT_FORMAT, "step": 5, "model": m.state_dict(),
                 "model_config": m.config.to_dict()}, pt)
-    usable, info = network_checkpoint(pt, tmp_path / "work")
-    assert info["step"] == 5 and info["size"] == 64
-    a = Animator.from_pretrained(usable)
+    info = checkpoint_info(pt)
+    assert info["step"] == 5 and info["size"] == 64 and info["stage"] is None
+    a = Animator.from_pretrained(pt)
     sd = a.model.state_dict()
     assert all(torch.equal(sd[k], v) for k, v in m.state_dict().items())
 

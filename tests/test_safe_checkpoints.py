@@ -102,11 +102,12 @@ def test_train_init_and_resume_refuse_a_malicious_pickle(tmp_path, capsys):
 
 
 def test_load_functions_refuse_and_name_what_they_refused(tmp_path):
-    from vfa.animation.persist import import_lia_checkpoint
-    from vfa.training.trainer import load_checkpoint, load_model_weights
+    from vfa.animation.inference import Animator
+    from vfa.animation.persist import import_lia_checkpoint, load_pretrained
+    from vfa.training.trainer import load_checkpoint
 
     marker, (pt, pkl) = _evil_files(tmp_path)
-    for fn in (load_checkpoint, load_model_weights, import_lia_checkpoint):
+    for fn in (load_checkpoint, load_pretrained, Animator.from_pretrained, import_lia_checkpoint):
         for f in (pt, pkl):
             with pytest.raises(InputError, match="refused") as info:
                 fn(f)

@@ -237,7 +237,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         torch.set_num_threads(opts.threads)
     animator = None
     if opts.motion == "vfa":
-        from vfa.animation.model import Animator
+        from vfa.animation.inference import Animator
 
         ckpt = opts.checkpoint or bundled_checkpoint()
         if ckpt is None:
@@ -246,9 +246,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if not Path(ckpt).exists():
             raise InputError("no such checkpoint", ckpt)
         try:  # a save_model file/directory, a trainer checkpoint step-*.pt, or LIA's vox.pt
-            from vfa.training.trainer import load_model_weights
-
-            animator = Animator(load_model_weights(ckpt), device=opts.device, batch_size=opts.batch_size)
+            animator = Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size)
         except InputError:
             raise
         except Exception as err:  # a broken or foreign file

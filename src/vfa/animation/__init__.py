@@ -9,8 +9,9 @@ Public entry points::
 """
 
 from .config import PRESETS, ModelConfig
-from .model import Animator, RGBDAnimator
-from .persist import import_lia_checkpoint, load_model, save_model
+from .inference import Animator
+from .model import RGBDAnimator
+from .persist import import_lia_checkpoint, load_model, load_pretrained, save_model
 
 __all__ = ["ModelConfig", "PRESETS", "RGBDAnimator", "Animator", "save_model", "load_model",
-           "import_lia_checkpoint"]
+           "load_pretrained", "import_lia_checkpoint"]

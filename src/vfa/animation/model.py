@@ -4,7 +4,8 @@
   :class:`~vfa.animation.motion.MotionDictionary`, :class:`~vfa.animation.generator.Generator`
   and :class:`~vfa.animation.flow.DenseFlowGenerator`, built from a
   :class:`~vfa.animation.config.ModelConfig`.
-* :class:`Animator` - inference only: ``Animator.from_pretrained(path).animate(source, driving)``.
+
+Inference (``Animator``, ``AnimationSession``) lives in :mod:`vfa.animation.inference`.
 
 Latent composition (LIA's linear motion decomposition, DESIGN "Motion dictionary"):
 
@@ -18,8 +19,7 @@ All tensors ``(B,C_img,H,W)`` in [-1,1] (RGB + normalised depth, DESIGN "Network
 
 from __future__ import annotations
 
-import os
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -31,10 +31,10 @@ from .generator import Generator
 from .layers import warp
 from .motion import MotionDictionary
 
-__all__ = ["RGBDAnimator", "Animator"]
+__all__ = ["RGBDAnimator", "check_frames"]
 
 
-def _check_frames(name: str, x: Tensor, config: ModelConfig) -> None:
+def check_frames(name: str, x: Tensor, config: ModelConfig) -> None:
     if not isinstance(x, Tensor):
         raise TypeError(f"{name} should be a torch.Tensor, got {type(x).__name__}")
     if x.ndim != 4 or x.shape[1] != config.image_channels or tuple(x.shape[-2:]) != (config.size, config.size):
@@ -141,18 +141,18 @@ class RGBDAnimator(nn.Module):
               (of ``source_ref`` when given) and ``A_D``.
         """
         cfg = self.config
-        _check_frames("source", source, cfg)
-        _check_frames("driving", driving, cfg)
+        check_frames("source", source, cfg)
+        check_frames("driving", driving, cfg)
         if source.shape[0] not in (1, driving.shape[0]):
             raise ValueError(f"source has batch {source.shape[0]}; expected 1 or {driving.shape[0]} (driving)")
         z_s, feats, alpha_s = self.encode(source)
         _, _, alpha_d = self.encode(driving)
         alpha_r = None
         if driving_ref is not None:
-            _check_frames("driving_ref", driving_ref, cfg)
+            check_frames("driving_ref", driving_ref, cfg)
             _, _, alpha_r = self.encode(driving_ref)
             if source_ref is not None:
-                _check_frames("source_ref", source_ref, cfg)
+                check_frames("source_ref", source_ref, cfg)
                 _, _, alpha_s = self.encode(source_ref)
         elif source_ref is not None:
             raise ValueError("source_ref is only used in relative mode (with driving_ref)")
@@ -216,157 +216,3 @@ class RGBDAnimator(nn.Module):
         counts = {k: sum(p.numel() for p in v) for k, v in self.parameter_groups().items()}
         counts["total"] = sum(p.numel() for p in self.parameters())
         return counts
-
-
-class Animator:
-    """Inference-only wrapper: encodes the source once, animates batches of driving frames.
-
-    ``Animator.from_pretrained(path).animate(source, driving, driving_ref) -> (rgbd, flow)``.
-    """
-
-    def __init__(self, model: RGBDAnimator, device: torch.device | str | None = None, batch_size: int = 8):
-        if batch_size < 1:
-            raise ValueError(f"batch_size should be >= 1, got {batch_size}")
-        if device is not None:
-            model = model.to(device)
-        self.model = model.eval()
-        self.config = model.config
-        self.batch_size = batch_size
-
-    @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, device: torch.device | str | None = None,
-                        batch_size: int = 8) -> "Animator":
-        """Load a model saved by :func:`vfa.animation.persist.save_model` (file or directory)."""
-        from .persist import load_model
-
-        return cls(load_model(path, map_location="cpu"), device=device, batch_size=batch_size)
-
-    @property
-    def device(self) -> torch.device:
-        return next(self.model.parameters()).device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return next(self.model.parameters()).dtype
-
-    def _prep(self, name: str, x: Tensor | None) -> Tensor | None:
-        if x is None:
-            return None
-        if not isinstance(x, Tensor):
-            raise TypeError(f"{name} should be a torch.Tensor, got {type(x).__name__}")
-        if x.ndim == 3:
-            x = x[None]
-        _check_frames(name, x, self.config)
-        return x.to(device=self.device, dtype=self.dtype)
-
-    @torch.no_grad()
-    def animate(self, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Animate a source frame with driving frames.
-
-        Args:
-            source: ``(C_img,H,W)``, ``(1,C_img,H,W)`` or ``(T,C_img,H,W)`` in [-1,1].
-            driving: ``(T,C_img,H,W)`` (or one frame ``(C_img,H,W)``).
-            driving_ref: ``(C_img,H,W)`` or ``(1,C_img,H,W)`` reference driving frame ``D_0`` for
-                relative (cross-identity) driving, or None (absolute, same identity).
-
-        Returns:
-            ``(rgbd (T,C_img,H,W) clamped to [-1,1], flow (T,H,W,2))`` on ``driving``'s device:
-            the animated frames ``D_hat`` and the dense flows ``Phi`` (animated -> source,
-            ``grid_sample`` coordinates, ``align_corners=False``).
-        """
-        out_device = driving.device if isinstance(driving, Tensor) else None
-        src = self._prep("source", source)
-        drv = self._prep("driving", driving)
-        t = drv.shape[0]
-        if src.shape[0] not in (1, t):
-            raise ValueError(f"source has {src.shape[0]} frames; expected 1 or {t} (driving)")
-        rgbds, flows = [], []
-        if src.shape[0] == 1:
-            chunks = (drv[i:i + self.batch_size] for i in range(0, t, self.batch_size))
-            for rgbd, flow in self.animate_stream(src, chunks, driving_ref=driving_ref):
-                rgbds.append(rgbd)
-                flows.append(flow)
-        else:  # one source per driving frame
-            for i in range(0, t, self.batch_size):
-                sl = slice(i, i + self.batch_size)
-                for rgbd, flow in self.animate_stream(src[sl], [drv[sl]], driving_ref=driving_ref):
-                    rgbds.append(rgbd)
-                    flows.append(flow)
-        rgbd, flow = torch.cat(rgbds), torch.cat(flows)
-        if out_device is not None:
-            rgbd, flow = rgbd.to(out_device), flow.to(out_device)
-        return rgbd, flow
-
-    @torch.no_grad()
-    def animate_stream(self, source: Tensor, driving: Iterable[Tensor],
-                       driving_ref: Tensor | str | None = None) -> Iterator[tuple[Tensor, Tensor]]:
-        """Animate a stream of driving frames in batches; memory does not grow with clip length.
-
-        Args:
-            source: ``(C_img,H,W)`` or ``(B_s,C_img,H,W)`` (``B_s`` 1, or equal to every batch).
-            driving: iterable of frames ``(C_img,H,W)`` or batches ``(b,C_img,H,W)``; regrouped into
-                batches of ``batch_size`` frames.
-            driving_ref: reference frame ``D_0`` (relative mode), ``"first"`` (the first driving
-                frame of the stream), or None (absolute mode).
-
-        Yields:
-            ``(rgbd (b,C_img,H,W) clamped to [-1,1], flow (b,H,W,2))`` on the model's device.
-        """
-        session = self.session(source, driving_ref)
-
-        def run(batch: list[Tensor]) -> tuple[Tensor, Tensor]:
-            return session.animate(torch.cat(batch))
-
-        pending: list[Tensor] = []
-        n = 0
-        for frame in driving:
-            x = self._prep("driving", frame)
-            pending.append(x)
-            n += x.shape[0]
-            if n >= self.batch_size:
-                yield run(pending)
-                pending, n = [], 0
-        if pending:
-            yield run(pending)
-
-    @torch.no_grad()
-    def session(self, source: Tensor, driving_ref: Tensor | str | None = None) -> "AnimationSession":
-        """Encode ``source`` (and ``driving_ref``) once for many calls; see :class:`AnimationSession`."""
-        return AnimationSession(self, source, driving_ref)
-
-
-class AnimationSession:
-    """One source (and reference) encoded once; :meth:`animate` then costs only the driving
-    frames. ``driving_ref``: a frame ``D_0`` (relative mode), ``"first"`` (the first driving frame
-    seen), or None (absolute mode)."""
-
-    def __init__(self, animator: Animator, source: Tensor, driving_ref: Tensor | str | None = None):
-        m = animator.model
-        self.animator, self.driving_ref = animator, driving_ref
-        self.src = animator._prep("source", source)
-        self.z_s, self.feats, self.alpha_s = m.encode(self.src)
-        self.alpha_r = None
-        if isinstance(driving_ref, str):
-            if driving_ref != "first":
-                raise ValueError(f"driving_ref should be a frame, 'first' or None, got {driving_ref!r}")
-        elif driving_ref is not None:
-            ref = animator._prep("driving_ref", driving_ref)
-            if ref.shape[0] != 1:
-                raise ValueError(f"driving_ref should be one frame, got {ref.shape[0]}")
-            self.alpha_r = m.encode(ref)[2]
-
-    @torch.no_grad()
-    def animate(self, driving: Tensor) -> tuple[Tensor, Tensor]:
-        """Driving frames ``(b,C_img,H,W)`` -> ``(rgbd (b,C_img,H,W) clamped to [-1,1], flow (b,H,W,2))``."""
-        m = self.animator.model
-        d = self.animator._prep("driving", driving)
-        if self.src.shape[0] not in (1, d.shape[0]):
-            raise ValueError(f"source has batch {self.src.shape[0]}; expected 1 or {d.shape[0]} (driving)")
-        alpha_d = m.encode(d)[2]
-        if self.driving_ref == "first" and self.alpha_r is None:
-            self.alpha_r = alpha_d[:1]
-        relative = self.alpha_r is not None
-        latent = m.compose_latent(self.z_s, alpha_d, self.alpha_r, self.alpha_s if relative else None)
-        out = m.decode(self.src, self.feats, latent)
-        df = m.flow_generator(out["source"], out["flow_logits"], latent)
-        return out["rgbd"].clamp(-1, 1), df["flow"]

@@ -7,6 +7,10 @@
   - ``<name>.safetensors``: one file, config in the safetensors metadata (key ``vfa_config``);
   - a directory: ``config.json`` + ``model.safetensors`` (diffusers-style), config in both.
 
+* :func:`load_pretrained`: **the** loader behind ``Animator.from_pretrained``, ``vfa animate
+  --checkpoint`` and ``vfa train --init``: a :func:`save_model` file or directory, a trainer
+  checkpoint (``step-*.pt``, format :data:`TRAIN_CHECKPOINT_FORMAT`), or a LIA checkpoint.
+
 * :func:`import_lia_checkpoint`: the public LIA checkpoints (``vox.pt``, ``taichi.pt``, ``ted.pt``:
   a ``torch.save`` dict with keys ``gen``, ``dis``, ``g_optim``, ``d_optim``, ``args``) into the RGB
   parts of a :class:`~vfa.animation.model.RGBDAnimator`, for warm starts as the paper did.
@@ -43,6 +47,8 @@ from .model import RGBDAnimator
 
 __all__ = [
     "FORMAT",
+    "TRAIN_CHECKPOINT_FORMAT",
+    "load_pretrained",
     "unwrap_model",
     "save_model",
     "load_model",
@@ -53,6 +59,7 @@ __all__ = [
 ]
 
 FORMAT = "vfa.animation.RGBDAnimator/1"
+TRAIN_CHECKPOINT_FORMAT = "vfa-train-checkpoint"  # the trainer's step-*.pt (vfa.training.trainer)
 _WEIGHTS = "model.safetensors"
 _CONFIG = "config.json"
 
@@ -167,6 +174,59 @@ def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu"
         raise InputError(f"weights do not match the config ({problem})", path)
     model.load_state_dict(state)
     return model.eval()
+
+
+def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = None,
+                    map_location: torch.device | str = "cpu", log=None) -> RGBDAnimator:
+    """An :class:`RGBDAnimator` from any checkpoint VFA reads; the one loader of the project.
+
+    Args:
+        path: a file or directory written by :func:`save_model` (the trainer's
+            ``model.safetensors``), a trainer checkpoint ``step-*.pt`` (its ``model`` and
+            ``model_config``), or a LIA checkpoint (``vox.pt``: RGB parts imported, depth layers
+            and dense flow initialised). Torch files are read weights-only (:mod:`vfa.safeload`).
+        model_config: when given, the checkpoint's config must equal it (a LIA import is built
+            with it).
+        map_location: device of the returned model.
+        log: called with one line about a LIA import (what was loaded and initialised).
+
+    Raises:
+        InputError: a missing path, a foreign or broken file, weights that do not fit.
+    """
+    from ..safeload import is_safetensors, load_torch_file, looks_like_torch_file
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError("model checkpoint not found", path)
+    if path.is_file() and not is_safetensors(path) and looks_like_torch_file(path):
+        obj = load_torch_file(path)  # weights only: a pickle naming anything else is refused unread
+        if isinstance(obj, dict) and "gen" in obj:  # LIA (vox.pt): the paper's warm start
+            model, report = import_lia_checkpoint(obj, config=model_config)
+            if log is not None:
+                log(f"LIA weights from {path}: {len(report['loaded'])} tensors loaded, "
+                    f"{len(report['initialised'])} initialised (depth layers, dense flow)")
+            return model.to(torch.device(map_location))
+        if not (isinstance(obj, dict) and "model" in obj and "model_config" in obj):
+            raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
+                             "checkpoint (no 'model'/'model_config' or 'gen')", path)
+        try:
+            config = ModelConfig.from_dict(obj["model_config"])
+        except (ValueError, TypeError) as err:
+            raise InputError(f"invalid model config: {err}", path) from None
+        model = _config_checked(RGBDAnimator(config), model_config, path)
+        problem = state_mismatch(model, obj["model"])
+        if problem:
+            raise InputError(f"the weights do not fit the checkpoint's model config ({problem})", path)
+        model.load_state_dict(obj["model"])
+        return model.to(torch.device(map_location))
+    return _config_checked(load_model(path, map_location=map_location), model_config, path)
+
+
+def _config_checked(model: RGBDAnimator, want: ModelConfig | None, path) -> RGBDAnimator:
+    if want is not None and model.config != want:
+        raise InputError(f"the checkpoint's model config {model.config} differs from the "
+                         f"configured {want}", path)
+    return model
 
 
 # -- LIA import ---------------------------------------------------------------------------------

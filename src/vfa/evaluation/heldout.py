@@ -217,10 +217,10 @@ def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people
                      log=print) -> dict:
     """:func:`evaluate_person` for every held-out person, view and pose setting; writes
     ``out_dir/heldout.json`` and returns the report."""
-    from vfa.evaluation.retarget_eval import network_checkpoint
+    from vfa.evaluation.retarget_eval import checkpoint_info
 
     out_dir = Path(out_dir)
-    usable, info = network_checkpoint(checkpoint, out_dir / "work")
+    info = checkpoint_info(checkpoint)
     people = heldout_people(photos_json, max_people)
     report = {"checkpoint": info, "photos_json": str(photos_json), "people": people, "crop_scale": crop_scale,
               "methods": list(methods), "results": {}}
@@ -230,7 +230,7 @@ def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people
             key = f"{'with_pose' if with_pose else 'expr_only'}/{view}"
             report["results"][key] = {}
             for p in people:
-                r = evaluate_person(p, usable, out_dir, info["size"], with_pose, view, methods=methods,
+                r = evaluate_person(p, checkpoint, out_dir, info["size"], with_pose, view, methods=methods,
                                     crop_scale=crop_scale)
                 report["results"][key][Path(p).name] = r
                 log(f"{key} {Path(p).name[:40]:40s} " + " | ".join(

@@ -318,32 +318,28 @@ def evaluate_world(kinds=("same_topology", "remeshed", "dense", "stylised"), n_f
 
 
 # ---------------------------------------------------------------------- the trained network, end to end
-def network_checkpoint(path, work_dir) -> tuple:
-    """``(path Animator.from_pretrained reads, info)`` for a model file or directory written by
-    :func:`vfa.animation.persist.save_model` (a run's ``model.safetensors``) or a trainer checkpoint
-    ``step-*.pt`` (its model is written to ``work_dir/model.safetensors``). ``info``: path, step,
-    stage, model size."""
+def checkpoint_info(path) -> dict:
+    """What a checkpoint is, for reports: ``path``, training ``step`` and ``stage`` (None when the
+    file does not say), network ``size``. Any checkpoint
+    :func:`vfa.animation.persist.load_pretrained` reads (a model file/directory or a trainer
+    ``step-*.pt``); a trainer checkpoint is opened once, weights-only."""
     from pathlib import Path
 
-    from vfa.animation.persist import read_checkpoint, save_model
-    from vfa.training.trainer import load_checkpoint, load_model_weights
+    from vfa.animation.config import ModelConfig
+    from vfa.animation.persist import read_checkpoint
+    from vfa.training.trainer import load_checkpoint
 
     path = Path(path)
     if path.is_file() and path.suffix == ".pt":
         ckpt = load_checkpoint(path)
         step, stage = ckpt.get("step"), (ckpt.get("train_config") or {}).get("stage")
-        del ckpt
-        model = load_model_weights(path)
-        Path(work_dir).mkdir(parents=True, exist_ok=True)
-        usable = save_model(model, Path(work_dir) / "model.safetensors",
-                            extra_metadata={"step": str(step), "stage": str(stage), "from": str(path)})
-        size = model.config.size
+        size = ModelConfig.from_dict(ckpt["model_config"]).size
     else:
         config, _, meta = read_checkpoint(path)
-        step, stage, usable, size = meta.get("step"), meta.get("stage"), path, config.size
+        step, stage, size = meta.get("step"), meta.get("stage"), config.size
     step = int(step) if step not in (None, "None") else None
-    return usable, {"path": str(path), "step": step, "stage": None if stage in (None, "None") else str(stage),
-                    "size": int(size)}
+    return {"path": str(path), "step": step, "stage": None if stage in (None, "None") else str(stage),
+            "size": int(size)}
 
 
 def write_driving_clip(root, head, expr: np.ndarray, pose: np.ndarray, size: int, clip: str, fps: float = 30.0):
@@ -522,7 +518,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
 
     out_dir = Path(out_dir)
     work = out_dir / "work"
-    usable, info = network_checkpoint(checkpoint, work)
+    info = checkpoint_info(checkpoint)
     size = info["size"]
     expr, pose = _sequence(n_frames, seed)
     jaw = expr[:, EXPRESSIONS.index("jaw_open")]
@@ -571,7 +567,7 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                                                         ("network_flow_only", "vfa", "network", "depth"),
                                                         ("landmarks_clip", "landmarks", "network", "depth")):
                     want_frames = figure and kind == kinds[0] and variant == "expr_only" and method == "network"
-                    opts = AnimateOptions(checkpoint=str(usable), motion=motion, eyes=eyes, head=head_mode,
+                    opts = AnimateOptions(checkpoint=str(checkpoint), motion=motion, eyes=eyes, head=head_mode,
                                           preview=want_frames, device=device, batch_size=batch_size)
                     run_dir = Path(tmp) / f"{variant}-{method}"
                     try:

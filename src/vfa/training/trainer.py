@@ -38,10 +38,10 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
+from vfa.animation.persist import TRAIN_CHECKPOINT_FORMAT as CKPT_FORMAT
 from vfa.errors import InputError, atomic_path
 from vfa.training.config import TrainConfig
 
-CKPT_FORMAT = "vfa-train-checkpoint"
 CKPT_VERSION = 1
 MODEL_FILE = "model.safetensors"
 _CKPT_RE = re.compile(r"^step-(\d{8})\.pt$")
@@ -93,48 +93,6 @@ def load_checkpoint(path) -> dict:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
         raise InputError(f"not a vfa training checkpoint (format {CKPT_FORMAT!r})", path)
     return ckpt
-
-
-def load_model_weights(path, model_config=None) -> nn.Module:
-    """A :class:`RGBDAnimator` from a trainer checkpoint, a file/directory written by
-    :func:`vfa.animation.persist.save_model` (the trainer's ``model.safetensors``), or a LIA
-    checkpoint (``vox.pt``: RGB parts imported, depth layers and dense flow initialised)."""
-    from vfa.animation.config import ModelConfig
-    from vfa.animation.model import RGBDAnimator
-
-    path = Path(path)
-    if not path.exists():
-        raise InputError("model checkpoint not found", path)
-    from vfa.safeload import is_safetensors, load_torch_file, looks_like_torch_file
-
-    obj = None
-    if path.is_file() and not is_safetensors(path) and looks_like_torch_file(path):
-        obj = load_torch_file(path)  # weights only: a pickle naming anything else is refused unread
-        if not (isinstance(obj, dict) and ("gen" in obj or ("model" in obj and "model_config" in obj))):
-            raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
-                             "checkpoint (no 'model'/'model_config' or 'gen')", path)
-    if isinstance(obj, dict) and "gen" in obj:  # a LIA checkpoint (vox.pt): the paper's warm start
-        from vfa.animation.persist import import_lia_checkpoint
-
-        m, report = import_lia_checkpoint(obj, config=model_config)
-        _log(f"LIA weights from {path}: {len(report['loaded'])} tensors loaded, "
-             f"{len(report['initialised'])} initialised (depth layers, dense flow)")
-        return m
-    if isinstance(obj, dict) and "model" in obj and "model_config" in obj:
-        mc = ModelConfig.from_dict(obj["model_config"])
-        if model_config is not None and mc != model_config:
-            raise InputError(f"checkpoint model config {mc} differs from the configured "
-                             f"{model_config}", path)
-        m = RGBDAnimator(mc)
-        load_state_checked(m, obj["model"], path)
-        return m
-    from vfa.animation.persist import load_model
-
-    m = load_model(path, map_location="cpu")
-    if model_config is not None and m.config != model_config:
-        raise InputError(f"model config {m.config} differs from the configured {model_config}",
-                         path)
-    return m
 
 
 def load_state_checked(model: nn.Module, state: dict, path) -> None:
@@ -291,11 +249,12 @@ class Trainer:
 
     def _build_model(self):
         from vfa.animation.model import RGBDAnimator
+        from vfa.animation.persist import load_pretrained
 
         cfg = self.cfg
         torch.manual_seed(cfg.seed)
         if cfg.init:
-            model = load_model_weights(cfg.init, self.model_config)
+            model = load_pretrained(cfg.init, self.model_config, log=_log)
         else:
             model = RGBDAnimator(self.model_config)
         if cfg.stage == "generator":
