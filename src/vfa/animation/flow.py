@@ -84,7 +84,7 @@ class DenseFlowGenerator(nn.Module):
 
 
 def distillation_targets(model: nn.Module, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,
-                         source_ref: Tensor | None = None) -> dict[str, Any]:
+                         source_ref: Tensor | None = None, flow_generator: nn.Module | None = None) -> dict[str, Any]:
     """One distillation forward: the frozen generator's frame (teacher) and the dense flow's (student).
 
     The encoder and generator run under ``torch.no_grad`` (they are the frozen teacher); gradients
@@ -94,6 +94,8 @@ def distillation_targets(model: nn.Module, source: Tensor, driving: Tensor, driv
         model: an :class:`~vfa.animation.model.RGBDAnimator`.
         source, driving: ``(B,C_img,H,W)`` in [-1,1].
         driving_ref, source_ref: as in :meth:`RGBDAnimator.forward`.
+        flow_generator: the module to run as the student (default ``model.flow_generator``; the
+            trainer passes its DDP wrapper).
 
     Returns:
         dict with ``target (B,C_img,H,W)`` (teacher frame, detached), ``student (B,C_img,H,W)``,
@@ -102,7 +104,8 @@ def distillation_targets(model: nn.Module, source: Tensor, driving: Tensor, driv
     with torch.no_grad():
         teacher = model(source, driving, driving_ref=driving_ref, source_ref=source_ref)
     source_b = teacher["source"]
-    out = model.flow_generator(source_b, teacher["flow_logits"].detach(), teacher["latent"].detach())
+    student = model.flow_generator if flow_generator is None else flow_generator
+    out = student(source_b, teacher["flow_logits"].detach(), teacher["latent"].detach())
     return {
         "target": teacher["rgbd"].detach(),
         "student": out["rgbd"],

@@ -41,6 +41,7 @@ import torch.nn as nn
 from vfa.animation.persist import TRAIN_CHECKPOINT_FORMAT as CKPT_FORMAT
 from vfa.errors import InputError, atomic_path
 from vfa.training.config import TrainConfig
+from vfa.training.stages import make_stage
 
 CKPT_VERSION = 1
 MODEL_FILE = "model.safetensors"
@@ -257,23 +258,18 @@ class Trainer:
             model = load_pretrained(cfg.init, self.model_config, log=_log)
         else:
             model = RGBDAnimator(self.model_config)
-        if cfg.stage == "generator":
-            train_params = list(model.animation_parameters())
-        else:
-            train_params = list(model.dense_flow_parameters())
+        train_params = self.stage.trained(model)
         ids = {id(p) for p in train_params}
         for p in model.parameters():
             p.requires_grad_(id(p) in ids)
         return model.to(self.device), train_params
 
     def _build_losses(self):
-        from vfa.training.losses import AnimatorLoss, DistillLoss, LossWeights
         from vfa.training.perceptual import PerceptualLoss, load_vgg19
 
         cfg = self.cfg
-        need_vgg = (cfg.lambda_vgg if cfg.stage == "generator" else cfg.distill_vgg) != 0
         perceptual = None
-        if need_vgg:
+        if self.stage.perceptual_weight() != 0:
             try:
                 vgg = load_vgg19(cfg.vgg_weights, fallback=cfg.vgg_fallback, seed=cfg.seed)
             except ValueError as err:
@@ -281,32 +277,7 @@ class Trainer:
             if vgg is not None:
                 perceptual = PerceptualLoss(vgg, cfg.vgg_scales, cfg.vgg_layer_weights)
         self.vgg_active = perceptual is not None
-        if cfg.stage == "generator":
-            loss = AnimatorLoss(LossWeights(cfg.lambda_vgg, cfg.lambda_rec, cfg.lambda_sm,
-                                            cfg.lambda_sp, cfg.lambda_warp, cfg.lambda_flow,
-                                            cfg.rec_depth_weight, cfg.flow_motion_weight),
-                                perceptual, cfg.sp_window)
-        else:
-            loss = DistillLoss(cfg.distill_rec, cfg.distill_vgg, perceptual, flow_weight=cfg.lambda_flow,
-                               flow_motion_weight=cfg.flow_motion_weight)
-        return loss.to(self.device)
-
-    def _build_motion_probe(self):
-        """The motion-code read-out (:class:`vfa.training.losses.MotionCodeProbe`), its per-entry
-        spread measured on the training clips' ground truth (floor 0.05)."""
-        from vfa.synthetic.expressions import MOTION_CODE_NAMES
-        from vfa.training.losses import MotionCodeProbe
-
-        codes = []
-        reader = getattr(self.dataset, "motion_codes", None)
-        if reader is not None:
-            for k in range(len(self.dataset.clips)):
-                c = reader(k, False)
-                if c is not None:
-                    codes.append(c)
-        std = np.concatenate(codes).std(0).clip(min=0.05) if codes else None
-        return MotionCodeProbe(self.model_config.motion_dim, len(MOTION_CODE_NAMES),
-                               self.cfg.motion_code_scale, std, seed=self.cfg.seed)
+        return self.stage.build_loss(perceptual).to(self.device)
 
     def describe(self) -> str:
         cfg = self.cfg
@@ -318,6 +289,7 @@ class Trainer:
         """Build everything; returns a summary dict. With ``dry_run`` nothing is written."""
         cfg = self.cfg
         self.model_config = cfg.model_config()
+        self.stage = make_stage(cfg)
         self._setup_device()
         self._setup_dist()
         self.dataset = self._build_dataset()
@@ -329,23 +301,15 @@ class Trainer:
             raise InputError(f"the dataset has {len(self.dataset)} pairs: fewer than one batch "
                              f"of {cfg.batch_size} per process x {self.world} processes; lower "
                              f"batch_size or raise pairs_per_clip")
-        groups = [{"params": self.train_params, "lr_mul": 1.0}]
-        if cfg.encoder_lr_mul != 1.0 and cfg.stage == "generator":  # one group otherwise: old resumes work
-            enc = {id(q) for q in self.model.encoder.parameters()}
-            groups = [{"params": [q for q in self.train_params if id(q) not in enc], "lr_mul": 1.0},
-                      {"params": [q for q in self.train_params if id(q) in enc], "lr_mul": cfg.encoder_lr_mul}]
-        self.motion_probe = None
-        if cfg.lambda_motion > 0:
-            self.motion_probe = self._build_motion_probe().to(self.device)
-            groups.append({"params": list(self.motion_probe.parameters()), "lr_mul": cfg.motion_probe_lr_mul})
+        groups = self.stage.param_groups(self.model, self.train_params, self.dataset)
+        self.motion_probe = self.stage.motion_probe
         self.optimizer = torch.optim.Adam(groups, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
         self.ddp = None
         if self.distributed:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
-            target = self.model if cfg.stage == "generator" else self.model.flow_generator
             ids = [self.device.index] if self.device.type == "cuda" else None
-            self.ddp = DDP(target, device_ids=ids)
+            self.ddp = DDP(self.stage.ddp_target(self.model), device_ids=ids)
         n_train = sum(p.numel() for p in self.train_params)
         summary = {
             "stage": cfg.stage, "model": cfg.model, "model_config": self.model_config.to_dict(),
@@ -465,44 +429,16 @@ class Trainer:
     def _forward_loss(self, batch):
         src = batch["source"].to(self.device, non_blocking=True)
         drv = batch["driving"].to(self.device, non_blocking=True)
-        hd = batch["has_depth"].to(self.device)
         gt = {}
         if self.cfg.lambda_flow > 0:
             if "flow" not in batch:
                 raise InputError("lambda_flow > 0 needs ground-truth flows: a dataset made with "
                                  "flow_targets=True (synthetic clips with gt/<clip>.npz)")
             gt = {"gt_flow": batch["flow"].to(self.device), "flow_valid": batch["flow_valid"].to(self.device)}
-        if self.cfg.lambda_motion > 0 and "motion" not in batch:
-            raise InputError("lambda_motion > 0 needs ground-truth motion codes: a dataset made with "
-                             "motion_targets=True (synthetic clips with gt/<clip>.npz)")
+        net = self.ddp if self.ddp is not None else self.stage.ddp_target(self.model)
         with self.autocast():
-            if self.cfg.stage == "generator":
-                net = self.ddp if self.ddp is not None else self.model
-                out = net(src, drv)
-                loss, terms = self.loss_fn(out["rgbd"], drv, hd, warped=out["warped"],
-                                           flows=out["flows"], **gt)
-                if self.cfg.lambda_motion > 0:
-                    loss, terms = self._add_motion_loss(loss, terms, out, batch)
-                output = out["rgbd"]
-            else:
-                with torch.no_grad():
-                    teacher = self.model(src, drv)
-                fg = self.ddp if self.ddp is not None else self.model.flow_generator
-                student = fg(teacher["source"], teacher["flow_logits"].detach(),
-                             teacher["latent"].detach())
-                loss, terms = self.loss_fn(student["rgbd"], teacher["rgbd"], flow=student["flow"], **gt)
-                output = student["rgbd"]
+            loss, terms, output = self.stage.forward_loss(self.model, net, self.loss_fn, batch, src, drv, gt)
         return loss, terms, (src, drv, output)
-
-    def _add_motion_loss(self, loss, terms, out, batch):
-        """``loss + lambda_motion * MotionCodeProbe.loss`` over the source and driving magnitudes."""
-        code = batch["motion"].to(self.device)
-        valid = batch["motion_valid"].to(self.device)
-        alpha = torch.cat([out["alpha_source"].expand(code.shape[0], -1), out["alpha_driving"]])
-        ml = self.motion_probe.loss(alpha, torch.cat([code[:, 0], code[:, 1]]), torch.cat([valid, valid]))
-        terms = dict(terms, motion=ml.detach())
-        terms["total"] = terms["total"] + self.cfg.lambda_motion * terms["motion"]
-        return loss + self.cfg.lambda_motion * ml, terms
 
     def _on_signal(self, signum, frame):
         if self._stop_signal is not None:  # second signal: stop hard
@@ -537,22 +473,12 @@ class Trainer:
         if not hasattr(self, "model"):
             self.setup()
         cfg = self.cfg
-        writer = None
-        if self.rank == 0:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                writer = SummaryWriter(str(self.run_dir), purge_step=self.step or None)
-            except ImportError:  # tensorboard is a dependency; keep training without it
-                _log("tensorboard unavailable: no event files, log.jsonl only")
+        writer = self._open_writer()
         old_handlers = {}
         if threading_main():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old_handlers[sig] = signal.signal(sig, self._on_signal)
-        self.model.train()
-        if cfg.stage == "flow":  # the frozen teacher runs as at inference
-            self.model.eval()
-            self.model.flow_generator.train()
+        self.stage.set_modes(self.model)
         batches = self._batches()
         self._run_started, self._budget_spent = time.time(), False
         target_step = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
@@ -561,61 +487,16 @@ class Trainer:
         last: dict = {}
         interrupted = False
         ckpt_path = None
-        t_last, step_last = time.time(), self.step
+        self._t_last, self._step_last = time.time(), self.step
         try:
             while self.step < target_step:
                 if self._should_stop():
                     interrupted = not self._budget_spent
                     break
-                self.optimizer.zero_grad(set_to_none=True)
-                lr = cfg.lr_at(self.step)  # a function of the step: resumes exactly
-                for group in self.optimizer.param_groups:
-                    group["lr"] = lr * group.get("lr_mul", 1.0)
-                sums: dict[str, float] = {}
-                for micro in range(cfg.grad_accum):
-                    batch = next(batches)
-                    sync_ctx = self.ddp.no_sync() if (self.ddp is not None and
-                                                      micro < cfg.grad_accum - 1) else \
-                        contextlib.nullcontext()
-                    with sync_ctx:
-                        loss, terms, vis = self._forward_loss(batch)
-                        if not torch.isfinite(loss):
-                            raise RuntimeError(f"loss is {loss.item()} at step {self.step}; "
-                                               f"lower lr or use fp32")
-                        self.scaler.scale(loss / cfg.grad_accum).backward()
-                    self.micro_done += 1
-                    for k, v in terms.items():
-                        sums[k] = sums.get(k, 0.0) + float(v) / cfg.grad_accum
-                if self.motion_probe is not None and self.distributed:  # not inside DDP: average by hand
-                    for q in self.motion_probe.parameters():
-                        if q.grad is not None:
-                            dist.all_reduce(q.grad)
-                            q.grad /= self.world
-                if cfg.grad_clip > 0:
-                    self.scaler.unscale_(self.optimizer)
-                    torch.nn.utils.clip_grad_norm_(self.train_params, cfg.grad_clip)
-                self.scaler.step(self.optimizer)
-                self.scaler.update()
-                self.step += 1
-                last = sums
+                last, vis = self._optimizer_step(batches)
                 pbar.update(1)
-                pbar.set_postfix(loss=f"{sums['total']:.4f}", rec=f"{sums['rec']:.4f}")
-                if self.step % cfg.log_every == 0 or self.step == target_step:
-                    now = time.time()
-                    sec = (now - t_last) / max(self.step - step_last, 1)
-                    t_last, step_last = now, self.step
-                    if self.rank == 0:
-                        rec = {"step": self.step, **{f"loss/{k}": v for k, v in sums.items()},
-                               "lr": self.optimizer.param_groups[0]["lr"], "sec_per_step": sec}
-                        with open(self.run_dir / "log.jsonl", "a") as fh:
-                            fh.write(json.dumps(rec) + "\n")
-                        if writer is not None:
-                            for k, v in rec.items():
-                                if k != "step":
-                                    writer.add_scalar(k, v, self.step)
-                if writer is not None and cfg.image_every and self.step % cfg.image_every == 0:
-                    writer.add_image("samples", image_grid(*vis, count=cfg.image_count),
-                                     self.step)
+                pbar.set_postfix(loss=f"{last['total']:.4f}", rec=f"{last['rec']:.4f}")
+                self._log_step(writer, last, vis, target_step)
                 if self.step % cfg.ckpt_every == 0 and self.step < target_step:
                     ckpt_path = self.save_checkpoint() or ckpt_path
         except KeyboardInterrupt:
@@ -627,6 +508,79 @@ class Trainer:
         # at exit (end, interruption): always a checkpoint of the last finished step
         if self.step > 0:
             ckpt_path = self.save_checkpoint() or ckpt_path
+        self._finish(writer, interrupted)
+        return {"step": self.step, "run_dir": self.run_dir, "interrupted": interrupted,
+                "last": last, "checkpoint": ckpt_path}
+
+    def _open_writer(self):
+        """TensorBoard's writer on rank 0 (None elsewhere, or without tensorboard)."""
+        if self.rank != 0:
+            return None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            return SummaryWriter(str(self.run_dir), purge_step=self.step or None)
+        except ImportError:  # tensorboard is a dependency; keep training without it
+            _log("tensorboard unavailable: no event files, log.jsonl only")
+            return None
+
+    def _optimizer_step(self, batches) -> tuple[dict, tuple]:
+        """One optimizer step over ``grad_accum`` micro-batches: ``(mean terms, last images)``."""
+        cfg = self.cfg
+        self.optimizer.zero_grad(set_to_none=True)
+        lr = cfg.lr_at(self.step)  # a function of the step: resumes exactly
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr * group.get("lr_mul", 1.0)
+        sums: dict[str, float] = {}
+        vis = ()
+        for micro in range(cfg.grad_accum):
+            batch = next(batches)
+            last_micro = micro == cfg.grad_accum - 1
+            sync_ctx = self.ddp.no_sync() if (self.ddp is not None and not last_micro) else contextlib.nullcontext()
+            with sync_ctx:
+                loss, terms, vis = self._forward_loss(batch)
+                if not torch.isfinite(loss):
+                    raise RuntimeError(f"loss is {loss.item()} at step {self.step}; lower lr or use fp32")
+                self.scaler.scale(loss / cfg.grad_accum).backward()
+            self.micro_done += 1
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v) / cfg.grad_accum
+        if self.motion_probe is not None and self.distributed:  # not inside DDP: average by hand
+            for q in self.motion_probe.parameters():
+                if q.grad is not None:
+                    dist.all_reduce(q.grad)
+                    q.grad /= self.world
+        if cfg.grad_clip > 0:
+            self.scaler.unscale_(self.optimizer)
+            torch.nn.utils.clip_grad_norm_(self.train_params, cfg.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.step += 1
+        return sums, vis
+
+    def _log_step(self, writer, sums: dict, vis: tuple, target_step: int) -> None:
+        """``log.jsonl`` and TensorBoard scalars every ``log_every`` steps, image grids every
+        ``image_every``."""
+        cfg = self.cfg
+        if self.step % cfg.log_every == 0 or self.step == target_step:
+            now = time.time()
+            sec = (now - self._t_last) / max(self.step - self._step_last, 1)
+            self._t_last, self._step_last = now, self.step
+            if self.rank == 0:
+                rec = {"step": self.step, **{f"loss/{k}": v for k, v in sums.items()},
+                       "lr": self.optimizer.param_groups[0]["lr"], "sec_per_step": sec}
+                with open(self.run_dir / "log.jsonl", "a") as fh:
+                    fh.write(json.dumps(rec) + "\n")
+                if writer is not None:
+                    for k, v in rec.items():
+                        if k != "step":
+                            writer.add_scalar(k, v, self.step)
+        if writer is not None and cfg.image_every and self.step % cfg.image_every == 0:
+            writer.add_image("samples", image_grid(*vis, count=cfg.image_count), self.step)
+
+    def _finish(self, writer, interrupted: bool) -> None:
+        """The model file when training is done, and the closing line."""
+        cfg = self.cfg
         done = not interrupted and (self.step >= cfg.steps or self._budget_spent)
         if self.rank == 0 and done:
             save_model_file(self.model, self.run_dir / MODEL_FILE, self.step, cfg.stage)
@@ -640,8 +594,6 @@ class Trainer:
             _log(f"stopped at step {self.step}; continue with --resume {self.run_dir}", self.rank)
         else:
             _log(f"done: step {self.step}, model in {self.run_dir / MODEL_FILE}", self.rank)
-        return {"step": self.step, "run_dir": self.run_dir, "interrupted": interrupted,
-                "last": last, "checkpoint": ckpt_path}
 
     def close(self) -> None:
         if self.distributed and dist.is_initialized():

@@ -1,0 +1,174 @@
+"""The two training stages: what each one trains, through which module, with which loss.
+
+* :class:`GeneratorStage` (``stage: generator``): encoder, motion dictionary and RGBD generator
+  reconstruct the driving frame (:class:`vfa.training.losses.AnimatorLoss`), plus the motion-code
+  read-out (:class:`~vfa.training.losses.MotionCodeProbe`) when ``lambda_motion > 0``.
+* :class:`FlowStage` (``stage: flow``): everything but the dense flow generator is frozen and the
+  dense flow generator is distilled against the frozen generator's frame
+  (:func:`vfa.animation.flow.distillation_targets`, :class:`~vfa.training.losses.DistillLoss`).
+
+A stage owns its trained parameters (:meth:`Stage.trained`), the module DDP wraps
+(:meth:`Stage.ddp_target`), its loss (:meth:`Stage.build_loss`), the train/eval modes
+(:meth:`Stage.set_modes`) and one step's forward (:meth:`Stage.forward_loss`); the
+:class:`~vfa.training.trainer.Trainer` runs any of them the same way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from vfa.errors import InputError
+from vfa.training.config import TrainConfig
+
+__all__ = ["Stage", "GeneratorStage", "FlowStage", "make_stage"]
+
+
+class Stage:
+    """One training stage (see the module docstring). ``name`` is ``TrainConfig.stage``."""
+
+    name = ""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.motion_probe: nn.Module | None = None
+
+    def trained(self, model: nn.Module) -> list[nn.Parameter]:
+        raise NotImplementedError
+
+    def ddp_target(self, model: nn.Module) -> nn.Module:
+        """The module whose gradients DDP averages (the one :meth:`forward_loss` calls as ``net``)."""
+        raise NotImplementedError
+
+    def perceptual_weight(self) -> float:
+        """The weight of ``L_vgg`` in this stage's loss (0: no VGG is loaded)."""
+        raise NotImplementedError
+
+    def build_loss(self, perceptual: nn.Module | None) -> nn.Module:
+        raise NotImplementedError
+
+    def param_groups(self, model: nn.Module, params: list[nn.Parameter], dataset) -> list[dict]:
+        """Optimizer groups ``{"params", "lr_mul"}`` over the trained parameters."""
+        return [{"params": params, "lr_mul": 1.0}]
+
+    def set_modes(self, model: nn.Module) -> None:
+        model.train()
+
+    def forward_loss(self, model: nn.Module, net: nn.Module, loss_fn: nn.Module, batch: dict,
+                     src: Tensor, drv: Tensor, gt: dict) -> tuple[Tensor, dict, Tensor]:
+        """``(loss, terms, output frame (B,C_img,H,W))`` of one micro-batch; ``net`` is
+        :meth:`ddp_target` or its DDP wrapper, ``gt`` the ground-truth flow keywords."""
+        raise NotImplementedError
+
+
+class GeneratorStage(Stage):
+    name = "generator"
+
+    def trained(self, model):
+        return list(model.animation_parameters())
+
+    def ddp_target(self, model):
+        return model
+
+    def perceptual_weight(self):
+        return self.cfg.lambda_vgg
+
+    def build_loss(self, perceptual):
+        from vfa.training.losses import AnimatorLoss, LossWeights
+
+        c = self.cfg
+        weights = LossWeights(vgg=c.lambda_vgg, rec=c.lambda_rec, sm=c.lambda_sm, sp=c.lambda_sp,
+                              warp=c.lambda_warp, flow=c.lambda_flow, rec_depth=c.rec_depth_weight,
+                              flow_motion=c.flow_motion_weight)
+        return AnimatorLoss(weights, perceptual, c.sp_window)
+
+    def param_groups(self, model, params, dataset):
+        c = self.cfg
+        groups = [{"params": params, "lr_mul": 1.0}]
+        if c.encoder_lr_mul != 1.0:  # one group otherwise: old resumes work
+            enc = {id(q) for q in model.encoder.parameters()}
+            groups = [{"params": [q for q in params if id(q) not in enc], "lr_mul": 1.0},
+                      {"params": [q for q in params if id(q) in enc], "lr_mul": c.encoder_lr_mul}]
+        if c.lambda_motion > 0:
+            self.motion_probe = self._motion_probe(model, dataset).to(params[0].device)
+            groups.append({"params": list(self.motion_probe.parameters()), "lr_mul": c.motion_probe_lr_mul})
+        return groups
+
+    def _motion_probe(self, model, dataset):
+        """The motion-code read-out, its per-entry spread measured on the training clips' ground
+        truth (floor 0.05)."""
+        from vfa.synthetic.expressions import MOTION_CODE_NAMES
+        from vfa.training.losses import MotionCodeProbe
+
+        codes = []
+        reader = getattr(dataset, "motion_codes", None)
+        if reader is not None:
+            for k in range(len(dataset.clips)):
+                c = reader(k, False)
+                if c is not None:
+                    codes.append(c)
+        std = np.concatenate(codes).std(0).clip(min=0.05) if codes else None
+        return MotionCodeProbe(model.config.motion_dim, len(MOTION_CODE_NAMES), self.cfg.motion_code_scale,
+                               std, seed=self.cfg.seed)
+
+    def forward_loss(self, model, net, loss_fn, batch, src, drv, gt):
+        hd = batch["has_depth"].to(src.device)
+        out = net(src, drv)
+        loss, terms = loss_fn(out["rgbd"], drv, hd, warped=out["warped"], flows=out["flows"], **gt)
+        if self.motion_probe is not None:
+            loss, terms = self._with_motion_loss(loss, terms, out, batch)
+        return loss, terms, out["rgbd"]
+
+    def _with_motion_loss(self, loss, terms, out, batch):
+        """``loss + lambda_motion * MotionCodeProbe.loss`` over the source and driving magnitudes."""
+        if "motion" not in batch:
+            raise InputError("lambda_motion > 0 needs ground-truth motion codes: a dataset made with "
+                             "motion_targets=True (synthetic clips with gt/<clip>.npz)")
+        lam = self.cfg.lambda_motion
+        code = batch["motion"].to(loss.device)
+        valid = batch["motion_valid"].to(loss.device)
+        alpha = torch.cat([out["alpha_source"].expand(code.shape[0], -1), out["alpha_driving"]])
+        ml = self.motion_probe.loss(alpha, torch.cat([code[:, 0], code[:, 1]]), torch.cat([valid, valid]))
+        terms = dict(terms, motion=ml.detach())
+        terms["total"] = terms["total"] + lam * terms["motion"]
+        return loss + lam * ml, terms
+
+
+class FlowStage(Stage):
+    name = "flow"
+
+    def trained(self, model):
+        return list(model.dense_flow_parameters())
+
+    def ddp_target(self, model):
+        return model.flow_generator
+
+    def perceptual_weight(self):
+        return self.cfg.distill_vgg
+
+    def build_loss(self, perceptual):
+        from vfa.training.losses import DistillLoss
+
+        c = self.cfg
+        return DistillLoss(c.distill_rec, c.distill_vgg, perceptual, flow_weight=c.lambda_flow,
+                           flow_motion_weight=c.flow_motion_weight)
+
+    def set_modes(self, model):
+        model.eval()  # the frozen teacher runs as at inference
+        model.flow_generator.train()
+
+    def forward_loss(self, model, net, loss_fn, batch, src, drv, gt):
+        from vfa.animation.flow import distillation_targets
+
+        d = distillation_targets(model, src, drv, flow_generator=net)
+        loss, terms = loss_fn(d["student"], d["target"], flow=d["flow"], **gt)
+        return loss, terms, d["student"]
+
+
+_STAGES = {s.name: s for s in (GeneratorStage, FlowStage)}
+
+
+def make_stage(cfg: TrainConfig) -> Stage:
+    """The :class:`Stage` named by ``cfg.stage``."""
+    return _STAGES[cfg.stage](cfg)
