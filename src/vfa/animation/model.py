@@ -21,7 +21,6 @@ from __future__ import annotations
 
 from typing import Any, Iterator
 
-import torch
 from torch import Tensor, nn
 
 from .config import ModelConfig

@@ -517,7 +517,6 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
     from vfa.pipeline import AnimateOptions, animate, setup_avatar
 
     out_dir = Path(out_dir)
-    work = out_dir / "work"
     info = checkpoint_info(checkpoint)
     size = info["size"]
     expr, pose = _sequence(n_frames, seed)
