@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from vfa.synthetic.avatars import make_avatar
-from vfa.export.gltf import _png_bytes, glb_vertex_layout, write_glb
+from vfa.export.gltf import png_bytes, glb_vertex_layout, write_glb
 from vfa.geometry.mesh import Mesh
 
 
@@ -47,7 +47,7 @@ def main() -> None:
         t = np.arange(T)[:, None, None] / 30.0
         frames = (V[None] + 0.01 * span * np.sin(2 * np.pi * (t + V[None, :, :1] / span[0]))).astype(np.float32)
         N = len(glb_vertex_layout(mesh).vertex_source)
-        tex_mb = len(_png_bytes(mesh.texture)) / 1e6
+        tex_mb = len(png_bytes(mesh.texture)) / 1e6
         for normals in (False, True):
             with tempfile.TemporaryDirectory() as d:
                 p = Path(d) / "a.glb"

@@ -46,7 +46,8 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
     from vfa.synthetic.world import build_head
     from vfa.evaluation.retarget_eval import oracle_through_setup, eval_avatar, checkpoint_info, write_driving_clip
     from vfa.evaluation.surface import frame_errors, rigidity_errors, surface_report, umbrella_operator
-    from vfa.pipeline import AnimateOptions, animate, setup_avatar
+    from vfa.avatar import setup_avatar
+    from vfa.pipeline import AnimateOptions, animate
 
     out.mkdir(parents=True, exist_ok=True)
     info = checkpoint_info(checkpoint)

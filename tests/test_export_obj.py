@@ -37,9 +37,9 @@ def test_untextured(tmp_path):
 
 
 def test_streaming_npz_reads_back(tmp_path):
-    from vfa.pipeline import _FrameStore, write_npz_streaming
+    from vfa.export.npz import FrameStore, write_npz_streaming
 
-    store = _FrameStore(tmp_path / "scratch", (5, 3))
+    store = FrameStore(tmp_path / "scratch", (5, 3))
     frames = np.random.default_rng(1).normal(size=(130, 5, 3)).astype(np.float32)
     for f in frames:
         store.append(f)

@@ -10,6 +10,7 @@ All tensors ``(B,C_img,H,W)`` in [-1,1] (RGB + normalised depth, DESIGN "Network
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Iterable, Iterator
 
@@ -19,7 +20,7 @@ from torch import Tensor
 from .model import RGBDAnimator, check_frames
 from .persist import load_pretrained
 
-__all__ = ["Animator", "AnimationSession"]
+__all__ = ["Animator", "AnimationSession", "torch_threads"]
 
 
 class Animator:
@@ -174,3 +175,16 @@ class AnimationSession:
         out = m.decode(self.src, self.feats, latent)
         df = m.flow_generator(out["source"], out["flow_logits"], latent)
         return out["rgbd"].clamp(-1, 1), df["flow"]
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """torch's CPU threads set to ``n`` inside the block and restored after (None: left alone);
+    ``vfa animate --threads`` without changing the rest of the process for good."""
+    old = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)

@@ -399,16 +399,14 @@ class PairDataset(torch.utils.data.Dataset):
         self._bad: set[int] = set()
 
     def _fit(self, c: Clip) -> ClipPreprocessor:
-        crop = self.crop_face if self.crop_face is not None else (c.kind != "layout")
-        rmbg = self.remove_background if self.remove_background is not None else (c.kind == "rgbd")
-        norm = None
+        meta = None
         if c.kind == "layout":
             from vfa.data import layout
 
-            dn = layout.read_meta(c.ref).get("depth_norm")
-            norm = DepthNorm.from_dict(dn) if dn else None
-        prep = ClipPreprocessor(self.size, crop_face=crop, remove_bg=rmbg, depth_norm=norm)
-        if c.kind == "layout" and not crop and not rmbg and norm is not None:
+            meta = layout.read_meta(c.ref)
+        prep = ClipPreprocessor.for_clip(self.size, meta, has_depth=c.kind in ("layout", "rgbd"),
+                                         crop_face=self.crop_face, remove_bg=self.remove_background)
+        if c.kind == "layout" and not prep.crop_face and not prep.remove_bg and prep.depth_norm is not None:
             prep.fitted = True  # nothing to look at: crops already, map stored in the meta
             return prep
         (color, depth), = read_clip_frames(c, [0], self.depth_scale)

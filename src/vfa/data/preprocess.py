@@ -176,6 +176,33 @@ class ClipPreprocessor:
     z_face_m: float | None = None
     fitted: bool = False
 
+    @classmethod
+    def for_clip(cls, size: int, layout_meta: dict | None, has_depth: bool, crop_face: bool | None = None,
+                 remove_bg: bool | None = None, crop_scale: float | None = None) -> "ClipPreprocessor":
+        """The one preprocessing rule, for training (:class:`vfa.data.datasets.PairDataset`) and
+        use (``vfa animate``) alike.
+
+        A dataset-layout clip (``layout_meta``: its ``meta/<clip>.json``) is a face crop already
+        and carries its depth map: no crop, no background removal, the stored ``depth_norm``. Any
+        other clip: crop the face (at ``crop_scale``, default :data:`CROP_SCALE`) and, when it has
+        depth, remove the background by depth. ``crop_face`` / ``remove_bg`` override the rule.
+        """
+        is_layout = layout_meta is not None
+        norm = None
+        if is_layout and layout_meta.get("depth_norm"):
+            norm = DepthNorm.from_dict(layout_meta["depth_norm"])
+        crop = (not is_layout) if crop_face is None else crop_face
+        rmbg = (not is_layout and has_depth) if remove_bg is None else remove_bg
+        scale = {} if crop_scale is None else {"crop_scale": float(crop_scale)}
+        return cls(size=size, crop_face=crop, remove_bg=rmbg, depth_norm=norm, **scale)
+
+    @classmethod
+    def for_stream(cls, stream, size: int, crop_face: bool | None = None,
+                   crop_scale: float | None = None) -> "ClipPreprocessor":
+        """:meth:`for_clip` for a driving stream (:func:`vfa.data.rgbd_io.open_rgbd`; every
+        stream has depth, measured or estimated)."""
+        return cls.for_clip(size, stream.layout_meta, has_depth=True, crop_face=crop_face, crop_scale=crop_scale)
+
     def fit(self, color: np.ndarray, depth: np.ndarray | None) -> "ClipPreprocessor":
         """Fix crop box, face depth and depth map from the reference frame.
 

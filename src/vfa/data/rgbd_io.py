@@ -63,6 +63,7 @@ class RGBDStream:
     n_frames: int | None = None
     format_name: str = "rgbd"
     depth_estimated: bool = False  # True: depth is an estimate, not a measurement (plain RGB video)
+    layout_meta: dict | None = None  # a dataset-layout clip's meta/<clip>.json (None: any other format)
 
     def _raw(self) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:  # pragma: no cover
         raise NotImplementedError

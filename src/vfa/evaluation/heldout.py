@@ -153,7 +153,8 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
     from vfa.synthetic.avatars import make_avatar
     from vfa.synthetic.world import template_head
     from vfa.evaluation.retarget_eval import oracle_through_setup, write_driving_clip
-    from vfa.pipeline import AnimateOptions, animate, setup_avatar
+    from vfa.avatar import setup_avatar
+    from vfa.pipeline import AnimateOptions, animate
 
     driver = template_head(photo, 10000)
     av = make_avatar("remeshed", photo=photo)

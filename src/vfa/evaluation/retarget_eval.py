@@ -98,11 +98,11 @@ def _lip_labels(ref_head) -> np.ndarray:
     """``(V_face,)`` label of the reference head's face vertices: 1 = upper lip, 2 = lower lip,
     0 = elsewhere: within 6 mm (geodesic) of a lip landmark, labelled by the nearest one."""
     from vfa.geometry.geodesic import GeodesicSolver
-    from vfa.retarget.controllers import _LOWER_LIP, _UPPER_LIP
+    from vfa.retarget.controllers import LOWER_LIP, UPPER_LIP
 
     V, F = ref_head.rest_face, ref_head.face_faces
-    upper = [i for i in _UPPER_LIP if i not in (61, 291, 78, 308)]  # corners belong to neither
-    lower = list(_LOWER_LIP)
+    upper = [i for i in UPPER_LIP if i not in (61, 291, 78, 308)]  # corners belong to neither
+    lower = list(LOWER_LIP)
     ids = np.array(upper + lower)
     # a surface point at each landmark vertex: a triangle using it, barycentric one-hot
     tri = np.array([np.nonzero((F == i).any(1))[0][0] for i in ids])
@@ -406,25 +406,6 @@ def _panel(img: np.ndarray, label: str, size: int = 256):
     return pil
 
 
-def _preview_panels(path, panel: int, size: int | None = None) -> list | None:
-    """Panel ``panel`` (0-based, ``PREVIEW_SIZE`` wide) of every frame of a ``vfa animate``
-    ``preview.mp4``, or None when it cannot be read."""
-    import cv2
-
-    from vfa.pipeline import PREVIEW_SIZE
-
-    size = size or PREVIEW_SIZE
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while True:
-        ok, bgr = cap.read()
-        if not ok:
-            break
-        out.append(np.ascontiguousarray(bgr[:, size * panel:size * (panel + 1), ::-1]))
-    cap.release()
-    return out or None
-
-
 def _network_figure(path, driver, drv_expr, drv_pose, av, gt, preds: dict, frames, vmax_m: float, title: str,
                     net_frames: list | None = None):
     """Rows = frames: driving | the network's animated frame (when ``net_frames``) | ground-truth
@@ -514,7 +495,9 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
     from vfa.synthetic.identity import sample_identity
     from vfa.synthetic.world import build_head
     from vfa.errors import InputError
-    from vfa.pipeline import AnimateOptions, animate, setup_avatar
+    from vfa.avatar import setup_avatar
+    from vfa.export.writers import FrameCollector
+    from vfa.pipeline import AnimateOptions, animate
 
     out_dir = Path(out_dir)
     info = checkpoint_info(checkpoint)
@@ -567,12 +550,14 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                                                         ("landmarks_clip", "landmarks", "network", "depth")):
                     want_frames = figure and kind == kinds[0] and variant == "expr_only" and method == "network"
                     opts = AnimateOptions(checkpoint=str(checkpoint), motion=motion, eyes=eyes, head=head_mode,
-                                          preview=want_frames, device=device, batch_size=batch_size)
+                                          preview=False, device=device, batch_size=batch_size)
                     run_dir = Path(tmp) / f"{variant}-{method}"
+                    collector = FrameCollector(("animated_color",))
                     try:
                         with warnings.catch_warnings():
                             warnings.simplefilter("ignore", RuntimeWarning)
-                            summary = animate(obj, clips[variant], run_dir, opts, progress=False)
+                            summary = animate(obj, clips[variant], run_dir, opts, progress=False,
+                                              observers=[collector] if want_frames else [])
                     except InputError as e:
                         res[method] = {"error": str(e)}
                         log(f"{kind} {variant} {method}: {e}")
@@ -593,8 +578,8 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                     res[method] = r
                     if variant == "expr_only" and method in ("network", "landmarks_clip"):
                         preds_fig[method] = P
-                    if want_frames:  # the network's animated frames, from the preview's 2nd panel
-                        net_frames = _preview_panels(run_dir / "preview.mp4", 1)
+                    if want_frames:  # the network's animated frames, as the session made them
+                        net_frames = collector.frames["animated_color"]
                 entry[variant] = res
                 if variant == "expr_only":
                     gt_fig = gt

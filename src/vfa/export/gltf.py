@@ -134,7 +134,7 @@ def _pad4(b: bytes, fill: bytes) -> bytes:
     return b + fill * ((4 - len(b) % 4) % 4)
 
 
-def _png_bytes(texture: np.ndarray) -> bytes:
+def png_bytes(texture: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
@@ -243,7 +243,7 @@ def write_glb(path, mesh, frames, fps: float, rest=None, name: str = "vfa_avatar
         uv = np.ascontiguousarray(layout.uv, dtype="<f4")
         attributes["TEXCOORD_0"] = add_accessor(add_view(uv.nbytes, _ARRAY_BUFFER, const(uv.tobytes())),
                                                 _FLOAT, N, "VEC2")
-        png = _png_bytes(mesh.texture)
+        png = png_bytes(mesh.texture)
         images = [{"bufferView": add_view(len(png), None, const(png)), "mimeType": "image/png", "name": "texture"}]
         samplers = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}]
         textures = [{"source": 0, "sampler": 0}]

@@ -93,6 +93,18 @@ def write_viewer(out_dir, camera, center, fps: float, frames: int, frames_total:
     return path
 
 
+def write_avatar_viewer(out_dir, setup, fps: float, frames: int, frames_total: int, preview: bool,
+                        shown_dir=None) -> Path:
+    """:func:`write_viewer` for a ``vfa animate`` folder: ``setup``'s (:class:`vfa.avatar.AvatarSetup`)
+    render camera and centre mapped into the file's frame, which the glb is in."""
+    import dataclasses
+
+    fr, cam, mesh = setup.frame, setup.camera, setup.mesh
+    file_camera = dataclasses.replace(cam, R=cam.R @ fr.R, t=cam.t / fr.scale)
+    centre = fr.to_file(0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)))
+    return write_viewer(out_dir, file_camera, centre, fps, frames, frames_total, preview=preview, shown_dir=shown_dir)
+
+
 def error_maps(positions: np.ndarray, truth: np.ndarray, scale_to_mm: float = 1000.0) -> tuple[np.ndarray, dict]:
     """Per-frame, per-vertex distances ``(T, V)`` float32 in mm between ``positions (T, V, 3)``
     and ``truth (T', V, 3)`` over their common frames, and the heat map's header (``vmax_mm``:

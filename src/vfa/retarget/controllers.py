@@ -207,9 +207,9 @@ def find_controllers(
 
 
 # upper and lower lip (outer and inner contours, mouth corners counted with the upper lip)
-_UPPER_LIP = (61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291,
+UPPER_LIP = (61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291,
               78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308)
-_LOWER_LIP = (146, 91, 181, 84, 17, 314, 405, 321, 375, 95, 88, 178, 87, 14, 317, 402, 318, 324)
+LOWER_LIP = (146, 91, 181, 84, 17, 314, 405, 321, 375, 95, 88, 178, 87, 14, 317, 402, 318, 324)
 # eyelids (FaceMesh eye contours without the corners), and each eye's corners
 UPPER_LIDS = (246, 161, 160, 159, 158, 157, 173, 466, 388, 387, 386, 385, 384, 398)
 LOWER_LIDS = (7, 163, 144, 145, 153, 154, 155, 249, 390, 373, 374, 380, 381, 382)
@@ -246,7 +246,7 @@ def _crowding(uv: np.ndarray, order, ids: np.ndarray, min_spacing_px: float) -> 
     if min_spacing_px <= 0:
         return list(order)
     group = np.zeros(len(uv), dtype=np.int64)  # 0 = face, 1/2 = upper/lower lip, 3/4 = upper/lower lids
-    for g, members in ((1, _UPPER_LIP), (2, _LOWER_LIP), (3, UPPER_LIDS), (4, LOWER_LIDS)):
+    for g, members in ((1, UPPER_LIP), (2, LOWER_LIP), (3, UPPER_LIDS), (4, LOWER_LIDS)):
         group[np.isin(ids, members)] = g
     kept: list[int] = []
     for i in order:

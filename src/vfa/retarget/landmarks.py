@@ -29,7 +29,7 @@ import numpy as np
 from vfa.geometry.skinning import blend
 from vfa.retarget.controllers import detect_landmarks, lid_points
 
-__all__ = ["LandmarkRetargeter", "LandmarkDriver", "EyelidDriver"]
+__all__ = ["LandmarkRetargeter", "EyelidDriver"]
 
 _FACE_LEFT, _FACE_RIGHT = 33, 263  # outer eye corners: frontal, always on the surface
 
@@ -210,7 +210,3 @@ class EyelidDriver:
         rel = delta[ids] - delta[self.corners].mean(axis=1)
         rel[:, 2] = 0.0  # lids move in the image plane; along the camera axis it is depth noise and head turn
         return np.where(self.mask[:, None], rel, 0.0) @ self.rt.camera.R, self.mask.copy()
-
-
-#: The name :mod:`vfa.pipeline` uses.
-LandmarkDriver = LandmarkRetargeter

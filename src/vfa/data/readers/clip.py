@@ -38,7 +38,7 @@ class ClipStream(RGBDStream):
         self.ref = ref
         self.path = ref.color_path
         meta = read_meta(ref)
-        self.meta = meta
+        self.layout_meta = meta
         self.fps = float(meta["fps"])
         self.K = meta["K"]
         self.size = (int(meta["width"]), int(meta["height"]))
