@@ -132,16 +132,19 @@ def test_rgbd_folder_tum_scale_and_timestamp_pairing(tmp_path):
     # TUM names: timestamps, depth 7 ms after color; 5000 units per metre
     _write_rgbd_folder(d, 4, 5000, (lambda k: f"{100 + k * 0.1:.6f}",
                                     lambda k: f"{100.007 + k * 0.1:.6f}"))
-    data = ds.PairDataset(d, size=32, depth_scale=5000, crop_face=False,
+    data = ds.PairDataset(d, size=32, depth_scale_m=1 / 5000, crop_face=False,
                           remove_background=True, pairs_per_clip=2, augment=False)
     clip = data.clips[0]
     assert clip.kind == "rgbd" and clip.n_frames == 4
-    (c, z), = ds.read_clip_frames(clip, [2], 5000)
+    (c, z), = ds.read_clip_frames(clip, [2])
     _, z_ref = blob_frame(2 / 3, 32)
     np.testing.assert_allclose(z, z_ref, atol=1 / 5000)
     assert data[0]["has_depth"].item() is True
-    # wrong scale (mm) puts the face at 3 m: the numbers say so
-    (_, z_mm), = ds.read_clip_frames(clip, [2], 1000)
+    # the wrong scale (mm: the default for a folder without meta.json or TUM's rgb.txt/depth.txt)
+    # puts the face 5x further away: the numbers say so
+    mm = ds.find_clips(d, "rgbd", None)[0][0]
+    assert mm.folder.depth_scale_m == 0.001
+    (_, z_mm), = ds.read_clip_frames(mm, [2])
     assert z_mm.max() == pytest.approx(z.max() * 5, rel=1e-3)
 
 
@@ -152,7 +155,7 @@ def test_rgbd_folder_mismatched_counts_skipped(tmp_path, capsys):
     (d / "bad" / "depth" / "d2.png").unlink()
     data = ds.PairDataset(d, size=32, crop_face=False, pairs_per_clip=1, augment=False)
     assert [c.name for c in data.clips] == [str(d / "ok")]
-    assert "3 color frames but 2 depth frames" in capsys.readouterr().err
+    assert "3 color images but 2 depth images" in capsys.readouterr().err  # the reader vfa animate uses
 
 
 def test_rgb_only_video_has_no_depth(tmp_path):

@@ -166,7 +166,7 @@ def test_render_reads_millimetres_like_animate(tmp_path, capsys):
     assert meta["mesh_frame"]["units"] == "mm"
     np.testing.assert_allclose(np.array(meta["mesh_to_world"])[:3, :3], 0.001 * np.eye(3))
     depth = np.array(Image.open(tmp_path / "r" / "depth.png"))
-    z = depth[depth > 0] * meta["depth_scale"]  # metres, of the ball 0.1 m in radius
+    z = depth[depth > 0] * meta["depth_scale_m"]  # metres, of the ball 0.1 m in radius
     assert 0.0 < z.max() - z.min() < 0.1 + 1e-3
 
 

@@ -174,7 +174,7 @@ def test_cli_render_outputs_unproject_onto_surface(tmp_path, which):
     assert color.shape == (96, 96, 3) and depth.dtype == np.uint16
     cam = Camera.from_dict(meta)
     v, u = np.nonzero(depth)
-    X = cam.unproject(np.c_[u, v].astype(float), depth[v, u] * meta["depth_scale"])
+    X = cam.unproject(np.c_[u, v].astype(float), depth[v, u] * meta["depth_scale_m"])
     mesh = load_mesh(path)
     dist = np.abs(np.linalg.norm(X - mesh.vertices.mean(0), axis=1) - 0.1)
     assert np.median(dist) < 0.0006 and dist.max() < 0.002  # mm rounding + polygon sag

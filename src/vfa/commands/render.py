@@ -69,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
     meta = {
         "mesh": str(args.mesh),
         "image_size": [camera.width, camera.height],
-        "depth_scale": 0.001,
-        "depth_units": "depth.png value * depth_scale = camera z in metres (0 = background)",
+        "depth_scale_m": 0.001,
+        "depth_units": "depth.png value * depth_scale_m = camera z in metres (0 = background)",
         **camera.to_dict(),
         # the camera sees the mesh in metres, up +Y, face towards +Z: X_world = mesh_to_world @ [X_file, 1]
         "mesh_to_world": np.block([[frame.scale * frame.R, np.zeros((3, 1))],

@@ -42,8 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=_pos_float, help="Adam learning rate")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
                    help="auto: fp32 on CPU, bf16 (else fp16) on GPU")
-    p.add_argument("--depth-scale", type=_pos_float,
-                   help="RGBD folders: depth PNG units per metre (1000 = mm, TUM: 5000)")
+    p.add_argument("--depth-scale-m", type=_pos_float,
+                   help="RGBD folders: metres per depth unit (default: the folder's meta.json, "
+                        "TUM's 1/5000, else 0.001 = mm), as vfa animate reads them")
     p.add_argument("--device", help="cpu, cuda, cuda:N (default: the local GPU, else CPU)")
     p.add_argument("--ckpt-every", type=_pos_int, help="steps between checkpoints")
     p.add_argument("--workers", type=int, help="DataLoader worker processes")
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = TrainConfig()
     over = {"data": args.data, "model": args.model, "stage": args.stage, "init": args.init,
             "steps": args.steps, "batch_size": args.batch_size, "grad_accum": args.grad_accum,
-            "lr": args.lr, "precision": args.precision, "depth_scale": args.depth_scale,
+            "lr": args.lr, "precision": args.precision, "depth_scale_m": args.depth_scale_m,
             "ckpt_every": args.ckpt_every, "num_workers": args.workers, "seed": args.seed}
     d = cfg.to_dict()
     d.update({k: v for k, v in over.items() if v is not None})

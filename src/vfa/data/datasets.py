@@ -5,10 +5,10 @@ Three kinds of clip, found by :func:`find_clips`:
 - ``layout``: our dataset on disk (= MMFace4D's layout, :mod:`vfa.data.layout`), already face
   crops with a black background; depth normalised with the clip's stored ``depth_norm`` (or one
   fixed from frame 0 when the meta has none, as for MMFace4D).
-- ``rgbd``: a generic RGBD folder ``<clip>/color/*.png|jpg`` (or ``rgb/``) + ``<clip>/depth/*.png``
-  16-bit, ``depth_scale`` units per metre (1000 = millimetres; TUM RGB-D: 5000). Color and depth
-  files pair by equal names; TUM's timestamp names pair by nearest time (<= 20 ms); otherwise by
-  sorted order when the counts agree. Frames go through :class:`vfa.data.preprocess.ClipPreprocessor`
+- ``rgbd``: a generic RGBD folder ``<clip>/color/*.png|jpg`` (or ``rgb/``) + ``<clip>/depth/``,
+  read by the same reader as ``vfa animate`` (:class:`vfa.data.readers.folder.FolderStream`:
+  pairing by name or TUM timestamps, depth scale ``depth_scale_m`` metres per unit, else the
+  folder's ``meta.json``, TUM's 1/5000, or millimetres). Frames go through :class:`vfa.data.preprocess.ClipPreprocessor`
   (MediaPipe face crop, background removal by depth, per-clip depth normalisation).
 - ``video``: RGB-only clips (VoxCeleb-style pre-training): video files (``.mp4 .avi .mkv .mov
   .webm``) or folders of ``.png/.jpg`` frames without a depth folder. The depth channel holds the
@@ -26,8 +26,8 @@ run sees exactly the pairs and augmentations the uninterrupted one would have.
 from __future__ import annotations
 
 import os
-import re
 import sys
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,8 +57,8 @@ class Clip:
     has_depth: bool
     files: list = field(default_factory=list)
     ref: object = None  # layout.ClipRef
-    color_files: list = field(default_factory=list)  # rgbd / image-folder frames
-    depth_files: list = field(default_factory=list)
+    folder: object = None  # rgbd: vfa.data.readers.folder.FolderStream (the reader vfa animate uses)
+    color_files: list = field(default_factory=list)  # video clips given as image folders
     video: Path | None = None
 
 
@@ -69,35 +69,6 @@ class Clip:
 def _images(d: Path) -> list[Path]:
     return sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_EXTS and not
                   p.name.startswith("."))
-
-
-def _pair_rgbd(colors: list[Path], depths: list[Path]):
-    """Pair color and depth files (equal stems, TUM timestamps, or sorted order)."""
-    cs = {p.stem: p for p in colors}
-    ds = {p.stem: p for p in depths}
-    if set(cs) == set(ds):
-        keys = sorted(cs)
-        return [cs[k] for k in keys], [ds[k] for k in keys]
-    num = re.compile(r"^\d+(\.\d+)?$")
-    if all(num.match(p.stem) for p in colors + depths) and any("." in p.stem for p in colors):
-        ct = np.array([float(p.stem) for p in colors])
-        dt = np.array([float(p.stem) for p in depths])
-        order = np.argsort(dt)
-        dt_sorted = dt[order]
-        pc, pd = [], []
-        for i, t in enumerate(ct):
-            j = int(np.searchsorted(dt_sorted, t))
-            cand = [k for k in (j - 1, j) if 0 <= k < len(dt_sorted)]
-            k = min(cand, key=lambda k: abs(dt_sorted[k] - t))
-            if abs(dt_sorted[k] - t) <= TUM_MAX_DT_S:
-                pc.append(colors[i])
-                pd.append(depths[order[k]])
-        if pc:
-            return pc, pd
-        raise ValueError("no color frame has a depth frame within 20 ms")
-    if len(colors) == len(depths):
-        return colors, depths
-    raise ValueError(f"{len(colors)} color frames but {len(depths)} depth frames")
 
 
 def _color_dir(d: Path) -> Path | None:
@@ -138,7 +109,7 @@ def _check_layout_clip(ref) -> Clip:
     return Clip("layout", ref.name, nc, True, files=files, ref=ref)
 
 
-def find_clips(root, data_format: str = "auto", split: str | None = "train"):
+def find_clips(root, data_format: str = "auto", split: str | None = "train", depth_scale_m: float | None = None):
     """Discover clips under ``root``: ``(good clips, [(files, reason)] of skipped ones)``.
 
     Raises :class:`InputError` when ``root`` does not exist or holds no clip at all.
@@ -192,14 +163,12 @@ def find_clips(root, data_format: str = "auto", split: str | None = "train"):
                 continue
 
             def mk(d=d, cdir=cdir, ddir=ddir):
-                colors, depths = _images(cdir), _images(ddir)
-                if not colors:
-                    raise ValueError("no color images")
-                if not depths:
-                    raise ValueError("depth folder holds no images")
-                colors, depths = _pair_rgbd(colors, depths)
-                return Clip("rgbd", str(d), len(colors), True, files=[cdir, ddir],
-                            color_files=colors, depth_files=depths)
+                from vfa.data.readers.folder import FolderStream
+
+                with warnings.catch_warnings():  # training needs no intrinsics
+                    warnings.filterwarnings("ignore", message=".*no intrinsics")
+                    folder = FolderStream(d, depth_scale_m=depth_scale_m, max_dt_s=TUM_MAX_DT_S)
+                return Clip("rgbd", str(d), folder.n_frames, True, files=[cdir, ddir], folder=folder)
 
             attempt([cdir, ddir], mk)
         if cands and fmt == "auto" and any(_color_dir(d) and (d / "depth").is_dir() for d in cands):
@@ -236,18 +205,6 @@ def _read_image_rgb(path: Path) -> np.ndarray:
     return np.ascontiguousarray(a[..., ::-1])
 
 
-def _read_depth_png(path: Path, units_per_m: float) -> np.ndarray:
-    import cv2
-
-    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if a is None:
-        raise InputError("unreadable depth image", path)
-    if a.dtype != np.uint16 or a.ndim != 2:
-        raise InputError(f"depth PNG should be 16-bit single channel, got {a.dtype} "
-                         f"{a.shape}", path)
-    return (a.astype(np.float32) / np.float32(units_per_m)).astype(np.float32)
-
-
 def _read_video_frames(path: Path, indices) -> dict[int, np.ndarray]:
     import av
 
@@ -268,22 +225,14 @@ def _read_video_frames(path: Path, indices) -> dict[int, np.ndarray]:
     return out
 
 
-def read_clip_frames(clip: Clip, indices, depth_scale: float = 1000.0):
+def read_clip_frames(clip: Clip, indices):
     """``[(color (H,W,3) uint8, depth (H,W) float32 metres | None)]`` for ``indices``."""
     if clip.kind == "layout":
         from vfa.data import layout
 
         return [(f.color, f.depth) for f in layout.read_frames(clip.ref, list(indices))]
     if clip.kind == "rgbd":
-        out = []
-        for i in indices:
-            c = _read_image_rgb(clip.color_files[i])
-            d = _read_depth_png(clip.depth_files[i], depth_scale)
-            if c.shape[:2] != d.shape:
-                raise InputError(f"color is {c.shape[1]}x{c.shape[0]}, depth "
-                                 f"{d.shape[1]}x{d.shape[0]}", clip.depth_files[i])
-            out.append((c, d))
-        return out
+        return [clip.folder.read(i) for i in indices]
     if clip.video is not None:
         got = _read_video_frames(clip.video, indices)
         return [(got[int(i)], None) for i in indices]
@@ -332,7 +281,7 @@ def color_jitter(rgb: torch.Tensor, fg: torch.Tensor | None, brightness: float, 
 class PairDataset(torch.utils.data.Dataset):
     """(source, driving) pairs from one clip at a time.
 
-    ``PairDataset(root, size, data_format="auto", split="train", depth_scale=1000.0,
+    ``PairDataset(root, size, data_format="auto", split="train", depth_scale_m=None,
     crop_face=None, remove_background=None, pairs_per_clip=16, max_frame_gap=None,
     augment=True, flip_p=0.5, jitter=(0.1, 0.1, 0.1, 0.05), seed=0)``.
 
@@ -352,7 +301,7 @@ class PairDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, root, size: int, data_format: str = "auto", split: str | None = "train",
-                 depth_scale: float = 1000.0, crop_face: bool | None = None,
+                 depth_scale_m: float | None = None, crop_face: bool | None = None,
                  remove_background: bool | None = None, pairs_per_clip: int = 16,
                  max_frame_gap: int | None = None, augment: bool = True, flip_p: float = 0.5,
                  jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0, flow_targets: bool = False,
@@ -362,7 +311,6 @@ class PairDataset(torch.utils.data.Dataset):
         self.motion_targets = bool(motion_targets)
         self._flows: dict[int, object] = {}
         self._codes: dict[int, object] = {}
-        self.depth_scale = float(depth_scale)
         self.crop_face = crop_face
         self.remove_background = remove_background
         self.pairs_per_clip = int(pairs_per_clip)
@@ -372,7 +320,7 @@ class PairDataset(torch.utils.data.Dataset):
         self.jitter = tuple(jitter)
         self.seed = int(seed)
         self.epoch = 0
-        good, bad = find_clips(root, data_format, split)
+        good, bad = find_clips(root, data_format, split, depth_scale_m)
         self._prep: dict[int, ClipPreprocessor] = {}
         clips = []
         for c in good:
@@ -409,7 +357,7 @@ class PairDataset(torch.utils.data.Dataset):
         if c.kind == "layout" and not prep.crop_face and not prep.remove_bg and prep.depth_norm is not None:
             prep.fitted = True  # nothing to look at: crops already, map stored in the meta
             return prep
-        (color, depth), = read_clip_frames(c, [0], self.depth_scale)
+        (color, depth), = read_clip_frames(c, [0])
         return prep.fit(color, depth)
 
     def __len__(self) -> int:
@@ -452,7 +400,7 @@ class PairDataset(torch.utils.data.Dataset):
         clip = self.clips[k]
         prep = self._prep[k]
         i, j = self._pick(rng, clip.n_frames)
-        frames = read_clip_frames(clip, [i, j], self.depth_scale)
+        frames = read_clip_frames(clip, [i, j])
         src, drv = (prep.tensor(c, d) for c, d in frames)
         has_depth = clip.has_depth
         flip = rng.random() < self.flip_p

@@ -39,7 +39,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from vfa.data.depthnorm import DepthNorm
-from vfa.data.rgbd_io import RGBDFrame
+from vfa.data.readers.base import RGBDFrame
 from vfa.errors import InputError
 
 FORMAT_NAME = "vfa-clip"

@@ -60,7 +60,7 @@ def render_frames(head, expr: np.ndarray, pose: np.ndarray, camera, look=None, r
     """Yield ``(color (H,W,3) uint8, depth (H,W) float32 m, vertices (V,3) float64)`` per frame.
     ``look``: a :class:`vfa.synthetic.look.ClipLook` (light, colour and sensor depth; its
     framing is the caller's ``camera``) drawn with ``rng``; None renders exactly."""
-    from vfa.synthetic import look as looks
+    from vfa.synthetic.look import look_color, sensor_depth
     from vfa.geometry.render import Light
 
     light = None if look is None else Light(direction=look.light_direction, ambient=look.ambient,
@@ -71,8 +71,8 @@ def render_frames(head, expr: np.ndarray, pose: np.ndarray, camera, look=None, r
         if look is None:
             yield res.color, res.depth, v
         else:
-            yield (looks.look_color(res.color, look, res.depth > 0, rng),
-                   looks.sensor_depth(res.depth, camera.K, look, rng), v)
+            yield (look_color(res.color, look, res.depth > 0, rng),
+                   sensor_depth(res.depth, camera.K, look, rng), v)
 
 
 #: the trajectory ranges of a randomised world: a seated performer's head turns and moves further,

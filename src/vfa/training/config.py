@@ -40,7 +40,7 @@ class TrainConfig:
     data: str | None = None
     data_format: str = "auto"
     split: str | None = "train"  # layout datasets: split to train on (None: every split)
-    depth_scale: float = 1000.0  # generic RGBD folders: depth PNG units per metre (TUM: 5000)
+    depth_scale_m: float | None = None  # RGBD folders: metres per depth unit (None: meta.json, TUM, else mm)
     crop_face: bool | None = None  # None: off for layout clips (already crops), on otherwise
     remove_background: bool | None = None  # None: off for layout clips, on for raw RGBD
     pairs_per_clip: int = 16  # dataset items per clip per epoch
@@ -122,8 +122,8 @@ class TrainConfig:
              "lr_warmup_steps and lr_decay_start should be >= 0")
         need(0 <= self.lr_final_ratio <= 1, f"lr_final_ratio should be in [0, 1], "
                                             f"got {self.lr_final_ratio}")
-        need(self.depth_scale > 0, f"depth_scale (units per metre) should be > 0, "
-                                   f"got {self.depth_scale}")
+        need(self.depth_scale_m is None or self.depth_scale_m > 0,
+             f"depth_scale_m (metres per depth unit) should be > 0 or null, got {self.depth_scale_m}")
         need(0 <= self.flip_p <= 1, f"flip_p should be in [0, 1], got {self.flip_p}")
         need(len(self.jitter) == 4 and all(v >= 0 for v in self.jitter),
              f"jitter should be 4 values >= 0 (brightness, contrast, saturation, hue), "

@@ -241,7 +241,7 @@ class Trainer:
         from vfa.data.datasets import PairDataset
 
         return PairDataset(cfg.data, self.model_config.size, data_format=cfg.data_format,
-                           split=cfg.split, depth_scale=cfg.depth_scale, crop_face=cfg.crop_face,
+                           split=cfg.split, depth_scale_m=cfg.depth_scale_m, crop_face=cfg.crop_face,
                            remove_background=cfg.remove_background,
                            pairs_per_clip=cfg.pairs_per_clip, max_frame_gap=cfg.max_frame_gap,
                            augment=cfg.augment, flip_p=cfg.flip_p, jitter=cfg.jitter,

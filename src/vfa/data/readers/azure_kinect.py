@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vfa.data.rgbd_io import RGBDStream, warn_stopped
+from vfa.data.readers.base import RGBDStream, warn_stopped
 from vfa.errors import InputError
 
 # Mode tables of the Azure Kinect SDK (mode_specific_calibration.c):

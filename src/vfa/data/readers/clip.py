@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vfa.data.rgbd_io import RGBDStream
+from vfa.data.readers.base import RGBDStream
 from vfa.errors import InputError
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vfa.data.rgbd_io import RGBDStream, warn_stopped
+from vfa.data.readers.base import RGBDStream, warn_stopped
 from vfa.errors import InputError
 
 COLOR_DIRS = ("rgb", "color")
@@ -203,21 +203,34 @@ class FolderStream(RGBDStream):
         self._times = [float(tc[i] - tc[keep[0]]) for i in keep]
         return [(colors[i], depths[pairs[i]]) for i in keep]
 
-    def _raw(self):
+    def _read_pair(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         w, h = self.size
-        for i, (cp, dp) in enumerate(self.pairs):
+        cp, dp = self.pairs[i]
+        color = _imread(cp, depth=False)
+        raw = _imread(dp, depth=True)
+        if color.shape[:2] != (h, w):
+            raise InputError(f"color is {color.shape[1]}x{color.shape[0]}, earlier frames "
+                             f"are {w}x{h}", cp)
+        if raw.shape != (h, w):
+            raise InputError(f"depth is {raw.shape[1]}x{raw.shape[0]} but color is {w}x{h}",
+                             dp)
+        depth = raw.astype(np.float32) * np.float32(self.depth_scale_m)
+        depth[~np.isfinite(depth) | (depth < 0)] = 0
+        return np.ascontiguousarray(color), depth
+
+    def read(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``i`` alone: ``(color (H,W,3) uint8, depth (H,W) float32 metres)`` (random access,
+        as training reads pairs); an unreadable image is an :class:`InputError`."""
+        try:
+            return self._read_pair(i)
+        except _BadImage as err:
+            raise InputError("not a readable image", err.path) from None
+
+    def _raw(self):
+        for i in range(len(self.pairs)):
             try:
-                color = _imread(cp, depth=False)
-                raw = _imread(dp, depth=True)
+                color, depth = self._read_pair(i)
             except _BadImage as err:
                 warn_stopped(self.path, i, err)
                 return
-            if color.shape[:2] != (h, w):
-                raise InputError(f"color is {color.shape[1]}x{color.shape[0]}, earlier frames "
-                                 f"are {w}x{h}", cp)
-            if raw.shape != (h, w):
-                raise InputError(f"depth is {raw.shape[1]}x{raw.shape[0]} but color is {w}x{h}",
-                                 dp)
-            depth = raw.astype(np.float32) * np.float32(self.depth_scale_m)
-            depth[~np.isfinite(depth) | (depth < 0)] = 0
-            yield np.ascontiguousarray(color), depth, self._times[i] if self._times else None
+            yield color, depth, self._times[i] if self._times else None

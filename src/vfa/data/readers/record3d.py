@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vfa.data.rgbd_io import RGBDStream, warn_stopped
+from vfa.data.readers.base import RGBDStream, warn_stopped
 from vfa.errors import InputError
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vfa.data.rgbd_io import RGBDStream, warn_stopped
+from vfa.data.readers.base import RGBDStream, warn_stopped
 from vfa.errors import InputError
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".m4v", ".avi", ".webm", ".mpg", ".mpeg")
