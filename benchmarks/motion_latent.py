@@ -53,11 +53,12 @@ def probe_report(ckpt: dict, model, data: str, split: str, pairs: int) -> list[t
     """``[(code name, correlation, rmse)]`` of the checkpoint's motion-code read-out on ``split``."""
     from vfa.data.datasets import PairDataset
     from vfa.synthetic.expressions import MOTION_CODE_NAMES
+    from vfa.training.config import TrainConfig
     from vfa.training.losses import MotionCodeProbe
 
     sd = ckpt["motion_probe"]
     probe = MotionCodeProbe(sd["weight"].shape[1], sd["weight"].shape[0],
-                            ckpt["train_config"]["motion_code_scale"], sd["code_std"])
+                            TrainConfig.from_dict(ckpt["train_config"]).loss.motion_code_scale, sd["code_std"])
     probe.load_state_dict(sd)
     ds = PairDataset(data, model.config.size, split=split, pairs_per_clip=pairs, motion_targets=True,
                      augment=False, seed=3)

@@ -51,7 +51,7 @@ def cmd_train(a):
 
     out = Path(a.out)
     runs = sorted(p for p in out.glob("0*") if list_checkpoints(p)) if out.is_dir() else []
-    cfg = TrainConfig(model="small-128", stage=a.stage, init=a.init, data=a.data, split="train",
+    cfg = TrainConfig.of(model="small-128", stage=a.stage, init=a.init, data=a.data, split="train",
                       batch_size=a.batch,
                       steps=a.steps, lr=a.lr, ckpt_every=a.ckpt_every, log_every=10,
                       image_every=a.ckpt_every, pairs_per_clip=16, seed=a.seed,

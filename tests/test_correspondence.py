@@ -237,17 +237,17 @@ def test_trainer_flow_term(tmp_path, tiny_world):
     from vfa.training.config import TrainConfig
     from vfa.training.trainer import Trainer
 
-    cfg = TrainConfig(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_flow=2.0,
+    cfg = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_flow=2.0,
                       lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4)
     res = Trainer(cfg, out_dir=tmp_path / "runs").run()
     logged = [l for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines() if "loss/flow" in l]
     assert logged and float(json.loads(logged[-1])["loss/flow"]) > 0
     with pytest.raises(InputError, match="lambda_flow"):
-        TrainConfig(lambda_flow=-1.0).validate()
+        TrainConfig.of(lambda_flow=-1.0).validate()
     with pytest.raises(InputError, match="rec_depth_weight"):
-        TrainConfig(rec_depth_weight=-1.0).validate()
+        TrainConfig.of(rec_depth_weight=-1.0).validate()
     with pytest.raises(InputError, match="flow_motion_weight"):
-        TrainConfig(flow_motion_weight=-1.0).validate()
+        TrainConfig.of(flow_motion_weight=-1.0).validate()
 
 
 def test_trainer_flow_term_needs_ground_truth(tmp_path):
@@ -257,7 +257,7 @@ def test_trainer_flow_term_needs_ground_truth(tmp_path):
     from vfa.training.trainer import Trainer
 
     x = torch.zeros(4, 64, 64)
-    cfg = TrainConfig(model="tiny-64", steps=1, batch_size=1, lambda_flow=1.0, lambda_vgg=0.0,
+    cfg = TrainConfig.of(model="tiny-64", steps=1, batch_size=1, lambda_flow=1.0, lambda_vgg=0.0,
                       image_every=0)
     with pytest.raises(InputError, match="ground-truth flows"):
         Trainer(cfg, out_dir=tmp_path, dataset=FixedPairDataset(x, x, length=1)).run()

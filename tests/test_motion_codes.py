@@ -136,7 +136,7 @@ def test_trainer_motion_term(tmp_path, tiny_world):
     from vfa.training.config import TrainConfig
     from vfa.training.trainer import Trainer, load_checkpoint
 
-    cfg = TrainConfig(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_motion=1.0,
+    cfg = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_motion=1.0,
                       lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4, ckpt_every=1)
     tr = Trainer(cfg, out_dir=tmp_path / "runs")
     res = tr.run()
@@ -147,25 +147,25 @@ def test_trainer_motion_term(tmp_path, tiny_world):
     gt = np.load(next(Path(tiny_world).glob("*/*/gt/*.npz")))
     std = motion_code(gt["expression"], gt["pose"]).std(0).clip(min=0.05)
     np.testing.assert_allclose(tr.motion_probe.code_std.numpy(), std, rtol=1e-5)
-    assert [g["lr"] for g in tr.optimizer.param_groups] == pytest.approx([cfg.lr, 10 * cfg.lr])
+    assert [g["lr"] for g in tr.optimizer.param_groups] == pytest.approx([cfg.optim.lr, 10 * cfg.optim.lr])
     ckpt = load_checkpoint(res["checkpoint"])
     torch.testing.assert_close(ckpt["motion_probe"]["weight"], tr.motion_probe.weight.detach())
     # exact resume carries the read-out on
-    cfg3 = TrainConfig(**{**cfg.to_dict(), "steps": 3})
+    cfg3 = cfg.replace(steps=3)
     tr3 = Trainer(cfg3, out_dir=tmp_path / "runs", resume=res["checkpoint"])
     tr3.setup()
     torch.testing.assert_close(tr3.motion_probe.weight, tr.motion_probe.weight)
     with pytest.raises(InputError, match="trained with lambda_motion"):
-        Trainer(TrainConfig(**{**cfg.to_dict(), "lambda_motion": 0.0}), out_dir=tmp_path / "runs",
+        Trainer(cfg.replace(lambda_motion=0.0), out_dir=tmp_path / "runs",
                 resume=res["checkpoint"]).setup()
     with pytest.raises(InputError, match="lambda_motion"):
-        TrainConfig(lambda_motion=-1.0).validate()
+        TrainConfig.of(lambda_motion=-1.0).validate()
     with pytest.raises(InputError, match="motion_code_scale"):
-        TrainConfig(motion_code_scale=0.0).validate()
+        TrainConfig.of(motion_code_scale=0.0).validate()
     with pytest.raises(InputError, match="motion_probe_lr_mul"):
-        TrainConfig(motion_probe_lr_mul=0.0).validate()
+        TrainConfig.of(motion_probe_lr_mul=0.0).validate()
     with pytest.raises(InputError, match="stage 'generator' only"):
-        TrainConfig(lambda_motion=1.0, stage="flow", init="x.pt").validate()
+        TrainConfig.of(lambda_motion=1.0, stage="flow", init="x.pt").validate()
 
 
 def test_trainer_motion_term_needs_ground_truth(tmp_path):
@@ -175,7 +175,7 @@ def test_trainer_motion_term_needs_ground_truth(tmp_path):
     from vfa.training.trainer import Trainer
 
     x = torch.zeros(4, 64, 64)
-    cfg = TrainConfig(model="tiny-64", steps=1, batch_size=1, lambda_motion=1.0, lambda_vgg=0.0,
+    cfg = TrainConfig.of(model="tiny-64", steps=1, batch_size=1, lambda_motion=1.0, lambda_vgg=0.0,
                       image_every=0)
     with pytest.raises(InputError, match="ground-truth motion codes"):
         Trainer(cfg, out_dir=tmp_path, dataset=FixedPairDataset(x, x, length=1)).run()
@@ -186,16 +186,16 @@ def test_trainer_encoder_lr_mul(tmp_path, tiny_world):
     from vfa.training.config import TrainConfig
     from vfa.training.trainer import Trainer
 
-    cfg = TrainConfig(model="tiny-64", data=str(tiny_world), steps=1, batch_size=2, encoder_lr_mul=3.0,
+    cfg = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=1, batch_size=2, encoder_lr_mul=3.0,
                       lambda_vgg=0.0, image_every=0, pairs_per_clip=4)
     tr = Trainer(cfg, out_dir=tmp_path / "runs")
     tr.run()
     rest, enc = tr.optimizer.param_groups
     assert {id(q) for q in enc["params"]} == {id(q) for q in tr.model.encoder.parameters()}
     assert not {id(q) for q in rest["params"]} & {id(q) for q in enc["params"]}
-    assert rest["lr"] == pytest.approx(cfg.lr) and enc["lr"] == pytest.approx(3 * cfg.lr)
-    plain = Trainer(TrainConfig(**{**cfg.to_dict(), "encoder_lr_mul": 1.0}), out_dir=tmp_path / "plain")
+    assert rest["lr"] == pytest.approx(cfg.optim.lr) and enc["lr"] == pytest.approx(3 * cfg.optim.lr)
+    plain = Trainer(cfg.replace(encoder_lr_mul=1.0), out_dir=tmp_path / "plain")
     plain.setup(dry_run=True)
     assert len(plain.optimizer.param_groups) == 1  # the layout older checkpoints resume into
     with pytest.raises(InputError, match="encoder_lr_mul"):
-        TrainConfig(encoder_lr_mul=0.0).validate()
+        TrainConfig.of(encoder_lr_mul=0.0).validate()

@@ -132,19 +132,19 @@ def test_trainer_checkpoints_are_weights_only_and_resume(tmp_path):
     torch.set_num_threads(1)
     try:
         src, drv = pair_from_frames(*blob_frame(0.0, 64), *blob_frame(1.0, 64), 64)
-        cfg = TrainConfig(model="tiny-64", batch_size=1, steps=2, ckpt_every=1, log_every=1,
+        cfg = TrainConfig.of(model="tiny-64", batch_size=1, steps=2, ckpt_every=1, log_every=1,
                           image_every=0, lambda_vgg=0.0, seed=3)
         res = Trainer(cfg, out_dir=tmp_path / "runs", dataset=FixedPairDataset(src, drv, length=2)).run()
         # plain torch.load with weights_only=True and no allow-list at all
         ckpt = torch.load(res["checkpoint"], map_location="cpu", weights_only=True)
         assert ckpt["step"] == 2 and ckpt["optimizer"]["state"]
-        assert ckpt["train_config"]["seed"] == 3
+        assert ckpt["train_config"]["run"]["seed"] == 3
         # its RNG states restore exactly
         set_rng_state(ckpt["rng"][0])
         a = (random.random(), np.random.rand(), torch.rand(1).item())
         set_rng_state(ckpt["rng"][0])
         assert (random.random(), np.random.rand(), torch.rand(1).item()) == a
-        again = Trainer(TrainConfig(**{**cfg.to_dict(), "steps": 3}), out_dir=tmp_path / "runs",
+        again = Trainer(cfg.replace(steps=3), out_dir=tmp_path / "runs",
                         dataset=FixedPairDataset(src, drv, length=2), resume=res["checkpoint"]).run()
         assert again["step"] == 3
     finally:

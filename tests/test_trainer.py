@@ -55,7 +55,7 @@ def tiny_cfg(**kw) -> TrainConfig:
     base = dict(model="tiny-64", batch_size=2, steps=6, lr=1e-3, ckpt_every=2, log_every=1,
                 image_every=3, pairs_per_clip=4, seed=1)
     base.update(kw)
-    return TrainConfig(**base)
+    return TrainConfig.of(**base)
 
 
 def fixed_pair():
@@ -92,7 +92,7 @@ def test_twenty_steps_on_a_fixed_pair_lower_the_loss(tmp_path):
     run = result["run_dir"]
     assert run.name == "00000-tiny-64-generator-custom-b1"
     saved = json.loads((run / "config.json").read_text())
-    assert saved["train"]["steps"] == 20 and saved["summary"]["world_size"] == 1
+    assert saved["train"]["optim"]["steps"] == 20 and saved["summary"]["world_size"] == 1
     assert (run / "model.safetensors").is_file()
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == list(range(1, 21))
@@ -231,9 +231,15 @@ def test_config_errors_are_input_errors(tmp_path):
         TrainConfig.from_dict({"stepz": 3})
     p = tmp_path / "c.yaml"
     p.write_text("model: tiny-64\nsteps: 7\njitter: [0, 0, 0, 0]\n")
-    c = TrainConfig.load(p)
-    assert c.steps == 7 and c.jitter == (0.0, 0.0, 0.0, 0.0)
+    c = TrainConfig.load(p)  # flat names, as configs were before the option groups
+    assert c.optim.steps == 7 and c.data.jitter == (0.0, 0.0, 0.0, 0.0) and c.model.preset == "tiny-64"
     assert TrainConfig.from_dict(c.to_dict()) == c
+    p.write_text("model: {preset: tiny-64}\noptim: {steps: 7}\ndata: {jitter: [0, 0, 0, 0]}\n")
+    assert TrainConfig.load(p) == c  # the same, nested by group
+    assert c.replace(**{"optim.lr": 1e-3}) == c.replace(lr=1e-3) != c
+    with pytest.raises(InputError, match=r"unknown training options \['optim.lambda_flow'\]"):
+        c.replace(**{"optim.lambda_flow": 1.0})  # a real option, in another group
+    assert TrainConfig.from_dict({"depth_scale": 5000}).data.depth_scale_m == 1 / 5000  # units per metre, once
     with pytest.raises(InputError, match="no usable training clip"):
         Trainer(tiny_cfg(data=str(tmp_path)), out_dir=tmp_path / "runs").setup()
     src, drv = fixed_pair()
@@ -293,14 +299,14 @@ def test_perceptual_term_with_torchvision_format_weights(tmp_path, monkeypatch):
 
 
 def test_lr_schedule_warmup_and_cosine():
-    c = TrainConfig(lr=1.0, steps=11, lr_schedule="cosine", lr_warmup_steps=2, lr_decay_start=4,
+    c = TrainConfig.of(lr=1.0, steps=11, lr_schedule="cosine", lr_warmup_steps=2, lr_decay_start=4,
                     lr_final_ratio=0.1)
     lrs = [c.lr_at(s) for s in range(11)]
     assert lrs[:5] == [0.5, 1.0, 1.0, 1.0, 1.0]
     assert lrs[-1] == pytest.approx(0.1)
     assert all(a > b for a, b in zip(lrs[4:], lrs[5:]))  # strictly decreasing after the start
     assert lrs[7] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * 3 / 6)))
-    assert TrainConfig(lr=2e-4).lr_at(123) == 2e-4
+    assert TrainConfig.of(lr=2e-4).lr_at(123) == 2e-4
 
 
 def test_time_budget_stops_as_done_and_resumes(tmp_path, layout_data, capsys):

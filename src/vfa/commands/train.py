@@ -76,9 +76,7 @@ def run(args: argparse.Namespace) -> int:
             "steps": args.steps, "batch_size": args.batch_size, "grad_accum": args.grad_accum,
             "lr": args.lr, "precision": args.precision, "depth_scale_m": args.depth_scale_m,
             "ckpt_every": args.ckpt_every, "num_workers": args.workers, "seed": args.seed}
-    d = cfg.to_dict()
-    d.update({k: v for k, v in over.items() if v is not None})
-    cfg = TrainConfig.from_dict(d).apply_overrides(args.set)
+    cfg = cfg.replace(**{k: v for k, v in over.items() if v is not None}).apply_overrides(args.set)
     trainer = Trainer(cfg, out_dir=args.out, resume=args.resume, device=args.device)
     try:
         if args.dry_run:

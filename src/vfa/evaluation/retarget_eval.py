@@ -327,12 +327,13 @@ def checkpoint_info(path) -> dict:
 
     from vfa.animation.config import ModelConfig
     from vfa.animation.persist import read_checkpoint
+    from vfa.training.config import TrainConfig
     from vfa.training.trainer import load_checkpoint
 
     path = Path(path)
     if path.is_file() and path.suffix == ".pt":
         ckpt = load_checkpoint(path)
-        step, stage = ckpt.get("step"), (ckpt.get("train_config") or {}).get("stage")
+        step, stage = ckpt.get("step"), TrainConfig.stage_of(ckpt.get("train_config") or {})
         size = ModelConfig.from_dict(ckpt["model_config"]).size
     else:
         config, _, meta = read_checkpoint(path)

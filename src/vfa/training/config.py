@@ -1,8 +1,10 @@
-"""Training configuration: one dataclass, JSON/YAML round trip, written into every run directory.
+"""Training configuration: option groups (``model``, ``data``, ``optim``, ``loss``, ``distill``,
+``run``) in one :class:`TrainConfig`; JSON/YAML round trip, written into every run directory.
 
-``TrainConfig.load(path)`` reads ``.json`` or ``.yaml``/``.yml``; unknown keys are an error naming
-them. The model is a preset name plus optional field overrides (``model_overrides``), resolved
-by :meth:`TrainConfig.model_config`. Step counts are optimizer steps (one step = ``grad_accum``
+``TrainConfig.load(path)`` reads ``.json`` or ``.yaml``/``.yml``, nested by group or with flat
+option names (as configs were before the groups); unknown keys are an error naming them. The
+model is a preset name plus optional field overrides (``model.overrides``), resolved by
+:meth:`TrainConfig.model_config`. Step counts are optimizer steps (one step = ``grad_accum``
 micro-batches of ``batch_size`` per process).
 """
 
@@ -22,23 +24,20 @@ DATA_FORMATS = ("auto", "layout", "rgbd", "video")
 
 
 @dataclasses.dataclass
-class TrainConfig:
-    """All training options. Units are in the names; see the module docstring.
+class ModelOptions:
+    """The network: a preset with field overrides, optionally started from a checkpoint."""
 
-    Stage ``generator`` trains encoder + RGBD generator with ``L = vgg L_vgg + rec L_rec +
-    sm L_sm + sp L_sp`` (paper weights 1/200/200/50). Stage ``flow`` freezes them (loaded from
-    ``init``) and distils the dense flow generator: ``rec L1 + vgg L_vgg`` against the frozen
-    generator's animated frame.
-    """
+    preset: str = "small-128"
+    overrides: dict = dataclasses.field(default_factory=dict)
+    init: str | None = None  # checkpoint (trainer .pt, model file, LIA) to start the weights from
 
-    # model
-    model: str = "small-128"
-    model_overrides: dict = dataclasses.field(default_factory=dict)
-    stage: str = "generator"
-    init: str | None = None  # checkpoint (trainer .pt or persist file) to start the weights from
-    # data
-    data: str | None = None
-    data_format: str = "auto"
+
+@dataclasses.dataclass
+class DataOptions:
+    """Where the training pairs come from and how they are drawn and augmented."""
+
+    path: str | None = None
+    format: str = "auto"
     split: str | None = "train"  # layout datasets: split to train on (None: every split)
     depth_scale_m: float | None = None  # RGBD folders: metres per depth unit (None: meta.json, TUM, else mm)
     crop_face: bool | None = None  # None: off for layout clips (already crops), on otherwise
@@ -49,7 +48,15 @@ class TrainConfig:
     flip_p: float = 0.5
     jitter: tuple = (0.1, 0.1, 0.1, 0.05)  # brightness, contrast, saturation, hue
     num_workers: int = 0
-    # optimisation
+
+    def __post_init__(self):
+        self.jitter = tuple(float(v) for v in self.jitter)
+
+
+@dataclasses.dataclass
+class OptimOptions:
+    """Adam, its learning-rate schedule, batch and precision."""
+
     batch_size: int = 4  # per process
     grad_accum: int = 1
     steps: int = 10000  # optimizer steps
@@ -63,8 +70,16 @@ class TrainConfig:
     encoder_lr_mul: float = 1.0  # stage generator: the encoder's lr as a multiple of lr
     grad_clip: float = 0.0  # max grad norm; 0 = off
     precision: str = "auto"  # auto: fp32 on CPU, bf16 on a GPU that supports it, else fp16
-    seed: int = 0
-    # losses
+
+    def __post_init__(self):
+        self.betas = tuple(float(v) for v in self.betas)
+
+
+@dataclasses.dataclass
+class LossOptions:
+    """Stage ``generator``'s loss ``vgg L_vgg + rec L_rec + sm L_sm + sp L_sp`` (paper weights
+    1/200/200/50) and the terms beyond the paper (off by default)."""
+
     lambda_vgg: float = 1.0
     lambda_rec: float = 200.0
     lambda_sm: float = 200.0
@@ -83,9 +98,26 @@ class TrainConfig:
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)
     vgg_scales: tuple = (1.0, 0.5, 0.25, 0.125)
     vgg_layer_weights: tuple = (10.0, 10.0, 10.0, 10.0, 10.0)
+
+    def __post_init__(self):
+        self.vgg_scales = tuple(float(v) for v in self.vgg_scales)
+        self.vgg_layer_weights = tuple(float(v) for v in self.vgg_layer_weights)
+
+
+@dataclasses.dataclass
+class DistillOptions:
+    """Stage ``flow``'s loss: ``distill_rec L1 + distill_vgg L_vgg`` against the frozen generator."""
+
     distill_rec: float = 200.0
     distill_vgg: float = 1.0
-    # bookkeeping
+
+
+@dataclasses.dataclass
+class RunOptions:
+    """Which stage, the seed, and the run's bookkeeping."""
+
+    stage: str = "generator"
+    seed: int = 0
     ckpt_every: int = 1000  # steps between checkpoints (always one at exit)
     keep_checkpoints: int = 3
     max_minutes: float = 0.0  # wall-clock budget: stop (as done, model file written) after it; 0 = off
@@ -94,106 +126,141 @@ class TrainConfig:
     image_count: int = 4
     desc: str | None = None  # run directory suffix (default from model, stage, data)
 
-    def __post_init__(self):
-        self.jitter = tuple(float(v) for v in self.jitter)
-        self.betas = tuple(float(v) for v in self.betas)
-        self.vgg_scales = tuple(float(v) for v in self.vgg_scales)
-        self.vgg_layer_weights = tuple(float(v) for v in self.vgg_layer_weights)
-        self.model_overrides = dict(self.model_overrides or {})
+
+GROUPS = {"model": ModelOptions, "data": DataOptions, "optim": OptimOptions, "loss": LossOptions,
+          "distill": DistillOptions, "run": RunOptions}
+# flat option names whose group field has another name (the flat names of configs before groups)
+_RENAMED = {"model": "model.preset", "model_overrides": "model.overrides", "data": "data.path",
+            "data_format": "data.format"}
+_FLAT = {f.name: f"{g}.{f.name}" for g, cls in GROUPS.items() for f in dataclasses.fields(cls)}
+_FLAT.update(_RENAMED)
+_TUPLES = ("data.jitter", "optim.betas", "loss.vgg_scales", "loss.vgg_layer_weights")
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """All training options, in groups: ``model``, ``data``, ``optim``, ``loss``, ``distill``,
+    ``run`` (the dataclasses above). An option is named ``group.field`` (``optim.lr``) or by its
+    field alone where that is unique (``lr``, ``lambda_flow``; ``model`` / ``data`` name the
+    preset and the data path): :meth:`of`, :meth:`replace`, ``--set`` and config files take both.
+    """
+
+    model: ModelOptions = dataclasses.field(default_factory=ModelOptions)
+    data: DataOptions = dataclasses.field(default_factory=DataOptions)
+    optim: OptimOptions = dataclasses.field(default_factory=OptimOptions)
+    loss: LossOptions = dataclasses.field(default_factory=LossOptions)
+    distill: DistillOptions = dataclasses.field(default_factory=DistillOptions)
+    run: RunOptions = dataclasses.field(default_factory=RunOptions)
+
+    @property
+    def stage(self) -> str:
+        return self.run.stage
+
+    @staticmethod
+    def stage_of(d: dict[str, Any]) -> str | None:
+        """The stage a stored config (nested or flat, e.g. a checkpoint's ``train_config``) names."""
+        return (d.get("run") or {}).get("stage", d.get("stage"))
+
+    @classmethod
+    def of(cls, **options) -> "TrainConfig":
+        """A config from options by name (``TrainConfig.of(model="tiny-64", steps=2)``)."""
+        return cls().replace(**options)
+
+    def replace(self, **options) -> "TrainConfig":
+        """A copy with ``options`` (flat or ``group.field`` names) changed."""
+        return TrainConfig.from_dict(_merge(self.to_dict(), options))
 
     def validate(self) -> "TrainConfig":
         """Raise ``InputError`` on out-of-range values, naming the option and the range."""
         def need(ok, msg):
             if not ok:
                 raise InputError(f"config: {msg}")
-        need(self.stage in STAGES, f"stage should be one of {STAGES}, got {self.stage!r}")
-        need(self.precision in PRECISIONS, f"precision should be one of {PRECISIONS}, "
-                                           f"got {self.precision!r}")
-        need(self.data_format in DATA_FORMATS, f"data_format should be one of {DATA_FORMATS}, "
-                                               f"got {self.data_format!r}")
-        for name in ("batch_size", "grad_accum", "steps", "pairs_per_clip", "ckpt_every",
-                     "log_every", "keep_checkpoints"):
-            need(int(getattr(self, name)) >= 1, f"{name} should be >= 1, got {getattr(self, name)}")
-        need(self.num_workers >= 0, f"num_workers should be >= 0, got {self.num_workers}")
-        need(self.lr > 0, f"lr should be > 0, got {self.lr}")
-        need(self.lr_schedule in ("constant", "cosine"),
-             f"lr_schedule should be 'constant' or 'cosine', got {self.lr_schedule!r}")
-        need(self.lr_warmup_steps >= 0 and self.lr_decay_start >= 0,
-             "lr_warmup_steps and lr_decay_start should be >= 0")
-        need(0 <= self.lr_final_ratio <= 1, f"lr_final_ratio should be in [0, 1], "
-                                            f"got {self.lr_final_ratio}")
-        need(self.depth_scale_m is None or self.depth_scale_m > 0,
-             f"depth_scale_m (metres per depth unit) should be > 0 or null, got {self.depth_scale_m}")
-        need(0 <= self.flip_p <= 1, f"flip_p should be in [0, 1], got {self.flip_p}")
-        need(len(self.jitter) == 4 and all(v >= 0 for v in self.jitter),
-             f"jitter should be 4 values >= 0 (brightness, contrast, saturation, hue), "
-             f"got {self.jitter}")
-        need(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
-             f"betas should be two values in [0, 1), got {self.betas}")
-        need(self.vgg_fallback in ("off", "random"),
-             f"vgg_fallback should be 'off' or 'random', got {self.vgg_fallback!r}")
-        need(self.sp_window >= 1 and self.sp_window % 2 == 1,
-             f"sp_window should be an odd number >= 1, got {self.sp_window}")
-        need(self.max_frame_gap is None or self.max_frame_gap >= 1,
-             f"max_frame_gap should be >= 1 or null, got {self.max_frame_gap}")
-        need(self.rec_depth_weight >= 0, f"rec_depth_weight should be >= 0, got {self.rec_depth_weight}")
-        need(self.flow_motion_weight >= 0, f"flow_motion_weight should be >= 0, got {self.flow_motion_weight}")
-        need(self.lambda_flow >= 0, f"lambda_flow should be >= 0, got {self.lambda_flow}")
-        need(self.lambda_motion >= 0, f"lambda_motion should be >= 0, got {self.lambda_motion}")
-        need(self.motion_code_scale > 0, f"motion_code_scale should be > 0, got {self.motion_code_scale}")
-        need(self.encoder_lr_mul > 0, f"encoder_lr_mul should be > 0, got {self.encoder_lr_mul}")
-        need(self.motion_probe_lr_mul > 0, f"motion_probe_lr_mul should be > 0, got {self.motion_probe_lr_mul}")
-        need(self.lambda_motion == 0 or self.stage == "generator", "lambda_motion trains the encoder: "
-                                                              "stage 'generator' only")
-        need(self.stage != "flow" or self.init, "stage 'flow' needs init: a trained generator "
-                                                "checkpoint to distil from")
+        d, o, lo, r = self.data, self.optim, self.loss, self.run
+        need(r.stage in STAGES, f"stage should be one of {STAGES}, got {r.stage!r}")
+        need(o.precision in PRECISIONS, f"precision should be one of {PRECISIONS}, got {o.precision!r}")
+        need(d.format in DATA_FORMATS, f"data_format should be one of {DATA_FORMATS}, got {d.format!r}")
+        for name, value in (("batch_size", o.batch_size), ("grad_accum", o.grad_accum), ("steps", o.steps),
+                            ("pairs_per_clip", d.pairs_per_clip), ("ckpt_every", r.ckpt_every),
+                            ("log_every", r.log_every), ("keep_checkpoints", r.keep_checkpoints)):
+            need(int(value) >= 1, f"{name} should be >= 1, got {value}")
+        need(d.num_workers >= 0, f"num_workers should be >= 0, got {d.num_workers}")
+        need(o.lr > 0, f"lr should be > 0, got {o.lr}")
+        need(o.lr_schedule in ("constant", "cosine"),
+             f"lr_schedule should be 'constant' or 'cosine', got {o.lr_schedule!r}")
+        need(o.lr_warmup_steps >= 0 and o.lr_decay_start >= 0, "lr_warmup_steps and lr_decay_start should be >= 0")
+        need(0 <= o.lr_final_ratio <= 1, f"lr_final_ratio should be in [0, 1], got {o.lr_final_ratio}")
+        need(d.depth_scale_m is None or d.depth_scale_m > 0,
+             f"depth_scale_m (metres per depth unit) should be > 0 or null, got {d.depth_scale_m}")
+        need(0 <= d.flip_p <= 1, f"flip_p should be in [0, 1], got {d.flip_p}")
+        need(len(d.jitter) == 4 and all(v >= 0 for v in d.jitter),
+             f"jitter should be 4 values >= 0 (brightness, contrast, saturation, hue), got {d.jitter}")
+        need(len(o.betas) == 2 and all(0 <= b < 1 for b in o.betas),
+             f"betas should be two values in [0, 1), got {o.betas}")
+        need(lo.vgg_fallback in ("off", "random"), f"vgg_fallback should be 'off' or 'random', got {lo.vgg_fallback!r}")
+        need(lo.sp_window >= 1 and lo.sp_window % 2 == 1, f"sp_window should be an odd number >= 1, got {lo.sp_window}")
+        need(d.max_frame_gap is None or d.max_frame_gap >= 1,
+             f"max_frame_gap should be >= 1 or null, got {d.max_frame_gap}")
+        for name in ("rec_depth_weight", "flow_motion_weight", "lambda_flow", "lambda_motion"):
+            need(getattr(lo, name) >= 0, f"{name} should be >= 0, got {getattr(lo, name)}")
+        for name, value in (("motion_code_scale", lo.motion_code_scale), ("encoder_lr_mul", o.encoder_lr_mul),
+                            ("motion_probe_lr_mul", lo.motion_probe_lr_mul)):
+            need(value > 0, f"{name} should be > 0, got {value}")
+        need(lo.lambda_motion == 0 or r.stage == "generator", "lambda_motion trains the encoder: stage 'generator' only")
+        need(r.stage != "flow" or self.model.init, "stage 'flow' needs init: a trained generator checkpoint to distil from")
         self.model_config()
         return self
 
     def lr_at(self, step: int) -> float:
         """Learning rate of optimizer step ``step`` (0-based): warm-up, then constant or cosine."""
-        if step < self.lr_warmup_steps:
-            return self.lr * (step + 1) / self.lr_warmup_steps
-        if self.lr_schedule == "constant":
-            return self.lr
-        start = max(self.lr_decay_start, self.lr_warmup_steps)
+        o = self.optim
+        if step < o.lr_warmup_steps:
+            return o.lr * (step + 1) / o.lr_warmup_steps
+        if o.lr_schedule == "constant":
+            return o.lr
+        start = max(o.lr_decay_start, o.lr_warmup_steps)
         if step < start:
-            return self.lr
-        t = min(1.0, (step - start) / max(self.steps - 1 - start, 1))
-        lo = self.lr * self.lr_final_ratio
-        return lo + (self.lr - lo) * 0.5 * (1 + math.cos(math.pi * t))
+            return o.lr
+        t = min(1.0, (step - start) / max(o.steps - 1 - start, 1))
+        lo = o.lr * o.lr_final_ratio
+        return lo + (o.lr - lo) * 0.5 * (1 + math.cos(math.pi * t))
 
     def model_config(self):
         """The resolved :class:`vfa.animation.config.ModelConfig`."""
         from vfa.animation.config import ModelConfig
 
         try:
-            return ModelConfig.preset(self.model).replace(**self.model_overrides)
+            return ModelConfig.preset(self.model.preset).replace(**self.model.overrides)
         except (ValueError, TypeError) as err:
             raise InputError(f"config: model: {err}") from None
 
     # -- (de)serialisation ---------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        for k, v in d.items():
-            if isinstance(v, tuple):
-                d[k] = list(v)
-        return d
+        """``{group: {field: value}}``, tuples as lists (JSON)."""
+        return {g: {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(getattr(self, g)).items()}
+                for g in GROUPS}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise InputError(f"config: unknown training options {unknown}")
+        """From :meth:`to_dict`'s nesting, flat option names (configs and checkpoints written
+        before the groups), or both mixed; unknown names are an :class:`InputError`."""
+        nested = {g: {} for g in GROUPS}
+        if "depth_scale" in d:  # configs before depth_scale_m: depth units per metre
+            d = dict(d)
+            d.setdefault("depth_scale_m", 1.0 / float(d.pop("depth_scale")))
+        for key, value in _dotted(d).items():
+            g, f = key.split(".", 1)
+            nested[g][f] = tuple(value) if key in _TUPLES and isinstance(value, list) else value
         try:
-            return cls(**d)
+            groups = {g: GROUPS[g](**fields) for g, fields in nested.items()}
         except (TypeError, ValueError) as err:
             raise InputError(f"config: {err}") from None
+        groups["model"].overrides = dict(groups["model"].overrides or {})
+        return cls(**groups)
 
     @classmethod
     def load(cls, path) -> "TrainConfig":
-        """Read a ``.json`` / ``.yaml`` / ``.yml`` file (a mapping of option -> value)."""
+        """Read a ``.json`` / ``.yaml`` / ``.yml`` file (a mapping of option -> value, nested by
+        group or flat)."""
         path = Path(path)
         if not path.is_file():
             raise InputError("config file not found", path)
@@ -221,16 +288,43 @@ class TrainConfig:
             tmp.write_text(json.dumps(self.to_dict(), indent=1))
 
     def apply_overrides(self, pairs: list[str]) -> "TrainConfig":
-        """``["lr=1e-3", "jitter=[0,0,0,0]"]`` -> a new config; values parsed as JSON when they
-        parse, else kept as strings."""
-        d = self.to_dict()
+        """``["lr=1e-3", "data.jitter=[0,0,0,0]"]`` -> a new config; values parsed as JSON when
+        they parse, else kept as strings."""
+        options = {}
         for p in pairs:
             if "=" not in p:
                 raise InputError(f"--set expects key=value, got {p!r}")
             k, v = p.split("=", 1)
-            k = k.strip()
             try:
-                d[k] = json.loads(v)
+                options[k.strip()] = json.loads(v)
             except json.JSONDecodeError:
-                d[k] = v
-        return TrainConfig.from_dict(d)
+                options[k.strip()] = v
+        return self.replace(**options)
+
+
+def _dotted(d: dict[str, Any]) -> dict[str, Any]:
+    """Options by ``group.field``: nested groups flattened, flat names resolved (InputError for
+    names that are neither)."""
+    out, unknown = {}, []
+    for key, value in d.items():
+        if key in GROUPS and isinstance(value, dict):
+            fields = {f.name for f in dataclasses.fields(GROUPS[key])}
+            unknown += [f"{key}.{k}" for k in value if k not in fields]
+            out.update({f"{key}.{k}": v for k, v in value.items() if k in fields})
+        elif "." in key and key.split(".", 1)[0] in GROUPS and key.split(".", 1)[1] in {
+                f.name for f in dataclasses.fields(GROUPS[key.split(".", 1)[0]])}:
+            out[key] = value
+        elif key in _FLAT:
+            out[_FLAT[key]] = value
+        else:
+            unknown.append(key)
+    if unknown:
+        raise InputError(f"config: unknown training options {sorted(unknown)}")
+    return out
+
+
+def _merge(d: dict[str, Any], options: dict[str, Any]) -> dict[str, Any]:
+    """``d`` (nested, :meth:`TrainConfig.to_dict`) with ``options`` (any names) set on top."""
+    out = _dotted(d)
+    out.update(_dotted(options))
+    return out

@@ -4,7 +4,7 @@ The VGG-19 feature extractor is built here in plain torch with torchvision's mod
 torchvision ImageNet state dict (``vgg19-dcbbb2c1.pth``, keys ``features.0.weight`` ...) loads into
 it unchanged. Weights are looked up, in order, at:
 
-1. the ``weights`` argument (``TrainConfig.vgg_weights``),
+1. the ``weights`` argument (``TrainConfig.loss.vgg_weights``),
 2. the environment variable ``VFA_VGG19_WEIGHTS``,
 3. torch hub's cache, ``<torch.hub.get_dir()>/checkpoints/vgg19-dcbbb2c1.pth``
    (where ``torchvision.models.vgg19(weights="IMAGENET1K_V1")`` downloads it).

@@ -72,27 +72,27 @@ class GeneratorStage(Stage):
         return model
 
     def perceptual_weight(self):
-        return self.cfg.lambda_vgg
+        return self.cfg.loss.lambda_vgg
 
     def build_loss(self, perceptual):
         from vfa.training.losses import AnimatorLoss, LossWeights
 
         c = self.cfg
-        weights = LossWeights(vgg=c.lambda_vgg, rec=c.lambda_rec, sm=c.lambda_sm, sp=c.lambda_sp,
-                              warp=c.lambda_warp, flow=c.lambda_flow, rec_depth=c.rec_depth_weight,
-                              flow_motion=c.flow_motion_weight)
-        return AnimatorLoss(weights, perceptual, c.sp_window)
+        weights = LossWeights(vgg=c.loss.lambda_vgg, rec=c.loss.lambda_rec, sm=c.loss.lambda_sm, sp=c.loss.lambda_sp,
+                              warp=c.loss.lambda_warp, flow=c.loss.lambda_flow, rec_depth=c.loss.rec_depth_weight,
+                              flow_motion=c.loss.flow_motion_weight)
+        return AnimatorLoss(weights, perceptual, c.loss.sp_window)
 
     def param_groups(self, model, params, dataset):
         c = self.cfg
         groups = [{"params": params, "lr_mul": 1.0}]
-        if c.encoder_lr_mul != 1.0:  # one group otherwise: old resumes work
+        if c.optim.encoder_lr_mul != 1.0:  # one group otherwise: old resumes work
             enc = {id(q) for q in model.encoder.parameters()}
             groups = [{"params": [q for q in params if id(q) not in enc], "lr_mul": 1.0},
-                      {"params": [q for q in params if id(q) in enc], "lr_mul": c.encoder_lr_mul}]
-        if c.lambda_motion > 0:
+                      {"params": [q for q in params if id(q) in enc], "lr_mul": c.optim.encoder_lr_mul}]
+        if c.loss.lambda_motion > 0:
             self.motion_probe = self._motion_probe(model, dataset).to(params[0].device)
-            groups.append({"params": list(self.motion_probe.parameters()), "lr_mul": c.motion_probe_lr_mul})
+            groups.append({"params": list(self.motion_probe.parameters()), "lr_mul": c.loss.motion_probe_lr_mul})
         return groups
 
     def _motion_probe(self, model, dataset):
@@ -109,8 +109,8 @@ class GeneratorStage(Stage):
                 if c is not None:
                     codes.append(c)
         std = np.concatenate(codes).std(0).clip(min=0.05) if codes else None
-        return MotionCodeProbe(model.config.motion_dim, len(MOTION_CODE_NAMES), self.cfg.motion_code_scale,
-                               std, seed=self.cfg.seed)
+        return MotionCodeProbe(model.config.motion_dim, len(MOTION_CODE_NAMES), self.cfg.loss.motion_code_scale,
+                               std, seed=self.cfg.run.seed)
 
     def forward_loss(self, model, net, loss_fn, batch, src, drv, gt):
         hd = batch["has_depth"].to(src.device)
@@ -125,7 +125,7 @@ class GeneratorStage(Stage):
         if "motion" not in batch:
             raise InputError("lambda_motion > 0 needs ground-truth motion codes: a dataset made with "
                              "motion_targets=True (synthetic clips with gt/<clip>.npz)")
-        lam = self.cfg.lambda_motion
+        lam = self.cfg.loss.lambda_motion
         code = batch["motion"].to(loss.device)
         valid = batch["motion_valid"].to(loss.device)
         alpha = torch.cat([out["alpha_source"].expand(code.shape[0], -1), out["alpha_driving"]])
@@ -145,14 +145,14 @@ class FlowStage(Stage):
         return model.flow_generator
 
     def perceptual_weight(self):
-        return self.cfg.distill_vgg
+        return self.cfg.distill.distill_vgg
 
     def build_loss(self, perceptual):
         from vfa.training.losses import DistillLoss
 
         c = self.cfg
-        return DistillLoss(c.distill_rec, c.distill_vgg, perceptual, flow_weight=c.lambda_flow,
-                           flow_motion_weight=c.flow_motion_weight)
+        return DistillLoss(c.distill.distill_rec, c.distill.distill_vgg, perceptual, flow_weight=c.loss.lambda_flow,
+                           flow_motion_weight=c.loss.flow_motion_weight)
 
     def set_modes(self, model):
         model.eval()  # the frozen teacher runs as at inference

@@ -3,7 +3,7 @@ gloo on CPU, NCCL on GPU, multi-node as torchrun sets it up).
 
 Stage ``generator``: encoder, motion dictionary and RGBD generator learn to reconstruct the
 driving frame (:class:`vfa.training.losses.AnimatorLoss`). Stage ``flow``: everything but the dense
-flow generator is frozen (loaded from ``TrainConfig.init``) and the dense flow generator is distilled
+flow generator is frozen (loaded from ``TrainConfig.model.init``) and the dense flow generator is distilled
 against the frozen generator's frame (:class:`vfa.training.losses.DistillLoss`).
 
 Run directory ``<out>/<NNNNN>-<desc>/`` (the next free number, EDM-style) holds ``config.json``
@@ -172,7 +172,7 @@ def image_grid(source: torch.Tensor, driving: torch.Tensor, output: torch.Tensor
 class Trainer:
     """``Trainer(config, out_dir="runs", resume=None, dataset=None, device=None).run()``.
 
-    ``config``: a :class:`TrainConfig` (``config.data`` names the training data unless a
+    ``config``: a :class:`TrainConfig` (``config.data.path`` names the training data unless a
     ``dataset`` object is given: anything with ``__len__``, ``__getitem__`` -> dict of
     ``source``, ``driving`` (4,S,S), ``has_depth``, and optionally ``set_epoch``). ``resume``: a
     checkpoint file or run directory; the run continues in that checkpoint's run directory.
@@ -212,7 +212,7 @@ class Trainer:
         if dev.type == "cuda":
             torch.cuda.set_device(dev)
         self.device = dev
-        p = self.cfg.precision
+        p = self.cfg.optim.precision
         if p == "auto":
             p = "fp32" if dev.type != "cuda" else ("bf16" if torch.cuda.is_bf16_supported()
                                                   else "fp16")
@@ -236,26 +236,26 @@ class Trainer:
         if self._dataset is not None:
             return self._dataset
         cfg = self.cfg
-        if not cfg.data:
+        if not cfg.data.path:
             raise InputError("no training data: pass --data or set 'data' in the config")
         from vfa.data.datasets import PairDataset
 
-        return PairDataset(cfg.data, self.model_config.size, data_format=cfg.data_format,
-                           split=cfg.split, depth_scale_m=cfg.depth_scale_m, crop_face=cfg.crop_face,
-                           remove_background=cfg.remove_background,
-                           pairs_per_clip=cfg.pairs_per_clip, max_frame_gap=cfg.max_frame_gap,
-                           augment=cfg.augment, flip_p=cfg.flip_p, jitter=cfg.jitter,
-                           seed=cfg.seed, flow_targets=cfg.lambda_flow > 0,
-                           motion_targets=cfg.lambda_motion > 0)
+        return PairDataset(cfg.data.path, self.model_config.size, data_format=cfg.data.format,
+                           split=cfg.data.split, depth_scale_m=cfg.data.depth_scale_m, crop_face=cfg.data.crop_face,
+                           remove_background=cfg.data.remove_background,
+                           pairs_per_clip=cfg.data.pairs_per_clip, max_frame_gap=cfg.data.max_frame_gap,
+                           augment=cfg.data.augment, flip_p=cfg.data.flip_p, jitter=cfg.data.jitter,
+                           seed=cfg.run.seed, flow_targets=cfg.loss.lambda_flow > 0,
+                           motion_targets=cfg.loss.lambda_motion > 0)
 
     def _build_model(self):
         from vfa.animation.model import RGBDAnimator
         from vfa.animation.persist import load_pretrained
 
         cfg = self.cfg
-        torch.manual_seed(cfg.seed)
-        if cfg.init:
-            model = load_pretrained(cfg.init, self.model_config, log=_log)
+        torch.manual_seed(cfg.run.seed)
+        if cfg.model.init:
+            model = load_pretrained(cfg.model.init, self.model_config, log=_log)
         else:
             model = RGBDAnimator(self.model_config)
         train_params = self.stage.trained(model)
@@ -271,19 +271,19 @@ class Trainer:
         perceptual = None
         if self.stage.perceptual_weight() != 0:
             try:
-                vgg = load_vgg19(cfg.vgg_weights, fallback=cfg.vgg_fallback, seed=cfg.seed)
+                vgg = load_vgg19(cfg.loss.vgg_weights, fallback=cfg.loss.vgg_fallback, seed=cfg.run.seed)
             except ValueError as err:
                 raise InputError(str(err)) from None
             if vgg is not None:
-                perceptual = PerceptualLoss(vgg, cfg.vgg_scales, cfg.vgg_layer_weights)
+                perceptual = PerceptualLoss(vgg, cfg.loss.vgg_scales, cfg.loss.vgg_layer_weights)
         self.vgg_active = perceptual is not None
         return self.stage.build_loss(perceptual).to(self.device)
 
     def describe(self) -> str:
         cfg = self.cfg
-        data = Path(cfg.data).name if cfg.data else "custom"
-        eff = cfg.batch_size * cfg.grad_accum * self.world
-        return cfg.desc or f"{cfg.model}-{cfg.stage}-{data}-b{eff}"
+        data = Path(cfg.data.path).name if cfg.data.path else "custom"
+        eff = cfg.optim.batch_size * cfg.optim.grad_accum * self.world
+        return cfg.run.desc or f"{cfg.model.preset}-{cfg.stage}-{data}-b{eff}"
 
     def setup(self, dry_run: bool = False) -> dict:
         """Build everything; returns a summary dict. With ``dry_run`` nothing is written."""
@@ -296,14 +296,14 @@ class Trainer:
         self.model, self.train_params = self._build_model()
         self.loss_fn = self._build_losses()
         per_rank = len(self.dataset) // self.world
-        self.batches_per_epoch = per_rank // cfg.batch_size
+        self.batches_per_epoch = per_rank // cfg.optim.batch_size
         if self.batches_per_epoch < 1:
             raise InputError(f"the dataset has {len(self.dataset)} pairs: fewer than one batch "
-                             f"of {cfg.batch_size} per process x {self.world} processes; lower "
+                             f"of {cfg.optim.batch_size} per process x {self.world} processes; lower "
                              f"batch_size or raise pairs_per_clip")
         groups = self.stage.param_groups(self.model, self.train_params, self.dataset)
         self.motion_probe = self.stage.motion_probe
-        self.optimizer = torch.optim.Adam(groups, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+        self.optimizer = torch.optim.Adam(groups, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
         self.ddp = None
         if self.distributed:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -312,7 +312,7 @@ class Trainer:
             self.ddp = DDP(self.stage.ddp_target(self.model), device_ids=ids)
         n_train = sum(p.numel() for p in self.train_params)
         summary = {
-            "stage": cfg.stage, "model": cfg.model, "model_config": self.model_config.to_dict(),
+            "stage": cfg.stage, "model": cfg.model.preset, "model_config": self.model_config.to_dict(),
             "parameters_trained": n_train,
             "parameters_total": sum(p.numel() for p in self.model.parameters()),
             "device": str(self.device), "precision": self.precision, "world_size": self.world,
@@ -320,7 +320,7 @@ class Trainer:
             "dataset_clips": len(getattr(self.dataset, "clips", []) or []),
             "clips_skipped": len(getattr(self.dataset, "skipped", []) or []),
             "batches_per_epoch": self.batches_per_epoch,
-            "effective_batch": cfg.batch_size * cfg.grad_accum * self.world,
+            "effective_batch": cfg.optim.batch_size * cfg.optim.grad_accum * self.world,
             "perceptual": "on" if self.vgg_active else "off",
         }
         self.summary = summary
@@ -347,8 +347,9 @@ class Trainer:
 
     # -- checkpoints -------------------------------------------------------------------------
     def _restore(self, ckpt: dict) -> None:
-        if ckpt.get("train_config", {}).get("stage") != self.cfg.stage:
-            raise InputError(f"checkpoint is from stage {ckpt.get('train_config', {}).get('stage')!r}, "
+        stage = TrainConfig.stage_of(ckpt.get("train_config") or {})
+        if stage != self.cfg.stage:
+            raise InputError(f"checkpoint is from stage {stage!r}, "
                              f"this run is stage {self.cfg.stage!r}", self.resume_path)
         from vfa.animation.config import ModelConfig
 
@@ -375,7 +376,7 @@ class Trainer:
         else:
             _log(f"checkpoint was written by {len(states)} processes, this run has {self.world}: "
                  f"data order continues, per-process RNG states are re-seeded", self.rank)
-            torch.manual_seed(self.cfg.seed + self.step * 1000 + self.rank)
+            torch.manual_seed(self.cfg.run.seed + self.step * 1000 + self.rank)
         _log(f"resumed from {self.resume_path} at step {self.step}", self.rank)
 
     def save_checkpoint(self) -> Path | None:
@@ -398,7 +399,7 @@ class Trainer:
         path = self.run_dir / "checkpoints" / f"step-{self.step:08d}.pt"
         with atomic_path(path) as tmp:
             torch.save(ckpt, tmp)
-        for old in list_checkpoints(self.run_dir)[:-self.cfg.keep_checkpoints]:
+        for old in list_checkpoints(self.run_dir)[:-self.cfg.run.keep_checkpoints]:
             old.unlink(missing_ok=True)
         return path
 
@@ -412,13 +413,13 @@ class Trainer:
                 self.dataset.set_epoch(epoch)
             sampler = torch.utils.data.DistributedSampler(
                 self.dataset, num_replicas=self.world, rank=self.rank, shuffle=True,
-                seed=cfg.seed, drop_last=True)
+                seed=cfg.run.seed, drop_last=True)
             sampler.set_epoch(epoch)
-            s = _SkipSampler(sampler, offset * cfg.batch_size)
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+            s = _SkipSampler(sampler, offset * cfg.optim.batch_size)
+            gen = torch.Generator().manual_seed(cfg.run.seed * 1_000_003 + epoch)
             loader = torch.utils.data.DataLoader(
-                self.dataset, batch_size=cfg.batch_size, sampler=s, drop_last=True,
-                num_workers=cfg.num_workers, generator=gen,
+                self.dataset, batch_size=cfg.optim.batch_size, sampler=s, drop_last=True,
+                num_workers=cfg.data.num_workers, generator=gen,
                 pin_memory=self.device.type == "cuda",
                 persistent_workers=False)
             for batch in loader:
@@ -430,7 +431,7 @@ class Trainer:
         src = batch["source"].to(self.device, non_blocking=True)
         drv = batch["driving"].to(self.device, non_blocking=True)
         gt = {}
-        if self.cfg.lambda_flow > 0:
+        if self.cfg.loss.lambda_flow > 0:
             if "flow" not in batch:
                 raise InputError("lambda_flow > 0 needs ground-truth flows: a dataset made with "
                                  "flow_targets=True (synthetic clips with gt/<clip>.npz)")
@@ -449,7 +450,7 @@ class Trainer:
 
     def _out_of_time(self) -> bool:
         """The config's ``max_minutes`` have passed since :meth:`run` began (0: never)."""
-        m = self.cfg.max_minutes
+        m = self.cfg.run.max_minutes
         return bool(m) and time.time() - self._run_started > 60.0 * m
 
     def _should_stop(self) -> bool:
@@ -481,8 +482,8 @@ class Trainer:
         self.stage.set_modes(self.model)
         batches = self._batches()
         self._run_started, self._budget_spent = time.time(), False
-        target_step = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
-        pbar = tqdm(total=cfg.steps, initial=self.step, disable=self.rank != 0,
+        target_step = cfg.optim.steps if max_steps is None else min(cfg.optim.steps, self.step + max_steps)
+        pbar = tqdm(total=cfg.optim.steps, initial=self.step, disable=self.rank != 0,
                     desc=f"{cfg.stage}", dynamic_ncols=True, file=sys.stderr)
         last: dict = {}
         interrupted = False
@@ -497,7 +498,7 @@ class Trainer:
                 pbar.update(1)
                 pbar.set_postfix(loss=f"{last['total']:.4f}", rec=f"{last['rec']:.4f}")
                 self._log_step(writer, last, vis, target_step)
-                if self.step % cfg.ckpt_every == 0 and self.step < target_step:
+                if self.step % cfg.run.ckpt_every == 0 and self.step < target_step:
                     ckpt_path = self.save_checkpoint() or ckpt_path
         except KeyboardInterrupt:
             interrupted = True
@@ -533,26 +534,26 @@ class Trainer:
             group["lr"] = lr * group.get("lr_mul", 1.0)
         sums: dict[str, float] = {}
         vis = ()
-        for micro in range(cfg.grad_accum):
+        for micro in range(cfg.optim.grad_accum):
             batch = next(batches)
-            last_micro = micro == cfg.grad_accum - 1
+            last_micro = micro == cfg.optim.grad_accum - 1
             sync_ctx = self.ddp.no_sync() if (self.ddp is not None and not last_micro) else contextlib.nullcontext()
             with sync_ctx:
                 loss, terms, vis = self._forward_loss(batch)
                 if not torch.isfinite(loss):
                     raise RuntimeError(f"loss is {loss.item()} at step {self.step}; lower lr or use fp32")
-                self.scaler.scale(loss / cfg.grad_accum).backward()
+                self.scaler.scale(loss / cfg.optim.grad_accum).backward()
             self.micro_done += 1
             for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v) / cfg.grad_accum
+                sums[k] = sums.get(k, 0.0) + float(v) / cfg.optim.grad_accum
         if self.motion_probe is not None and self.distributed:  # not inside DDP: average by hand
             for q in self.motion_probe.parameters():
                 if q.grad is not None:
                     dist.all_reduce(q.grad)
                     q.grad /= self.world
-        if cfg.grad_clip > 0:
+        if cfg.optim.grad_clip > 0:
             self.scaler.unscale_(self.optimizer)
-            torch.nn.utils.clip_grad_norm_(self.train_params, cfg.grad_clip)
+            torch.nn.utils.clip_grad_norm_(self.train_params, cfg.optim.grad_clip)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.step += 1
@@ -562,7 +563,7 @@ class Trainer:
         """``log.jsonl`` and TensorBoard scalars every ``log_every`` steps, image grids every
         ``image_every``."""
         cfg = self.cfg
-        if self.step % cfg.log_every == 0 or self.step == target_step:
+        if self.step % cfg.run.log_every == 0 or self.step == target_step:
             now = time.time()
             sec = (now - self._t_last) / max(self.step - self._step_last, 1)
             self._t_last, self._step_last = now, self.step
@@ -575,22 +576,22 @@ class Trainer:
                     for k, v in rec.items():
                         if k != "step":
                             writer.add_scalar(k, v, self.step)
-        if writer is not None and cfg.image_every and self.step % cfg.image_every == 0:
-            writer.add_image("samples", image_grid(*vis, count=cfg.image_count), self.step)
+        if writer is not None and cfg.run.image_every and self.step % cfg.run.image_every == 0:
+            writer.add_image("samples", image_grid(*vis, count=cfg.run.image_count), self.step)
 
     def _finish(self, writer, interrupted: bool) -> None:
         """The model file when training is done, and the closing line."""
         cfg = self.cfg
-        done = not interrupted and (self.step >= cfg.steps or self._budget_spent)
+        done = not interrupted and (self.step >= cfg.optim.steps or self._budget_spent)
         if self.rank == 0 and done:
             save_model_file(self.model, self.run_dir / MODEL_FILE, self.step, cfg.stage)
         if writer is not None:
             writer.flush()
             writer.close()
         if self._budget_spent and not interrupted:
-            _log(f"time budget of {cfg.max_minutes:g} min spent at step {self.step}; model in "
+            _log(f"time budget of {cfg.run.max_minutes:g} min spent at step {self.step}; model in "
                  f"{self.run_dir / MODEL_FILE} (continue with --resume {self.run_dir})", self.rank)
-        elif interrupted or self.step < cfg.steps:
+        elif interrupted or self.step < cfg.optim.steps:
             _log(f"stopped at step {self.step}; continue with --resume {self.run_dir}", self.rank)
         else:
             _log(f"done: step {self.step}, model in {self.run_dir / MODEL_FILE}", self.rank)
