@@ -28,8 +28,9 @@ def _pos_float(text: str) -> float:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="training config (.json / .yaml); defaults when omitted")
-    p.add_argument("--data", help="training data: dataset root (DESIGN layout), RGBD folders or "
-                                  "RGB videos (overrides the config's 'data')")
+    p.add_argument("--data", nargs="+", help="training data: dataset roots (DESIGN layout, e.g. vfa synth "
+                                             "or vfa prepare output), RGBD folders or RGB videos; several "
+                                             "folders train on their clips together (overrides the config's 'data')")
     p.add_argument("--out", default="runs", help="parent of the numbered run directories "
                                                  "(default runs/)")
     p.add_argument("--resume", help="checkpoint file or run directory to continue exactly")
@@ -72,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = TrainConfig.from_dict(load_checkpoint(resolve_resume(args.resume))["train_config"])
     else:
         cfg = TrainConfig()
-    over = {"data": args.data, "model": args.model, "stage": args.stage, "init": args.init,
+    data = args.data if not args.data or len(args.data) > 1 else args.data[0]
+    over = {"data": data, "model": args.model, "stage": args.stage, "init": args.init,
             "steps": args.steps, "batch_size": args.batch_size, "grad_accum": args.grad_accum,
             "lr": args.lr, "precision": args.precision, "depth_scale_m": args.depth_scale_m,
             "ckpt_every": args.ckpt_every, "num_workers": args.workers, "seed": args.seed}

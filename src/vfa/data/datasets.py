@@ -281,7 +281,7 @@ def color_jitter(rgb: torch.Tensor, fg: torch.Tensor | None, brightness: float, 
 class PairDataset(torch.utils.data.Dataset):
     """(source, driving) pairs from one clip at a time.
 
-    ``PairDataset(root, size, data_format="auto", split="train", depth_scale_m=None,
+    ``PairDataset(root | [roots], size, data_format="auto", split="train", depth_scale_m=None,
     crop_face=None, remove_background=None, pairs_per_clip=16, max_frame_gap=None,
     augment=True, flip_p=0.5, jitter=(0.1, 0.1, 0.1, 0.05), seed=0)``.
 
@@ -320,7 +320,12 @@ class PairDataset(torch.utils.data.Dataset):
         self.jitter = tuple(jitter)
         self.seed = int(seed)
         self.epoch = 0
-        good, bad = find_clips(root, data_format, split, depth_scale_m)
+        roots = [root] if isinstance(root, (str, os.PathLike)) else list(root)
+        good, bad = [], []
+        for r in roots:  # several folders: their clips together (e.g. a synthetic world + real captures)
+            g, b = find_clips(r, data_format, split, depth_scale_m)
+            good += g
+            bad += b
         self._prep: dict[int, ClipPreprocessor] = {}
         clips = []
         for c in good:
@@ -343,7 +348,7 @@ class PairDataset(torch.utils.data.Dataset):
                 f"no usable training clip ({len(bad)} skipped). Expected the dataset layout "
                 f"<root>/<split>/<person>/color/<clip>.mp4 + depth/<clip>.nut, RGBD folders "
                 f"<clip>/color/*.png|jpg + <clip>/depth/*.png, or RGB videos / frame folders",
-                root)
+                roots[0] if len(roots) == 1 else ", ".join(map(str, roots)))
         self._bad: set[int] = set()
 
     def _fit(self, c: Clip) -> ClipPreprocessor:

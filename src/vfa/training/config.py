@@ -36,7 +36,7 @@ class ModelOptions:
 class DataOptions:
     """Where the training pairs come from and how they are drawn and augmented."""
 
-    path: str | None = None
+    path: str | list | None = None  # a folder, or a list of folders trained on together
     format: str = "auto"
     split: str | None = "train"  # layout datasets: split to train on (None: every split)
     depth_scale_m: float | None = None  # RGBD folders: metres per depth unit (None: meta.json, TUM, else mm)

@@ -281,7 +281,8 @@ class Trainer:
 
     def describe(self) -> str:
         cfg = self.cfg
-        data = Path(cfg.data.path).name if cfg.data.path else "custom"
+        paths = [cfg.data.path] if isinstance(cfg.data.path, str) else list(cfg.data.path or [])
+        data = "+".join(Path(p).name for p in paths) if paths else "custom"
         eff = cfg.optim.batch_size * cfg.optim.grad_accum * self.world
         return cfg.run.desc or f"{cfg.model.preset}-{cfg.stage}-{data}-b{eff}"
 

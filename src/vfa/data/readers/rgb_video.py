@@ -51,25 +51,29 @@ class RGBVideoStream(RGBDStream):
             K = nominal_K(w, h, NOMINAL_FOV_DEG)
         self.K = np.asarray(K, dtype=np.float64)
 
+    def estimated_depth(self, color: np.ndarray, detector) -> np.ndarray:
+        """The depth ``(H,W)`` float32 metres estimated for ``color (H,W,3)`` uint8 from
+        ``detector``'s (a MediaPipe ``FaceMesh``) face mesh; 0 everywhere without a face."""
+        from vfa.data.pseudo_depth import face_depth
+
+        W, H = self.size
+        res = detector.process(color)
+        if not res.multi_face_landmarks:
+            return np.zeros((H, W), dtype=np.float32)
+        lm = np.array([[p.x * W, p.y * H, p.z * W] for p in res.multi_face_landmarks[0].landmark])
+        return face_depth(lm, self.K, self.size)
+
     def _raw(self):
         import av
         from mediapipe.python.solutions import face_mesh as fm
 
-        from vfa.data.pseudo_depth import face_depth
-
-        W, H = self.size
         n_good = 0
         with fm.FaceMesh(static_image_mode=False, refine_landmarks=True, max_num_faces=1) as det, \
                 av.open(str(self.path)) as c:
             try:
                 for frame in c.decode(video=0):
                     color = frame.to_ndarray(format="rgb24")
-                    res = det.process(color)
-                    depth = np.zeros((H, W), dtype=np.float32)
-                    if res.multi_face_landmarks:
-                        lm = np.array([[p.x * W, p.y * H, p.z * W]
-                                       for p in res.multi_face_landmarks[0].landmark])
-                        depth = face_depth(lm, self.K, self.size)
+                    depth = self.estimated_depth(color, det)
                     n_good += 1
                     yield color, depth, None if frame.time is None else float(frame.time)
             except av.error.FFmpegError as err:

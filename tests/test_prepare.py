@@ -1,0 +1,85 @@
+"""`vfa prepare`: real captures become training clips, seen exactly as `vfa animate` sees them."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+
+def _rgb_video(path, n=4, size=192, blank_at=()):
+    """A plain RGB video of a rendered face (frames in ``blank_at`` are black: no face)."""
+    import av
+
+    from vfa.synthetic.world import template_head
+
+    head = template_head("astronaut", 2000)
+    cam = head.camera(size, fill=0.5)
+    img = head.render(cam).color
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=15)
+        s.width, s.height, s.pix_fmt = size, size, "yuv420p"
+        for k in range(n):
+            frame = np.zeros_like(img) if k in blank_at else img
+            for pkt in s.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    return path
+
+
+def test_rgb_video_becomes_a_layout_clip_as_animate_sees_it(tmp_path):
+    from vfa.data import layout
+    from vfa.data.datasets import PairDataset
+    from vfa.data.prepare import prepare_clip
+    from vfa.data.preprocess import ClipPreprocessor
+    from vfa.data.rgbd_io import open_rgbd
+
+    video = _rgb_video(tmp_path / "webcam.mp4", n=5, blank_at=(2,))
+    r = prepare_clip(video, tmp_path / "world", person="real-a", clip="c000", size=64)
+    assert r == {"frames": 4, "frames_without_face": 1, "depth": "estimated", "fps": 15.0}
+    ref = layout.ClipRef(tmp_path / "world", "train", "real-a", "c000")
+    meta = layout.read_meta(ref)
+    assert meta["depth_source"] == "estimated" and meta["n_frames"] == 4 and meta["depth_norm"]
+    # frame 0 of the clip is the crop vfa animate makes of the capture's first frame
+    stream = open_rgbd(video)
+    pre = ClipPreprocessor.for_stream(stream, 64)
+    first = next(iter(stream))
+    pre.fit(first.color, first.depth)
+    color, depth, _ = pre(first.color, first.depth, first.K)
+    got = layout.read_frames(ref, [0])[0]
+    assert np.abs(got.color.astype(int) - color.astype(int)).mean() < 4  # H.264 in the clip
+    face = depth > 0
+    assert face.mean() > 0.2 and np.abs(got.depth[face] - depth[face]).max() < 0.0011  # whole mm
+    # training reads it as a layout clip, beside another dataset root
+    other = tmp_path / "other"
+    prepare_clip(video, other, person="real-b", clip="c000", size=64, max_frames=2)
+    data = PairDataset([tmp_path / "world", other], size=64, pairs_per_clip=2, augment=False)
+    assert [c.kind for c in data.clips] == ["layout", "layout"] and [c.n_frames for c in data.clips] == [4, 2]
+    item = data[0]
+    assert item["has_depth"].item() and item["source"].shape == (4, 64, 64)
+
+
+def test_prepare_cli_errors_are_one_line_and_write_nothing(tmp_path, capsys):
+    from vfa.cli import main
+
+    blank = _rgb_video(tmp_path / "blank.mp4", n=2, blank_at=(0, 1))
+    out = tmp_path / "world"
+    assert main(["prepare", str(blank), "--out", str(out)]) == 2
+    err = re.split(r"[\r\n]", capsys.readouterr().err.strip())[-1]  # after the progress bar
+    assert err.startswith("vfa: error: ") and "blank.mp4" in err and "depth is zero everywhere" in err
+    assert not list(out.rglob("*.mp4")) and not list(out.rglob("*.json"))
+    assert main(["prepare", str(tmp_path / "missing.mp4"), "--out", str(out)]) == 2
+    assert "missing.mp4" in capsys.readouterr().err
+
+
+def test_prepare_cli_writes_and_reports(tmp_path, capsys):
+    from vfa.cli import main
+
+    video = _rgb_video(tmp_path / "take 1.mp4", n=3)
+    out = tmp_path / "world"
+    assert main(["prepare", str(video), "--out", str(out), "--size", "64", "--stride", "2"]) == 0
+    line = capsys.readouterr().out
+    assert "2 frames (0 without a face left out), depth estimated, 7.5 fps" in line
+    meta = json.loads((out / "train" / "real-take_1" / "meta" / "c000.json").read_text())
+    assert meta["fps"] == pytest.approx(7.5) and meta["prepared_from"].endswith("take 1.mp4")
