@@ -71,6 +71,12 @@ def test_prepare_cli_errors_are_one_line_and_write_nothing(tmp_path, capsys):
     assert not list(out.rglob("*.mp4")) and not list(out.rglob("*.json"))
     assert main(["prepare", str(tmp_path / "missing.mp4"), "--out", str(out)]) == 2
     assert "missing.mp4" in capsys.readouterr().err
+    # several captures: a bad one is named, the others are still prepared, and the exit is 2
+    good = _rgb_video(tmp_path / "good.mp4", n=2)
+    assert main(["prepare", str(blank), str(good), "--out", str(out), "--size", "64"]) == 2
+    cap = capsys.readouterr()
+    assert "blank.mp4: depth is zero everywhere" in cap.err and "1 of 2 captures not prepared" in cap.err
+    assert "good.mp4: 2 frames" in cap.out and (out / "train" / "real-good" / "meta" / "c000.json").is_file()
 
 
 def test_prepare_cli_writes_and_reports(tmp_path, capsys):

@@ -22,16 +22,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import re
+    import sys
     from pathlib import Path
 
     from vfa.data.prepare import prepare_clip
+    from vfa.errors import InputError
     from vfa.outputs import check_out_dir
 
     check_out_dir(args.out)
+    failed = []
     for path in args.captures:
         name = re.sub(r"[^A-Za-z0-9_.-]+", "_", Path(path).stem)[:80] or "clip"
-        r = prepare_clip(path, args.out, person=f"real-{name}", clip="c000", size=args.size, split=args.split,
-                         max_frames=args.max_frames, stride=args.stride, progress=True)
+        try:
+            r = prepare_clip(path, args.out, person=f"real-{name}", clip="c000", size=args.size,
+                             split=args.split, max_frames=args.max_frames, stride=args.stride, progress=True)
+        except InputError as err:  # one bad capture does not stop the others
+            if len(args.captures) == 1:
+                raise
+            print(f"vfa: error: {err}", file=sys.stderr)
+            failed.append(path)
+            continue
         print(f"{path}: {r['frames']} frames ({r['frames_without_face']} without a face left out), "
               f"depth {r['depth']}, {r['fps']:g} fps -> {args.out}/{args.split}/real-{name}")
+    if failed:
+        raise InputError(f"{len(failed)} of {len(args.captures)} captures not prepared (above)", args.out)
     return 0
