@@ -106,6 +106,14 @@ def test_frechet_distance_on_known_gaussians():
     A = rng.normal(size=(C, C))
     S = A @ A.T + np.eye(C)
     assert M.frechet_distance(mu1, S, mu1, S) == pytest.approx(0, abs=1e-8)
+    # general covariances against pytorch-fid's formula (scipy's sqrtm), singular ones included
+    from scipy import linalg
+
+    for rank in (C, 3):
+        X, Y = rng.normal(size=(rank, C)), rng.normal(size=(rank, C))
+        S1, S2 = X.T @ X + 1e-3 * (rank == C) * np.eye(C), Y.T @ Y
+        ref = ((mu1 - mu2) ** 2).sum() + np.trace(S1 + S2) - 2 * np.trace(np.real(linalg.sqrtm(S1 @ S2)))
+        assert M.frechet_distance(mu1, S1, mu2, S2) == pytest.approx(ref, rel=1e-6, abs=1e-6)
 
 
 def test_feature_moments_match_numpy_and_fid_of_samples():
