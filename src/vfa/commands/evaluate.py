@@ -1,0 +1,108 @@
+"""``vfa evaluate --data DIR --checkpoint CKPT [--checkpoint CKPT2 ...]``: same-identity
+reconstruction on held-out clips (the paper's Table 1), one table row per checkpoint.
+
+Prints the table and writes ``evaluation.md``, ``evaluation.csv`` and ``evaluation.json`` into
+``--out`` (all or nothing). See :mod:`vfa.evaluation.reconstruction` for what is measured.
+LPIPS and FID need their networks' weights (nothing is downloaded): ``--lpips-weights`` (the lpips
+package's ``weights/v0.1/alex.pth`` or ``vgg.pth``) with ``--lpips-backbone`` (torchvision's
+``alexnet-owt-7be5be79.pth`` or ``vgg16-397923af.pth``), ``--fid-weights`` (pytorch-fid's
+``pt_inception-2015-12-05-6726825d.pth``), or the environment variables ``VFA_LPIPS_WEIGHTS``,
+``VFA_LPIPS_BACKBONE``, ``VFA_FID_WEIGHTS``. Without them both are reported as not measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from vfa.commands._args import int_range
+
+HELP = "score checkpoints on held-out clips: same-identity reconstruction (L1, LPIPS, AKD, AED, CSIM, depth, FID)"
+
+OUTPUT_NAMES = ("evaluation.md", "evaluation.csv", "evaluation.json")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True,
+                   help="held-out data: dataset root (DESIGN layout; its --split is used), RGBD "
+                        "folders or RGB videos / frame folders")
+    p.add_argument("--checkpoint", action="append", required=True, metavar="CKPT",
+                   help="model to score (model.safetensors / its folder / trainer checkpoint); "
+                        "repeat for one table row each")
+    p.add_argument("--name", action="append", default=[],
+                   help="row label of each --checkpoint, in order (default: its path)")
+    p.add_argument("--split", default="test", help="dataset-layout split (default test)")
+    p.add_argument("--out", default="runs/evaluate",
+                   help="folder for evaluation.md/.csv/.json (default runs/evaluate)")
+    p.add_argument("--max-clips", type=int_range(1), help="evaluate the first N clips only")
+    p.add_argument("--max-frames", type=int_range(1),
+                   help="driving frames per clip at most (after the source frame 0)")
+    p.add_argument("--frame-step", type=int_range(1), default=1,
+                   help="use every N-th driving frame (default 1)")
+    p.add_argument("--batch-size", type=int_range(1), default=8, help="driving frames per forward")
+    p.add_argument("--depth-scale", type=float, default=1000.0,
+                   help="RGBD folders: depth PNG units per metre (1000 = mm, TUM: 5000)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cpu)")
+    p.add_argument("--lpips-weights", default=os.environ.get("VFA_LPIPS_WEIGHTS"),
+                   help="LPIPS v0.1 linear layers (lpips' alex.pth / vgg.pth); env VFA_LPIPS_WEIGHTS")
+    p.add_argument("--lpips-backbone", default=os.environ.get("VFA_LPIPS_BACKBONE"),
+                   help="torchvision AlexNet or VGG16 ImageNet weights (which one is read from the "
+                        "file); env VFA_LPIPS_BACKBONE")
+    p.add_argument("--fid-weights", default=os.environ.get("VFA_FID_WEIGHTS"),
+                   help="pytorch-fid's pt_inception-2015-12-05 weights; env VFA_FID_WEIGHTS")
+    p.add_argument("--no-faces", action="store_true", help="skip AKD/AED/CSIM (dlib)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def load_model(path):
+    """The one place this command loads a model (any model with the network's forward contract)."""
+    from vfa.training.trainer import load_model_weights
+
+    return load_model_weights(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from vfa.errors import InputError
+    from vfa.evaluation.reconstruction import EvalOptions, csv_text, evaluate_models, find_eval_clips, table
+    from vfa.outputs import OutputSet, check_out_dir
+
+    check_out_dir(args.out)  # before any work
+    if args.name and len(args.name) != len(args.checkpoint):
+        raise InputError(f"{len(args.name)} --name for {len(args.checkpoint)} --checkpoint")
+    if bool(args.lpips_weights) != bool(args.lpips_backbone):
+        given = args.lpips_weights or args.lpips_backbone
+        raise InputError("LPIPS needs both --lpips-weights (linear layers) and --lpips-backbone "
+                         "(AlexNet/VGG16)", given)
+    find_eval_clips(args.data, args.split)  # bad data: the error before loading anything
+    names = args.name or [str(c) for c in args.checkpoint]
+    if len(set(names)) != len(names):
+        raise InputError("two rows would have the same name; give --name for each --checkpoint")
+    models = {n: load_model(c) for n, c in zip(names, args.checkpoint)}
+    lpips = fid = None
+    if args.lpips_weights:
+        from vfa.evaluation.lpips import load_lpips
+
+        lpips = load_lpips(args.lpips_weights, args.lpips_backbone)
+    if args.fid_weights:
+        from vfa.evaluation.fid import load_fid_inception
+
+        fid = load_fid_inception(args.fid_weights)
+    opts = EvalOptions(split=args.split, max_clips=args.max_clips, max_frames=args.max_frames,
+                       frame_step=args.frame_step, batch_size=args.batch_size,
+                       depth_scale=args.depth_scale, faces=not args.no_faces,
+                       device=args.device or "cpu")
+    report = evaluate_models(models, args.data, opts, lpips=lpips, fid=fid,
+                             progress=not args.no_progress)
+    report["checkpoints"] = dict(zip(names, map(str, args.checkpoint)))
+    text = table(report)
+    with OutputSet(args.out, OUTPUT_NAMES) as o:
+        (o.dir / "evaluation.md").write_text(text + "\n")
+        (o.dir / "evaluation.csv").write_text(csv_text(report))
+        (o.dir / "evaluation.json").write_text(json.dumps(report, indent=1))
+        o.commit()
+    print(text)
+    print(f"\nwritten: {', '.join(str(Path(args.out) / n) for n in OUTPUT_NAMES)}")
+    return 0
