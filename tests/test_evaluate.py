@@ -14,6 +14,12 @@ from torch import nn
 from vfa.cli import main
 
 
+@pytest.fixture(autouse=True)
+def _no_weight_env(monkeypatch):
+    for k in ("VFA_LPIPS_WEIGHTS", "VFA_LPIPS_BACKBONE", "VFA_FID_WEIGHTS"):
+        monkeypatch.delenv(k, raising=False)
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     from vfa.synthetic.clips import synthesize
@@ -56,17 +62,19 @@ class _Copy(nn.Module):
 def test_evaluate_cli_two_checkpoints(world, ckpt, tmp_path, capsys):
     out = tmp_path / "ev"
     rc = main(["evaluate", "--data", str(world), "--checkpoint", str(ckpt), "--checkpoint", str(ckpt),
-               "--name", "a", "--name", "b", "--out", str(out), "--no-progress", "--max-frames", "4"])
+               "--name", "a", "--name", "b", "--out", str(out), "--no-progress", "--max-frames", "4",
+               "--still"])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "| a |" in printed and "| b |" in printed and "n/m (not measured): LPIPS" in printed
     assert "FID: no FID Inception weights given" in printed
     assert (out / "evaluation.md").read_text().strip() in printed
     rows = list(csv.DictReader((out / "evaluation.csv").open()))
-    assert [r["model"] for r in rows] == ["a", "b"]
+    assert [r["model"] for r in rows] == ["a", "b", "still"]
     assert rows[0]["lpips"] == "" and rows[0]["fid"] == ""  # not measured: no number
     rep = json.loads((out / "evaluation.json").read_text())
-    a, b = rep["rows"]
+    a, b, still = rep["rows"]
+    assert still["flow_explained"] == pytest.approx(0, abs=1e-12) and still["frames"] == 4
     assert a["frames"] == 4 and a["depth_frames"] == 4  # one test clip, 4 of its 5 driving frames
     for k in ("l1", "depth_l1", "l_sm", "depth_l1_mm", "flow_epe_px", "flow_explained"):
         assert a[k] is not None and a[k] == pytest.approx(b[k]), k
@@ -84,10 +92,14 @@ def test_model_agnostic_known_values(world):
     from vfa.evaluation import metrics as M
     from vfa.evaluation.reconstruction import EvalOptions, evaluate_models
 
+    from vfa.evaluation.reconstruction import StillModel
+
     oracle, source = _Copy("oracle"), _Copy("source")
-    rep = evaluate_models({"oracle": oracle, "source": source}, world, EvalOptions(batch_size=2),
-                          progress=False)
-    o, s = rep["rows"]
+    rep = evaluate_models({"oracle": oracle, "source": source, "still": StillModel(64)}, world,
+                          EvalOptions(batch_size=2), progress=False)
+    o, s, still = rep["rows"]
+    for k in ("l1", "depth_l1", "l_sm", "flow_epe_px", "akd"):
+        assert still[k] == s[k], k
     assert o["frames"] == 5 and oracle.calls == 3  # frames 1..5 in batches of 2
     for k in ("l1", "depth_l1", "l_sm", "depth_l1_mm"):
         assert o[k] == 0, k
@@ -107,7 +119,7 @@ def test_model_agnostic_known_values(world):
     assert o["flow_epe_px"] == pytest.approx(s["flow_epe_px"])
 
 
-def test_lpips_and_fid_measured_when_weights_given(world, ckpt, tmp_path, capsys):
+def _weights(tmp_path):
     from safetensors.torch import save_file
 
     from test_eval_networks import _alex_state, _fid_state, _lin_state
@@ -116,15 +128,32 @@ def test_lpips_and_fid_measured_when_weights_given(world, ckpt, tmp_path, capsys
     save_file(_alex_state(), tmp_path / "alex_bb.safetensors")
     torch.save(_lin_state(BACKBONES["alex"]["channels"]), tmp_path / "alex.pth")
     torch.save(_fid_state(), tmp_path / "inception.pth")
+    return ["--lpips-weights", str(tmp_path / "alex.pth"),
+            "--lpips-backbone", str(tmp_path / "alex_bb.safetensors")], \
+        ["--fid-weights", str(tmp_path / "inception.pth")]
+
+
+def test_lpips_measured_when_weights_given(world, ckpt, tmp_path, capsys):
+    lp, _ = _weights(tmp_path)
     out = tmp_path / "ev"
     rc = main(["evaluate", "--data", str(world), "--checkpoint", str(ckpt), "--out", str(out),
-               "--no-progress", "--no-faces", "--lpips-weights", str(tmp_path / "alex.pth"),
-               "--lpips-backbone", str(tmp_path / "alex_bb.safetensors"),
-               "--fid-weights", str(tmp_path / "inception.pth")])
+               "--no-progress", "--no-faces", "--still", *lp])
     assert rc == 0
+    r, still = json.loads((out / "evaluation.json").read_text())["rows"]
+    assert r["lpips"] > 0 and still["lpips"] > 0 and r["akd"] is None and r["fid"] is None
+    printed = capsys.readouterr().out
+    assert "AKD, AED, CSIM: face metrics turned off" in printed and "LPIPS:" not in printed
+
+
+@pytest.mark.slow  # the Frechet distance of 2048-d features: ~15 s of eigendecompositions
+def test_fid_measured_when_weights_given(world, ckpt, tmp_path, monkeypatch):
+    _, fid = _weights(tmp_path)
+    monkeypatch.setenv("VFA_FID_WEIGHTS", fid[1])  # the documented environment variable
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--data", str(world), "--checkpoint", str(ckpt), "--out", str(out),
+                 "--no-progress", "--no-faces"]) == 0
     r, = json.loads((out / "evaluation.json").read_text())["rows"]
-    assert r["lpips"] > 0 and r["fid"] > 0 and r["akd"] is None
-    assert "AKD, AED, CSIM: face metrics turned off" in capsys.readouterr().out
+    assert r["fid"] > 0 and r["lpips"] is None
 
 
 def _err(capsys, argv):
@@ -158,4 +187,5 @@ def test_bad_input_one_line_exit_2(world, ckpt, tmp_path, capsys):
     assert "not a directory" in e
     e = _err(capsys, base + ["--data", str(world), "--checkpoint", str(ckpt), "--checkpoint", str(ckpt)])
     assert "same name" in e
+    assert "nothing to evaluate" in _err(capsys, base + ["--data", str(world)])
     assert not (tmp_path / "o").exists()  # nothing half-written

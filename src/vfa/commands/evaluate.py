@@ -27,11 +27,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True,
                    help="held-out data: dataset root (DESIGN layout; its --split is used), RGBD "
                         "folders or RGB videos / frame folders")
-    p.add_argument("--checkpoint", action="append", required=True, metavar="CKPT",
+    p.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
                    help="model to score (model.safetensors / its folder / trainer checkpoint); "
                         "repeat for one table row each")
     p.add_argument("--name", action="append", default=[],
                    help="row label of each --checkpoint, in order (default: its path)")
+    p.add_argument("--still", action="store_true",
+                   help="add the row 'still': the source frame itself as every reconstruction (no "
+                        "motion, the floor)")
+    p.add_argument("--size", type=int_range(8), default=None,
+                   help="frame size of the 'still' row without --checkpoint (default 128)")
     p.add_argument("--split", default="test", help="dataset-layout split (default test)")
     p.add_argument("--out", default="runs/evaluate",
                    help="folder for evaluation.md/.csv/.json (default runs/evaluate)")
@@ -70,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
     from vfa.outputs import OutputSet, check_out_dir
 
     check_out_dir(args.out)  # before any work
+    if not args.checkpoint and not args.still:
+        raise InputError("nothing to evaluate: give --checkpoint (repeatable) and/or --still")
     if args.name and len(args.name) != len(args.checkpoint):
         raise InputError(f"{len(args.name)} --name for {len(args.checkpoint)} --checkpoint")
     if bool(args.lpips_weights) != bool(args.lpips_backbone):
@@ -81,6 +88,14 @@ def run(args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         raise InputError("two rows would have the same name; give --name for each --checkpoint")
     models = {n: load_model(c) for n, c in zip(names, args.checkpoint)}
+    if args.still:
+        from vfa.evaluation.reconstruction import StillModel
+
+        if "still" in models:
+            raise InputError("--still adds a row named 'still'; give the checkpoint another --name")
+        first = next(iter(models.values()), None)
+        size = args.size or (first.config.size if first is not None else 128)
+        models["still"] = StillModel(size)
     lpips = fid = None
     if args.lpips_weights:
         from vfa.evaluation.lpips import load_lpips

@@ -65,6 +65,22 @@ class EvalOptions:
     device: str = "cpu"
 
 
+class StillModel(torch.nn.Module):
+    """The no-motion floor in the forward contract: the reconstruction is the source frame itself,
+    the flow the identity. ``StillModel(size)(source (1|B,C,S,S), driving (B,C,S,S))``."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.config = type("StillConfig", (), {"size": int(size)})()
+
+    def forward(self, source: torch.Tensor, driving: torch.Tensor) -> dict:
+        from vfa.animation.layers import identity_grid
+
+        B, _, H, W = driving.shape
+        flow = identity_grid(H, W, driving.device, driving.dtype).expand(B, -1, -1, -1)
+        return {"rgbd": source.expand_as(driving).clone(), "flow": flow}
+
+
 def find_eval_clips(data, split: str):
     """``(clips, skipped)`` of ``data`` (:func:`vfa.data.datasets.find_clips`), one-line errors for a
     missing path, a dataset layout without ``split``, or no usable clip."""
