@@ -161,6 +161,19 @@ def test_dlib_faces_on_a_real_face_and_a_shift():
     assert faces(np.zeros((128, 128, 3), np.uint8)) is None
 
 
+def test_mediapipe_landmarks_for_akd():
+    faces = M.DlibFaces(embed=False, landmarks="mediapipe")
+    img = _face_image()
+    r = faces(img)
+    assert r is not None and r.landmarks.shape == (468, 2) and r.embedding is None
+    shifted = np.zeros_like(img)
+    shifted[4:, 6:] = img[:-4, :-6]
+    s = faces(shifted)
+    assert M.keypoint_distance(s.landmarks, r.landmarks) == pytest.approx(np.hypot(6, 4), abs=1.5)
+    with pytest.raises(ValueError):
+        M.DlibFaces(landmarks="fan")
+
+
 def test_to_uint8():
     x = torch.tensor([-1.0, 0.0, 1.0, 3.0]).view(1, 1, 1, 4).expand(1, 4, 1, 4)
     got = M.to_uint8(x)

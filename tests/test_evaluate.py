@@ -69,6 +69,10 @@ def test_evaluate_cli_two_checkpoints(world, ckpt, tmp_path, capsys):
     assert "| a |" in printed and "| b |" in printed and "n/m (not measured): LPIPS" in printed
     assert "FID: no FID Inception weights given" in printed
     assert (out / "evaluation.md").read_text().strip() in printed
+    from PIL import Image
+
+    sheet = np.asarray(Image.open(out / "evaluation.png"))
+    assert sheet.shape == (4 * 64, 4 * 2 * 64, 3)  # driving + 3 rows; 4 frames of color | depth
     rows = list(csv.DictReader((out / "evaluation.csv").open()))
     assert [r["model"] for r in rows] == ["a", "b", "still"]
     assert rows[0]["lpips"] == "" and rows[0]["fid"] == ""  # not measured: no number
@@ -96,7 +100,7 @@ def test_model_agnostic_known_values(world):
 
     oracle, source = _Copy("oracle"), _Copy("source")
     rep = evaluate_models({"oracle": oracle, "source": source, "still": StillModel(64)}, world,
-                          EvalOptions(batch_size=2), progress=False)
+                          EvalOptions(batch_size=2, akd_landmarks="mediapipe"), progress=False)
     o, s, still = rep["rows"]
     for k in ("l1", "depth_l1", "l_sm", "flow_epe_px", "akd"):
         assert still[k] == s[k], k

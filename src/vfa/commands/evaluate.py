@@ -1,8 +1,9 @@
 """``vfa evaluate --data DIR --checkpoint CKPT [--checkpoint CKPT2 ...]``: same-identity
 reconstruction on held-out clips (the paper's Table 1), one table row per checkpoint.
 
-Prints the table and writes ``evaluation.md``, ``evaluation.csv`` and ``evaluation.json`` into
-``--out`` (all or nothing). See :mod:`vfa.evaluation.reconstruction` for what is measured.
+Prints the table and writes ``evaluation.md``, ``evaluation.csv``, ``evaluation.json`` and
+``evaluation.png`` (the first clip's first driving frames, then each model's reconstruction, color
+and depth) into ``--out`` (all or nothing). See :mod:`vfa.evaluation.reconstruction` for what is measured.
 LPIPS and FID need their networks' weights (nothing is downloaded): ``--lpips-weights`` (the lpips
 package's ``weights/v0.1/alex.pth`` or ``vgg.pth``) with ``--lpips-backbone`` (torchvision's
 ``alexnet-owt-7be5be79.pth`` or ``vgg16-397923af.pth``), ``--fid-weights`` (pytorch-fid's
@@ -20,7 +21,7 @@ from vfa.commands._args import int_range
 
 HELP = "score checkpoints on held-out clips: same-identity reconstruction (L1, LPIPS, AKD, AED, CSIM, depth, FID)"
 
-OUTPUT_NAMES = ("evaluation.md", "evaluation.csv", "evaluation.json")
+OUTPUT_NAMES = ("evaluation.md", "evaluation.csv", "evaluation.json", "evaluation.png")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fid-weights", default=os.environ.get("VFA_FID_WEIGHTS"),
                    help="pytorch-fid's pt_inception-2015-12-05 weights; env VFA_FID_WEIGHTS")
     p.add_argument("--no-faces", action="store_true", help="skip AKD/AED/CSIM (dlib)")
+    p.add_argument("--akd-landmarks", choices=["dlib", "mediapipe"], default="dlib",
+                   help="landmarks of AKD: dlib's 68 points (default; FAN's layout, as the paper) "
+                        "or MediaPipe FaceMesh's 468")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -108,15 +112,23 @@ def run(args: argparse.Namespace) -> int:
     opts = EvalOptions(split=args.split, max_clips=args.max_clips, max_frames=args.max_frames,
                        frame_step=args.frame_step, batch_size=args.batch_size,
                        depth_scale=args.depth_scale, faces=not args.no_faces,
+                       akd_landmarks=args.akd_landmarks,
                        device=args.device or "cpu")
+    preview: dict = {}
     report = evaluate_models(models, args.data, opts, lpips=lpips, fid=fid,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, preview=preview)
     report["checkpoints"] = dict(zip(names, map(str, args.checkpoint)))
     text = table(report)
     with OutputSet(args.out, OUTPUT_NAMES) as o:
         (o.dir / "evaluation.md").write_text(text + "\n")
         (o.dir / "evaluation.csv").write_text(csv_text(report))
         (o.dir / "evaluation.json").write_text(json.dumps(report, indent=1))
+        if preview:
+            from PIL import Image
+
+            from vfa.evaluation.reconstruction import preview_image
+
+            Image.fromarray(preview_image(preview)).save(o.dir / "evaluation.png")
         o.commit()
     print(text)
     print(f"\nwritten: {', '.join(str(Path(args.out) / n) for n in OUTPUT_NAMES)}")

@@ -16,7 +16,8 @@ reconstructed frame ``D^``, ``target`` the driving frame ``D``. Every per-frame 
 - :func:`keypoint_distance` (AKD), :func:`identity_distance` (AED), :func:`identity_cosine` (CSIM)
   on landmarks / embeddings from :class:`DlibFaces`: dlib's 68-point shape predictor (the 68-point
   layout of Bulat and Tzimiropoulos' FAN, which the paper used) and dlib's 128-d ResNet face
-  embedding (the paper used ArcFace), both shipped offline in ``face_recognition_models``. Numbers
+  embedding (the paper used ArcFace), both shipped offline in ``face_recognition_models`` (AKD can
+  use MediaPipe's 468 FaceMesh points instead). Numbers
   from these networks are not comparable with the paper's digit for digit.
 - :func:`frechet_distance`, :class:`FeatureMoments`: FID between two sets of features
   (the InceptionV3 features of :mod:`vfa.evaluation.fid`).
@@ -110,7 +111,8 @@ def identity_cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 
 class FaceResult:
-    """One face: ``landmarks (68,2)`` float64 pixels (x, y) and ``embedding (128,)`` float64."""
+    """One face: ``landmarks (K,2)`` float64 pixels (x, y) (K = 68 dlib, 468 MediaPipe) and
+    ``embedding (128,)`` float64 or None."""
 
     __slots__ = ("landmarks", "embedding")
 
@@ -135,12 +137,18 @@ class DlibFaces:
     ``DlibFaces()(image (H,W,3) uint8) -> FaceResult | None`` (None: no face found). The largest
     detection is used; the detector tries the image as it is, then upsampled 2x (dlib's
     ``upsample_num_times=1``: small face crops). ``embed=False`` skips the embedding (AKD only).
+    ``landmarks="mediapipe"``: the landmarks are MediaPipe FaceMesh's 468 points instead
+    (:func:`vfa.data.preprocess.detect_face_landmarks`); a face then counts as found only when both
+    MediaPipe and dlib's detector find it (the embedding still comes from dlib).
     """
 
-    def __init__(self, embed: bool = True):
+    def __init__(self, embed: bool = True, landmarks: str = "dlib"):
         import dlib
 
+        if landmarks not in ("dlib", "mediapipe"):
+            raise ValueError(f"landmarks should be 'dlib' or 'mediapipe', got {landmarks!r}")
         models = _face_models_dir()
+        self.landmarks = landmarks
         self._detector = dlib.get_frontal_face_detector()
         self._shape = dlib.shape_predictor(str(models / "shape_predictor_68_face_landmarks.dat"))
         self._embed = (dlib.face_recognition_model_v1(str(models / "dlib_face_recognition_resnet_model_v1.dat"))
@@ -161,7 +169,14 @@ class DlibFaces:
         if rect is None:
             return None
         shape = self._shape(img, rect)
-        lm = np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float64)
+        if self.landmarks == "mediapipe":
+            from vfa.data.preprocess import detect_face_landmarks
+
+            lm = detect_face_landmarks(img)
+            if lm is None:
+                return None
+        else:
+            lm = np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float64)
         emb = None
         if self._embed is not None:
             emb = np.asarray(self._embed.compute_face_descriptor(img, shape), dtype=np.float64)

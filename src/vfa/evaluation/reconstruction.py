@@ -53,7 +53,8 @@ LABELS = {"l1": "L1", "lpips": "LPIPS", "akd": "AKD", "aed": "AED", "csim": "CSI
 class EvalOptions:
     """What to evaluate. ``split``: the dataset layout's split (other data formats have none);
     ``max_clips`` / ``max_frames``: caps (clips in sorted order; driving frames per clip);
-    ``faces``: AKD/AED/CSIM with dlib (off: reported as not measured)."""
+    ``faces``: AKD/AED/CSIM with dlib (off: reported as not measured); ``akd_landmarks``:
+    ``"dlib"`` (68 points) or ``"mediapipe"`` (468 FaceMesh points) for AKD."""
 
     split: str = "test"
     max_clips: int | None = None
@@ -62,6 +63,7 @@ class EvalOptions:
     batch_size: int = 8
     depth_scale: float = 1000.0
     faces: bool = True
+    akd_landmarks: str = "dlib"
     device: str = "cpu"
 
 
@@ -171,11 +173,13 @@ def _flow_sums(flow: torch.Tensor, gt: np.ndarray, valid: np.ndarray) -> tuple[f
 
 
 def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips=None, fid=None,
-                    progress: bool = True, log=None) -> dict:
+                    progress: bool = True, log=None, preview: dict | None = None) -> dict:
     """Score every model of ``models`` (``{name: nn.Module}``, each with ``config.size``) on the
     clips of ``data``; returns the report (``rows``: one per model, in order; ``clips``;
     ``skipped``; ``not_measured``; ``options``). ``lpips``: an :class:`~vfa.evaluation.lpips.LPIPS`
-    or None; ``fid``: a :class:`~vfa.evaluation.fid.FIDInception` or None."""
+    or None; ``fid``: a :class:`~vfa.evaluation.fid.FIDInception` or None. ``preview``: a dict
+    that receives, for the first batch of the first clip, ``"driving"`` and each model's name ->
+    ``(B,4,S,S)`` tensors on the CPU (for :func:`preview_image`)."""
     from tqdm import tqdm
 
     from vfa.data.datasets import read_clip_frames
@@ -191,7 +195,7 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
     if opts.max_clips:
         clips = clips[: opts.max_clips]
     device = torch.device(opts.device)
-    faces = M.DlibFaces() if opts.faces else None
+    faces = M.DlibFaces(landmarks=opts.akd_landmarks) if opts.faces else None
     if lpips is not None:
         lpips = lpips.to(device)
     if fid is not None:
@@ -241,10 +245,16 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
                     gt = [flows(0, j) for j in chunk] if flows is not None else None
                     if fid is not None:
                         real_fid[size].add(fid(driving[:, :3]))
+                    if preview is not None and not preview:
+                        preview["driving"] = driving.cpu()
+                        preview["_take"] = set(names)
                     for name in names:
                         s = scores[name]
                         out = models[name](source, driving)
                         pred = out["rgbd"].to(driving.dtype)
+                        if preview is not None and name in preview.get("_take", ()):
+                            preview[name] = pred.detach().cpu()
+                            preview["_take"].discard(name)
                         vals = {"l1": M.rgb_l1(pred, driving)}
                         if lpips is not None:
                             vals["lpips"] = lpips(pred[:, :3].clamp(-1, 1), driving[:, :3])
@@ -325,10 +335,29 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
     return {"data": str(data), "options": asdict(opts), "rows": rows, "clips": clip_info,
             "skipped": [{"files": f, "reason": r} for f, r in skipped + bad_clips],
             "not_measured": not_measured,
-            "networks": {"faces": "dlib 68-point shape predictor + dlib ResNet 128-d face embedding "
-                                  "(face_recognition_models); the paper used FAN and ArcFace",
+            "networks": {"faces": ("dlib 68-point shape predictor" if opts.akd_landmarks == "dlib"
+                                   else "MediaPipe FaceMesh 468 points") +
+                                  " + dlib ResNet 128-d face embedding (face_recognition_models); "
+                                  "the paper used FAN and ArcFace",
                          "lpips": getattr(lpips, "backbone", None),
                          "fid": "InceptionV3 pool3 (pytorch-fid layout), image FID" if fid is not None else None}}
+
+
+def preview_image(preview: dict, frames: int = 4) -> np.ndarray:
+    """A contact sheet ``(H,W,3) uint8``: one row per entry of ``preview`` (driving first, then each
+    model), each row ``frames`` frames of color beside their depth (gray, near = bright)."""
+    from vfa.evaluation.metrics import to_uint8
+
+    rows = []
+    for name, x in preview.items():
+        if name.startswith("_"):
+            continue
+        x = x[:frames].float().clamp(-1, 1)
+        rgb = to_uint8(x)
+        d = ((x[:, 3] + 1) * 127.5).round().to(torch.uint8).numpy()
+        cells = [np.concatenate([c, np.repeat(g[..., None], 3, -1)], 1) for c, g in zip(rgb, d)]
+        rows.append(np.concatenate(cells, 1))
+    return np.concatenate(rows, 0)
 
 
 _FORMATS = {"l1": "{:.2f}", "lpips": "{:.3f}", "akd": "{:.3f}", "aed": "{:.3f}", "csim": "{:.3f}",
