@@ -193,3 +193,48 @@ def test_bad_input_one_line_exit_2(world, ckpt, tmp_path, capsys):
     assert "same name" in e
     assert "nothing to evaluate" in _err(capsys, base + ["--data", str(world)])
     assert not (tmp_path / "o").exists()  # nothing half-written
+
+
+def test_rgbd_folder_and_rgb_video(world, ckpt, tmp_path):
+    """The other readers: an RGBD image folder (face found and cropped as for training) and a plain
+    RGB video (no depth: the depth columns are not measured, with the reason)."""
+    import av
+    import cv2
+
+    from vfa.data import layout
+    from vfa.evaluation.reconstruction import EvalOptions, evaluate_models
+    from vfa.training.trainer import load_model_weights
+
+    ref, = layout.list_clips(world, "test")
+    frames = layout.read_frames(ref, range(6))
+    folder = tmp_path / "rgbd" / "clip"
+    (folder / "color").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    for i, f in enumerate(frames):  # 4x up: MediaPipe finds the face, as in a wide capture
+        c = cv2.resize(f.color, (256, 256), interpolation=cv2.INTER_CUBIC)
+        d = cv2.resize(np.round(f.depth * 1000).astype(np.uint16), (256, 256), interpolation=cv2.INTER_NEAREST)
+        cv2.imwrite(str(folder / "color" / f"{i:05d}.png"), c[..., ::-1])
+        cv2.imwrite(str(folder / "depth" / f"{i:05d}.png"), d)
+    video = tmp_path / "rgb" / "clip.mp4"
+    video.parent.mkdir()
+    with av.open(str(video), "w") as c:
+        s = c.add_stream("libx264", rate=3, options={"crf": "10"})
+        s.width = s.height = 256
+        s.pix_fmt = "yuv444p"
+        for f in frames:
+            img = cv2.resize(f.color, (256, 256), interpolation=cv2.INTER_CUBIC)
+            for pkt in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    model = {"m": load_model_weights(ckpt)}
+    rep = evaluate_models(model, tmp_path / "rgbd", EvalOptions(faces=False), progress=False)
+    r, = rep["rows"]
+    assert rep["clips"][0]["kind"] == "rgbd" and r["frames"] == 5 and r["depth_frames"] == 5
+    assert r["l1"] > 0 and r["depth_l1"] > 0 and r["flow_epe_px"] is None
+    assert "flow_epe_px" in rep["not_measured"]
+    rep = evaluate_models(model, video, EvalOptions(faces=False), progress=False)
+    r, = rep["rows"]
+    assert rep["clips"][0]["kind"] == "video" and r["frames"] == 5 and r["depth_frames"] == 0
+    assert r["l1"] > 0 and r["depth_l1"] is None
+    assert rep["not_measured"]["depth_l1"] == "no clip with depth"

@@ -208,6 +208,9 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
         sizes.setdefault(size, []).append(name)
         model.to(device).eval()
     scores = {name: _Scores(2048 if fid is not None else None) for name in models}
+    # a model keeps the dtype of its saved weights: feed it that
+    dtypes = {name: next((p.dtype for p in m.parameters() if p.is_floating_point()), torch.float32)
+              for name, m in models.items()}
     real_fid = {size: FeatureMoments(2048) for size in sizes} if fid is not None else {}
 
     def driving_indices(n: int) -> list[int]:
@@ -250,7 +253,8 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
                         preview["_take"] = set(names)
                     for name in names:
                         s = scores[name]
-                        out = models[name](source, driving)
+                        dt = dtypes[name]
+                        out = models[name](source.to(dt), driving.to(dt))
                         pred = out["rgbd"].to(driving.dtype)
                         if preview is not None and name in preview.get("_take", ()):
                             preview[name] = pred.detach().cpu()
