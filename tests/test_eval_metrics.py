@@ -136,6 +136,32 @@ def test_feature_moments_match_numpy_and_fid_of_samples():
         M.FeatureMoments(5).cov()
 
 
+def test_frechet_in_sample_space_equals_the_covariance_formula():
+    from scipy import linalg
+
+    rng = np.random.default_rng(3)
+    for n1, n2, C in ((4, 7, 10), (12, 9, 5), (30, 30, 30)):
+        x = rng.normal(size=(n1, C)) * rng.uniform(0.5, 2, C)
+        y = rng.normal(size=(n2, C)) + 0.5
+        s1, s2 = np.cov(x, rowvar=False), np.cov(y, rowvar=False)
+        d = x.mean(0) - y.mean(0)
+        ref = d @ d + np.trace(s1 + s2) - 2 * np.trace(np.real(linalg.sqrtm(s1 @ s2)))
+        assert M.frechet_distance_samples(x, y) == pytest.approx(ref, rel=1e-6, abs=1e-8)
+        assert M.frechet_distance(x.mean(0), s1, y.mean(0), s2) == pytest.approx(ref, rel=1e-6, abs=1e-8)
+        a, b = M.FeatureMoments(C), M.FeatureMoments(C)
+        a.add(x[:2])
+        a.add(x[2:])
+        b.add(y)
+        assert a.fid(b) == pytest.approx(ref, rel=1e-6, abs=1e-8)
+    # past C vectors the rows are dropped and the covariance formula takes over, same number
+    x, y = rng.normal(size=(8, 3)), rng.normal(size=(9, 3)) * 2
+    a, b = M.FeatureMoments(3), M.FeatureMoments(3)
+    a.add(x)
+    b.add(y)
+    assert a._rows is None and b._rows is None
+    assert a.fid(b) == pytest.approx(M.frechet_distance_samples(x, y), rel=1e-9)
+
+
 def _face_image():
     from skimage import data
 

@@ -149,7 +149,6 @@ def test_lpips_measured_when_weights_given(world, ckpt, tmp_path, capsys):
     assert "AKD, AED, CSIM: face metrics turned off" in printed and "LPIPS:" not in printed
 
 
-@pytest.mark.slow  # the Frechet distance of 2048-d features: ~15 s of eigendecompositions
 def test_fid_measured_when_weights_given(world, ckpt, tmp_path, monkeypatch):
     _, fid = _weights(tmp_path)
     monkeypatch.setenv("VFA_FID_WEIGHTS", fid[1])  # the documented environment variable

@@ -19,7 +19,8 @@ reconstructed frame ``D^``, ``target`` the driving frame ``D``. Every per-frame 
   embedding (the paper used ArcFace), both shipped offline in ``face_recognition_models`` (AKD can
   use MediaPipe's 468 FaceMesh points instead). Numbers
   from these networks are not comparable with the paper's digit for digit.
-- :func:`frechet_distance`, :class:`FeatureMoments`: FID between two sets of features
+- :func:`frechet_distance`, :func:`frechet_distance_samples`, :class:`FeatureMoments`: FID between
+  two sets of features
   (the InceptionV3 features of :mod:`vfa.evaluation.fid`).
 
 LPIPS lives in :mod:`vfa.evaluation.lpips` (it needs its network's weights).
@@ -36,7 +37,7 @@ from torch import Tensor
 
 __all__ = ["rgb_l1", "depth_l1", "depth_l1_mm", "smooth_metric", "to_uint8", "keypoint_distance",
            "identity_distance", "identity_cosine", "DlibFaces", "FaceResult", "frechet_distance",
-           "FeatureMoments"]
+           "FeatureMoments", "frechet_distance_samples"]
 
 
 def _check_pair(pred: Tensor, target: Tensor, channels: int) -> None:
@@ -190,7 +191,9 @@ def frechet_distance(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma
     ``tr(sqrtm(sigma1 sigma2))`` is computed as ``sum sqrt(eig(A sigma2 A))`` with ``A =
     sigma1^(1/2)`` (symmetric eigendecompositions, eigenvalues below 0 from rounding set to 0): the
     same number as pytorch-fid's ``scipy.linalg.sqrtm`` (whose imaginary part it drops), about 3x
-    faster at ``C = 2048`` (13 s against 40 s on one core) and defined for singular covariances."""
+    faster at ``C = 2048`` (13 s against 40 s on one core) and defined for singular covariances.
+    With the samples at hand and fewer of them than ``C``, :func:`frechet_distance_samples` is exact
+    and far cheaper."""
     mu1, mu2 = np.atleast_1d(np.asarray(mu1, np.float64)), np.atleast_1d(np.asarray(mu2, np.float64))
     s1, s2 = np.atleast_2d(np.asarray(sigma1, np.float64)), np.atleast_2d(np.asarray(sigma2, np.float64))
     if mu1.shape != mu2.shape or s1.shape != s2.shape or s1.shape != mu1.shape * 2:
@@ -209,7 +212,9 @@ class FeatureMoments:
     """Running mean and covariance of feature vectors (float64 sums: memory ``C^2``, not ``N C``).
 
     ``add(x (B,C))`` any number of times; ``mean() (C,)`` and ``cov() (C,C)`` (unbiased, as
-    ``np.cov(rowvar=False)``); ``n`` the count.
+    ``np.cov(rowvar=False)``); ``n`` the count. While there are no more vectors than dimensions the
+    vectors themselves are kept too, and :meth:`fid` between two such sets takes the exact shortcut
+    of :func:`frechet_distance_samples` (an ``N x N`` SVD instead of ``C x C`` eigenproblems).
     """
 
     def __init__(self, dim: int):
@@ -217,6 +222,7 @@ class FeatureMoments:
         self.n = 0
         self._s = np.zeros(self.dim)
         self._ss = np.zeros((self.dim, self.dim))
+        self._rows: list[np.ndarray] | None = []
 
     def add(self, x) -> None:
         x = np.asarray(x.detach().cpu() if isinstance(x, Tensor) else x, dtype=np.float64)
@@ -225,6 +231,10 @@ class FeatureMoments:
         self.n += len(x)
         self._s += x.sum(0)
         self._ss += x.T @ x
+        if self._rows is not None:
+            self._rows.append(x.copy())
+            if self.n > self.dim:
+                self._rows = None
 
     def mean(self) -> np.ndarray:
         return self._s / max(self.n, 1)
@@ -237,4 +247,23 @@ class FeatureMoments:
 
     def fid(self, other: "FeatureMoments") -> float:
         """:func:`frechet_distance` between this set and ``other``."""
+        if self._rows is not None and other._rows is not None and self.n >= 2 and other.n >= 2:
+            return frechet_distance_samples(np.concatenate(self._rows), np.concatenate(other._rows))
         return frechet_distance(self.mean(), self.cov(), other.mean(), other.cov())
+
+
+def frechet_distance_samples(x: np.ndarray, y: np.ndarray) -> float:
+    """:func:`frechet_distance` of the sample means and unbiased covariances of ``x (N1,C)`` and
+    ``y (N2,C)``, exactly, in the samples' space: with ``A = (x - mean x) / sqrt(N1 - 1)`` and
+    ``B`` likewise, ``sigma1 = A^T A``, ``sigma2 = B^T B`` and ``tr sqrtm(sigma1 sigma2)`` is the sum
+    of the singular values of ``A B^T`` (the non-zero eigenvalues of ``A^T A B^T B`` are those of
+    ``(A B^T)(A B^T)^T``). Cheap when ``N1, N2`` are small against ``C``."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1] or len(x) < 2 or len(y) < 2:
+        raise ValueError(f"expected two (N>=2, C) sample arrays, got {x.shape} and {y.shape}")
+    mx, my = x.mean(0), y.mean(0)
+    A = (x - mx) / np.sqrt(len(x) - 1)
+    B = (y - my) / np.sqrt(len(y) - 1)
+    tr_covmean = float(np.linalg.svd(A @ B.T, compute_uv=False).sum())
+    d = mx - my
+    return float(d @ d + (A * A).sum() + (B * B).sum() - 2 * tr_covmean)
