@@ -17,7 +17,7 @@ import argparse
 import os
 from pathlib import Path
 
-from vfa.commands._args import int_range
+from vfa.commands._args import float_range, int_range
 
 HELP = "score checkpoints on held-out clips: same-identity reconstruction (L1, LPIPS, AKD, AED, CSIM, depth, FID)"
 
@@ -40,14 +40,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frame size of the 'still' row without --checkpoint (default 128)")
     p.add_argument("--split", default="test", help="dataset-layout split (default test)")
     p.add_argument("--out", default="runs/evaluate",
-                   help="folder for evaluation.md/.csv/.json (default runs/evaluate)")
+                   help="folder for evaluation.md/.csv/.json/.png (default runs/evaluate)")
     p.add_argument("--max-clips", type=int_range(1), help="evaluate the first N clips only")
     p.add_argument("--max-frames", type=int_range(1),
                    help="driving frames per clip at most (after the source frame 0)")
     p.add_argument("--frame-step", type=int_range(1), default=1,
                    help="use every N-th driving frame (default 1)")
     p.add_argument("--batch-size", type=int_range(1), default=8, help="driving frames per forward")
-    p.add_argument("--depth-scale", type=float, default=1000.0,
+    p.add_argument("--depth-scale", type=float_range(1e-6, 1e9), default=1000.0,
                    help="RGBD folders: depth PNG units per metre (1000 = mm, TUM: 5000)")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cpu)")
     p.add_argument("--lpips-weights", default=os.environ.get("VFA_LPIPS_WEIGHTS"),

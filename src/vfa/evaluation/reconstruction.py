@@ -321,6 +321,7 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
         for k in PAPER_COLUMNS + ("depth_l1_mm",):
             row[k] = None if k in not_measured else s.mean(k)
         row["fid"] = None
+        row["fid_frames"] = s.fid.n if s.fid is not None else 0
         if s.fid is not None:
             size = getattr(models[name].config, "size")
             if s.fid.n >= 2 and real_fid[size].n >= 2:
