@@ -196,3 +196,25 @@ def test_fid_features_and_identical_sets(tmp_path):
     c = FeatureMoments(2048)
     c.add(m(-x))
     assert a.fid(c) > 1e-3
+
+
+def test_the_lpips_packages_own_linear_layers_load(tmp_path):
+    """The real v0.1 files the ``lpips`` package ships (legacy pickles saved on CUDA) load weights-only,
+    bit for bit; skipped where the package is not installed (it pulls torchvision, so it is not a
+    dependency). Found without importing it."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("lpips")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("the lpips package is not installed")
+    wdir = Path(spec.submodule_search_locations[0]) / "weights" / "v0.1"
+    from vfa.safeload import load_torch_file
+
+    torch.save(_alex_state(), tmp_path / "alex_bb.pth")
+    m = load_lpips(wdir / "alex.pth", tmp_path / "alex_bb.pth")
+    for k, t in load_torch_file(wdir / "alex.pth").items():
+        assert torch.equal(m.state_dict()[k], t), k
+    vgg = load_torch_file(wdir / "vgg.pth")
+    own = LPIPS("vgg16").state_dict()
+    assert {k: tuple(t.shape) for k, t in vgg.items()} == {k: tuple(own[k].shape) for k in vgg}
