@@ -239,6 +239,24 @@ def read_clip_frames(clip: Clip, indices):
     return [(_read_image_rgb(clip.color_files[i]), None) for i in indices]
 
 
+def clip_preprocessor(clip: Clip, size: int, crop_face: bool | None = None,
+                      remove_bg: bool | None = None) -> ClipPreprocessor:
+    """``clip``'s preprocessing (:meth:`ClipPreprocessor.for_clip`, the rule ``vfa animate``
+    follows too), fitted on its frame 0; a layout clip with its depth map needs no fit."""
+    meta = None
+    if clip.kind == "layout":
+        from vfa.data import layout
+
+        meta = layout.read_meta(clip.ref)
+    prep = ClipPreprocessor.for_clip(size, meta, has_depth=clip.has_depth, crop_face=crop_face,
+                                     remove_bg=remove_bg)
+    if clip.kind == "layout" and not prep.crop_face and not prep.remove_bg and prep.depth_norm is not None:
+        prep.fitted = True  # nothing to look at: crops already, map stored in the meta
+        return prep
+    (color, depth), = read_clip_frames(clip, [0])
+    return prep.fit(color, depth)
+
+
 # --------------------------------------------------------------------------------------------
 # augmentation
 
@@ -352,18 +370,7 @@ class PairDataset(torch.utils.data.Dataset):
         self._bad: set[int] = set()
 
     def _fit(self, c: Clip) -> ClipPreprocessor:
-        meta = None
-        if c.kind == "layout":
-            from vfa.data import layout
-
-            meta = layout.read_meta(c.ref)
-        prep = ClipPreprocessor.for_clip(self.size, meta, has_depth=c.kind in ("layout", "rgbd"),
-                                         crop_face=self.crop_face, remove_bg=self.remove_background)
-        if c.kind == "layout" and not prep.crop_face and not prep.remove_bg and prep.depth_norm is not None:
-            prep.fitted = True  # nothing to look at: crops already, map stored in the meta
-            return prep
-        (color, depth), = read_clip_frames(c, [0])
-        return prep.fit(color, depth)
+        return clip_preprocessor(c, self.size, self.crop_face, self.remove_background)
 
     def __len__(self) -> int:
         return len(self.clips) * self.pairs_per_clip
