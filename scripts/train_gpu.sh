@@ -5,13 +5,17 @@
 #
 #   scripts/train_gpu.sh OUT [PHOTOS_DIR]           # the real run (about 8 min of GPU training)
 #   DRY_RUN=1 scripts/train_gpu.sh OUT [PHOTOS_DIR] # the same steps on CPU with a tiny config
+#   VIDEOS=DIR scripts/train_gpu.sh OUT             # also real videos as training clips (vfa prepare)
 #
 # OUT/world      the synthetic world (vfa synth --photos PHOTOS_DIR --randomize, split by person)
+# OUT/real       with VIDEOS: its videos as clips (depth estimated), one process per core;
+#                VIDEOS_EXCLUDE: a grep -E pattern of videos to leave out (held-out people)
 # OUT/runs       the two training runs (TensorBoard, checkpoints, log.jsonl)
 # OUT/model      the final checkpoint (model.safetensors + config), what vfa animate --checkpoint takes
 # OUT/summary.txt  the commands run and their timings
 #
-# Knobs (environment): PEOPLE, CLIPS, FRAMES, GEN_MINUTES, FLOW_MINUTES, BATCH, INIT.
+# Knobs (environment): PEOPLE, CLIPS, FRAMES, GEN_MINUTES, FLOW_MINUTES, BATCH, INIT, VIDEOS,
+# VIDEOS_EXCLUDE, REAL_FRAMES.
 set -euo pipefail
 
 OUT=${1:?usage: scripts/train_gpu.sh OUT [PHOTOS_DIR]}
@@ -22,11 +26,12 @@ INIT=${INIT:-$(python -c 'from vfa.pipeline import bundled_checkpoint; print(bun
 if [ -n "${DRY_RUN:-}" ]; then
   PEOPLE=${PEOPLE:-4}; CLIPS=${CLIPS:-1}; FRAMES=${FRAMES:-6}; SIZE=64; MODEL=tiny-64; INIT=""
   GEN_MINUTES=${GEN_MINUTES:-0.2}; FLOW_MINUTES=${FLOW_MINUTES:-0.1}; BATCH=${BATCH:-2}
-  DEVICE=cpu; PRECISION=fp32; STEPS=20; WORKERS=0; VERTICES=2000
+  DEVICE=cpu; PRECISION=fp32; STEPS=20; WORKERS=0; VERTICES=2000; REAL_FRAMES=${REAL_FRAMES:-4}; MAX_VIDEOS=2
 else
   PEOPLE=${PEOPLE:-400}; CLIPS=${CLIPS:-3}; FRAMES=${FRAMES:-48}; SIZE=128; MODEL=small-128
   GEN_MINUTES=${GEN_MINUTES:-6}; FLOW_MINUTES=${FLOW_MINUTES:-2}; BATCH=${BATCH:-32}
   DEVICE=cuda; PRECISION=bf16; STEPS=100000; WORKERS=$(( NPROC > 8 ? 8 : NPROC )); VERTICES=10000
+  REAL_FRAMES=${REAL_FRAMES:-150}; MAX_VIDEOS=100000
 fi
 mkdir -p "$OUT"
 log() { echo "$*" | tee -a "$OUT/summary.txt"; }
@@ -45,8 +50,23 @@ done
 for p in "${pids[@]}"; do wait "$p"; done
 log "world: ${synth[*]} (x$NPROC shards): $(( $(date +%s) - t0 )) s"
 
+# 1b. real videos (optional) as training clips, one vfa prepare per core; a capture that fails is
+#     named in prepare.log and left out
+DATA=("$OUT/world")
+if [ -n "${VIDEOS:-}" ]; then
+  t0=$(date +%s)
+  find "$VIDEOS" -maxdepth 1 -type f \( -iname '*.mp4' -o -iname '*.mov' -o -iname '*.avi' -o -iname '*.webm' \) \
+    | grep -v -i -E "${VIDEOS_EXCLUDE:-^$}" | sort | head -n "$MAX_VIDEOS" > "$OUT/videos.txt"
+  xargs -a "$OUT/videos.txt" -d '\n' -P "$NPROC" -I{} env OMP_NUM_THREADS=1 \
+    vfa prepare {} --out "$OUT/real" --size "$SIZE" --stride 2 --max-frames "$REAL_FRAMES" \
+    >> "$OUT/prepare.log" 2>&1 || true
+  n_real=$(find "$OUT/real" -path '*/meta/*.json' 2>/dev/null | wc -l)
+  log "real: $n_real of $(wc -l < "$OUT/videos.txt") videos from $VIDEOS prepared: $(( $(date +%s) - t0 )) s"
+  [ "$n_real" -gt 0 ] && DATA+=("$OUT/real")
+fi
+
 # 2. the generator, flow-supervised and depth-weighted, within its budget
-common=(--data "$OUT/world" --out "$OUT/runs" --model "$MODEL" --batch-size "$BATCH"
+common=(--data "${DATA[@]}" --out "$OUT/runs" --model "$MODEL" --batch-size "$BATCH"
         --precision "$PRECISION" --device "$DEVICE" --workers "$WORKERS" --steps "$STEPS"
         --set lambda_flow=10 --set ckpt_every=500)
 t0=$(date +%s)
