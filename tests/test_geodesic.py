@@ -143,25 +143,47 @@ def brute_knn(s, tri, bary, k):
 def test_knn_matches_brute_force_dijkstra():
     V, F = sphere_mesh(subdiv=4)
     rng = np.random.default_rng(5)
-    # sources on a cap only: vertices far from it exercise the far-field completion
+    # sources on a cap only: the far side of the sphere is far from every source
     cap = np.nonzero(V[F].mean(1)[:, 2] > 0.3)[0]
     tri = rng.choice(cap, 60, replace=False)
     bary = rng.dirichlet([1, 1, 1], 60)
     s = GeodesicSolver(V, F)
-    res = s.knn(tri, bary, k=10, chunk=7)
+    res = s.knn(tri, bary, k=10)
     ref_i, ref_d = brute_knn(s, tri, bary, 10)
-    near = np.isfinite(res.dist).all(1) & (ref_d[:, -1] <= s.last_limit)
-    assert near.mean() > 0.3
-    # within the Dijkstra radius: identical to the brute force on the same graph
-    assert np.allclose(res.dist[near], ref_d[near])
-    assert np.mean(np.sort(res.index[near], 1) == np.sort(ref_i[near], 1)) > 0.99
-    # beyond it: upper bounds, close to the true k-nearest distances
-    far = ~near
-    assert np.all(res.dist[far] >= ref_d[far] - 1e-9)
-    assert np.median(res.dist[far] / ref_d[far]) < 1.05
-    # rows sorted, indices valid
+    # everywhere, near the sources and on the far side: the brute force on the same graph
+    assert np.allclose(res.dist, ref_d, rtol=1e-12, atol=0)
+    assert np.mean(res.index == ref_i) > 0.999  # (exact ties may swap)
     assert np.all(np.diff(res.dist, axis=1) >= 0)
     assert res.index.min() >= 0 and res.index.max() < 60
+
+
+def test_knn_pairs_against_potpourri3d_exact_geodesics():
+    """The pairs the weights use (each vertex's 10 nearest sources) against exact polyhedral
+    geodesics (potpourri3d's edge-flip solver) on a bumpy, irregular mesh; sources at vertices."""
+    pp3d = pytest.importorskip("potpourri3d")
+    V, F = sphere_mesh(subdiv=3, jitter=0.25, seed=7)
+    V = V * (1 + 0.08 * np.sin(3 * V[:, :1]) * np.cos(2 * V[:, 1:2]))
+    rng = np.random.default_rng(8)
+    src = rng.choice(np.nonzero(V[:, 2] > 0.2)[0], 40, replace=False)  # a "face": one side
+    tri = np.array([np.nonzero((F == v).any(1))[0][0] for v in src])
+    bary = (F[tri] == src[:, None]).astype(float)
+    res = GeodesicSolver(V, F).knn(tri, bary, k=10)
+    ef = pp3d.EdgeFlipGeodesicSolver(V, F)
+    rel = []
+    for v in rng.choice(len(V), 60, replace=False):  # near the sources and on the far side
+        for j in range(10):
+            s_v = int(src[res.index[v, j]])
+            if s_v == v:
+                continue
+            path = ef.find_geodesic_path(int(v), s_v)
+            ex = np.linalg.norm(np.diff(path, axis=0), axis=1).sum()
+            rel.append((res.dist[v, j] - ex) / ex)
+    rel = np.array(rel)
+    assert len(rel) > 500
+    assert np.median(rel) < 0.015
+    assert np.percentile(rel, 95) < 0.05
+    # edge-flip paths are locally shortest, so a few may be longer than the graph's global ones
+    assert np.mean(rel >= -1e-6) > 0.9
 
 
 def test_slit_separates_lips_euclidean_does_not():

@@ -19,14 +19,12 @@ Method (chosen by measurement, see ``benchmarks/bench_retarget.py``):
   On a perfectly regular mesh 3-strips add nothing (their segment runs through a vertex), hence 4.
 * Sources are surface points (triangle + barycentrics), joined to their triangle's corners and,
   unfolded, to the far corners of the three adjacent triangles by straight surface segments.
-* One C Dijkstra (``scipy.sparse.csgraph``) per source, truncated at a radius ``limit`` that
-  covers the ``k`` nearest sources of the vertices among the controllers; sources are processed
-  in chunks (memory ``chunk x V``), the reached (vertex, source, distance) triples are sorted
-  once and the ``k`` best kept per vertex. The radius is doubled until every connected
-  component holding sources has at least one vertex with all the sources it can have.
-* Vertices with fewer than ``k`` sources inside the radius (the back of a head, far from every
-  landmark) take the missing ones through their nearest fully-labelled vertex ``u``:
-  ``d(v, s) ~= d(v, u) + d(u, s)`` (an upper bound, exact when the path passes through ``u``).
+* One ``k``-label Dijkstra (``vfa.geometry._knn_labels``, compiled with numba) from all sources
+  at once: every vertex keeps the ``k`` best labels (source, distance) it has been offered and
+  passes on only those, which is exact on the graph (a source among the ``k`` nearest of ``v`` is
+  among the ``k`` nearest of every vertex on its shortest path to ``v``). The cost is that of about
+  ``k`` single-source Dijkstras over the whole mesh, whatever the number of sources, and no vertex
+  is far from the sources any more: the back of a head gets its exact graph distances too.
 * Components (separate eyeballs, teeth, ...) that hold no source are bound to the ``k`` nearest
   sources by Euclidean distance (``KNNResult.euclidean_fallback``): they have no surface path to any
   controller, and Euclidean proximity makes an eyeball follow its eyelids and teeth the lips.
@@ -306,10 +304,11 @@ class GeodesicSolver:
         lo, hi, w, self._layout = build_surface_graph(V, F, strips)
         # dedupe (min length per vertex pair); csgraph treats 0 as "no edge": floor tiny lengths
         key = lo * self.n + hi
-        order = np.lexsort((w, key))
-        key, w = key[order], w[order]
-        first = np.r_[True, key[1:] != key[:-1]]
-        key, w = key[first], np.maximum(w[first], 1e-12 * max(self._scale(), 1e-300))
+        order = np.argsort(key)
+        key = key[order]
+        first = np.nonzero(np.r_[True, key[1:] != key[:-1]])[0]
+        w = np.minimum.reduceat(w[order], first) if len(first) else w[:0]
+        key, w = key[first], np.maximum(w, 1e-12 * max(self._scale(), 1e-300))
         self._i, self._j, self._w = key // self.n, key % self.n, w
         self.n_edges = len(w)
         self._vgraph = None
@@ -359,16 +358,15 @@ class GeodesicSolver:
     def _scale(self) -> float:
         return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0))) if self.n else 1.0
 
-    def _graph(self, tri: np.ndarray, bary: np.ndarray):
-        """CSR graph with one extra node per source, with out-edges only (a source emits; no
-        path passes through it), to its triangle's corners and the unfolded far corners of the
-        adjacent triangles. The vertex rows are the cached surface graph's, unchanged."""
-        from scipy.sparse import csr_matrix
-
+    def _source_edges(self, tri: np.ndarray, bary: np.ndarray):
+        """Straight surface segments from each source (a surface point) to its triangle's
+        corners and to the unfolded far corners of the adjacent triangles: ``(source, vertex,
+        length)`` arrays, one (the shortest) per pair, sorted by source. Also the points
+        ``(S, 3)``."""
         S = len(tri)
         pts = surface_points(self.vertices, self.faces, tri, bary)
         corners = self.faces[tri]  # (S,3)
-        sn = np.arange(self.n, self.n + S)
+        sn = np.arange(S)
         nodes = [corners.ravel()]
         snode = [np.repeat(sn, 3)]
         sw = [np.linalg.norm(self.vertices[corners] - pts[:, None, :], axis=2).ravel()]
@@ -385,14 +383,22 @@ class GeodesicSolver:
                 sw.append(np.linalg.norm(U[tri[ok], k] - p2[ok], axis=1))
         nodes, snode = np.concatenate(nodes), np.concatenate(snode)
         sw = np.maximum(np.concatenate(sw), 1e-12 * max(self._scale(), 1e-300))
-        # one entry per (source, vertex), the shortest, rows in order
         o = np.lexsort((sw, nodes, snode))
         snode, nodes, sw = snode[o], nodes[o], sw[o]
         first = np.r_[True, (snode[1:] != snode[:-1]) | (nodes[1:] != nodes[:-1])]
-        snode, nodes, sw = snode[first], nodes[first], sw[first]
+        return snode[first], nodes[first], sw[first], pts
+
+    def _graph(self, tri: np.ndarray, bary: np.ndarray):
+        """CSR graph with one extra node per source, with out-edges only (a source emits; no
+        path passes through it): :meth:`_source_edges`. The vertex rows are the cached surface
+        graph's, unchanged."""
+        from scipy.sparse import csr_matrix
+
+        S = len(tri)
+        snode, nodes, sw, pts = self._source_edges(tri, bary)
         base = self._vertex_graph()
         N = self.n + S
-        counts = np.bincount(snode - self.n, minlength=S)
+        counts = np.bincount(snode, minlength=S)
         indptr = np.concatenate([base.indptr, base.indptr[-1] + np.cumsum(counts)])
         G = csr_matrix((np.concatenate([base.data, sw]), np.concatenate([base.indices, nodes]), indptr),
                        shape=(N, N))
@@ -406,23 +412,21 @@ class GeodesicSolver:
         G, _ = self._graph(np.array([tri]), np.asarray(bary, dtype=np.float64).reshape(1, 3))
         return dijkstra(G, directed=True, indices=self.n)[: self.n]
 
-    def knn(self, tri, bary, k: int = 10, limit: float | None = None, chunk: int = 64,
-            limit_factor: float = 2.0) -> KNNResult:
-        """The ``k`` nearest sources of every vertex by geodesic distance.
+    def knn(self, tri, bary, k: int = 10) -> KNNResult:
+        """The ``k`` nearest sources of every vertex by geodesic distance (exact on the surface
+        graph: one ``k``-label Dijkstra, module docstring).
 
         Args:
             tri: ``(K,)`` triangle of each source; bary: ``(K,3)`` its barycentrics.
             k: neighbours per vertex.
-            limit: Dijkstra radius (mesh units). Default: ``limit_factor`` x the median over
-                sources of the Euclidean distance to their ``k``-th nearest other source, which covers the ``k``
-                nearest sources of vertices among the sources; vertices beyond it are completed
-                through their nearest complete vertex (module docstring).
-            chunk: sources per Dijkstra call (memory ``chunk x V`` float64).
 
         Returns a :class:`KNNResult`. Vertices of components without any source get the ``k``
-        nearest sources by Euclidean distance (``euclidean_fallback`` True).
+        nearest sources by Euclidean distance (``euclidean_fallback`` True); vertices of
+        components with fewer than ``k`` sources keep those (the rest of the row -1 / inf).
         """
         from scipy.spatial import cKDTree
+
+        from vfa.geometry._knn_labels import knn_labels
 
         tri = np.asarray(tri, dtype=np.int64).reshape(-1)
         bary = np.asarray(bary, dtype=np.float64).reshape(-1, 3)
@@ -435,34 +439,15 @@ class GeodesicSolver:
             raise ValueError("source triangle index out of range")
         if not np.all(np.isfinite(bary)):
             raise ValueError("source barycentrics must be finite")
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got {k}")
         k_eff = min(k, S)
-        G, pts = self._graph(tri, bary)
-        if limit is None:
-            if S > 1:
-                dd, _ = cKDTree(pts).query(pts, k=min(k_eff + 1, S))
-                limit = limit_factor * float(np.median(dd.reshape(S, -1)[:, -1]))
-            else:
-                limit = np.inf
-            limit = limit if limit > 0 else np.inf
-        # sources each vertex can reach: those on its connected component (at most k_eff)
-        labels = self.component_labels
-        n_src = np.bincount(labels[self.faces[tri, 0]], minlength=labels.max() + 1)
-        need = np.minimum(n_src[labels], k_eff)
-        while True:
-            best_d, best_i = self._truncated_pass(G, S, k_eff, limit, chunk)
-            found = np.isfinite(best_d).sum(axis=1)
-            complete = (found >= need) & (need > 0)
-            # every component with sources needs a complete vertex to complete the others from
-            comp_ok = np.bincount(labels[complete], minlength=len(n_src)) > 0
-            if np.all(comp_ok | (n_src == 0)) or not np.isfinite(limit):
-                break
-            limit = 2 * limit if limit < 0.5 * self._scale() else np.inf
-        self.last_limit = limit
-        # vertices with fewer sources than they can reach within the radius: complete them
-        # through the nearest complete vertex of the same component
-        if ((~complete) & (need > 0)).any():
-            best_d, best_i = self._complete_far(G, best_d, best_i, complete)
-        best_i = np.where(np.isfinite(best_d), best_i, -1)
+        snode, nodes, sw, pts = self._source_edges(tri, bary)
+        if getattr(self, "_csr64", None) is None:
+            G = self._vertex_graph()
+            self._csr64 = (G.indptr.astype(np.int64), G.indices.astype(np.int64), G.data)
+        best_i, best_d = knn_labels(*self._csr64, nodes.astype(np.int64), snode.astype(np.int64), sw,
+                                    self.n, k_eff)
         # components without any source: Euclidean
         fallback = ~np.isfinite(best_d[:, 0])
         if fallback.any():
@@ -492,71 +477,6 @@ class GeodesicSolver:
                 (np.r_[self._w, self._w], (np.r_[self._i, self._j], np.r_[self._j, self._i])), shape=(n, n)
             )
         return self._vgraph
-
-    def _truncated_pass(self, G, S, k_eff, limit, chunk):
-        """Dijkstra from every source node truncated at ``limit``; the ``k_eff`` nearest found
-        per vertex as ``(V, k_eff)`` distance (inf = not found) and index arrays."""
-        from scipy.sparse.csgraph import dijkstra
-
-        Vn = self.n
-        vs, ss, ds = [], [], []
-        for c0 in range(0, S, chunk):
-            idx = np.arange(c0, min(S, c0 + chunk))
-            D = dijkstra(G, directed=True, indices=Vn + idx, limit=limit)[:, :Vn]  # (c, V)
-            r, v = np.nonzero(D < np.inf)
-            vs.append(v)
-            ss.append(idx[r])
-            ds.append(D[r, v])
-        v = np.concatenate(vs)
-        s_ = np.concatenate(ss)
-        d = np.concatenate(ds)
-        # one sort by (vertex, distance): the fractional part orders distances within a vertex
-        # (measured faster than an integer sort plus a per-row partition)
-        span = float(d.max()) * 1.000001 + 1e-300 if len(d) else 1.0
-        order = np.argsort(v + d / span, kind="stable")
-        v, s_, d = v[order], s_[order], d[order]
-        starts = np.searchsorted(v, np.arange(Vn))
-        rank = np.arange(len(v)) - starts[v]
-        keep = rank < k_eff
-        best_d = np.full((Vn, k_eff), np.inf)
-        best_i = np.full((Vn, k_eff), -1, dtype=np.int64)
-        best_d[v[keep], rank[keep]] = d[keep]
-        best_i[v[keep], rank[keep]] = s_[keep]
-        return best_d, best_i
-
-    def _complete_far(self, G, best_d, best_i, complete):
-        """Fill missing labels of incomplete vertices: ``d(v,s) = d(v,u) + d(u,s)`` with ``u`` the
-        nearest complete vertex (one multi-source Dijkstra)."""
-        from scipy.sparse.csgraph import dijkstra
-
-        Vn, k = best_d.shape
-        Gv = self._vertex_graph()
-        seeds = np.nonzero(complete)[0]
-        dvu, _, src = dijkstra(Gv, directed=True, indices=seeds, min_only=True, return_predecessors=True)
-        inc = np.nonzero(~complete & (src >= 0))[0]
-        if len(inc) == 0:
-            return best_d, best_i
-        u = src[inc]
-        via_d = dvu[inc, None] + best_d[u]  # (n,k)
-        via_i = best_i[u]
-        own_d, own_i = best_d[inc], best_i[inc]
-        cand_d = np.concatenate([own_d, via_d], axis=1)
-        cand_i = np.concatenate([own_i, via_i], axis=1)
-        # a source found directly and through u: keep the smaller (the direct one is exact-ish)
-        o = np.argsort(cand_d, axis=1, kind="stable")
-        cand_d = np.take_along_axis(cand_d, o, axis=1)
-        cand_i = np.take_along_axis(cand_i, o, axis=1)
-        # mark later duplicates of a source id in the row
-        dup = np.zeros_like(cand_i, dtype=bool)
-        for j in range(1, cand_i.shape[1]):
-            dup[:, j] = ((cand_i[:, :j] == cand_i[:, j : j + 1]) & (cand_i[:, j : j + 1] >= 0)).any(axis=1)
-        cand_d = np.where(dup | (cand_i < 0), np.inf, cand_d)
-        o = np.argsort(cand_d, axis=1, kind="stable")[:, :k]
-        best_d = best_d.copy()
-        best_i = best_i.copy()
-        best_d[inc] = np.take_along_axis(cand_d, o, axis=1)
-        best_i[inc] = np.take_along_axis(cand_i, o, axis=1)
-        return best_d, best_i
 
 
 # ---------------------------------------------------------------------- one-off functions
