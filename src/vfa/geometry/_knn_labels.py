@@ -134,3 +134,99 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
             hd[i], hv[i], hs[i] = nd, w, s
             size += 1
     return out_s, out_d
+
+
+# ---------------------------------------------------------------------- surface graph edges
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cross(px, py, qx, qy, ax, ay, bx, by):
+    """Whether segment PQ crosses segment AB strictly inside AB (2D); as
+    ``vfa.geometry.geodesic._segments_cross``."""
+    dx, dy = qx - px, qy - py
+    ex, ey = bx - ax, by - ay
+    den = dx * ey - dy * ex
+    if not abs(den) > 1e-12 * (np.sqrt(dx * dx + dy * dy) * np.sqrt(ex * ex + ey * ey) + 1e-300):
+        return False
+    s = ((ax - px) * ey - (ay - py) * ex) / den
+    r = ((ax - px) * dy - (ay - py) * dx) / den
+    return s > 0 and s < 1 and r > 1e-9 and r < 1 - 1e-9
+
+
+@numba.njit(cache=True, nogil=True)
+def strip_edges(V, F, nb, far, P2, U, strips):
+    """The 2-, 3- and 4-strip edges of ``vfa.geometry.geodesic.build_surface_graph`` (its module
+    docstring), one loop over the faces: ``(i, j, w)`` arrays, unordered, with duplicates.
+
+    ``nb, far (F,3)``: the face across the edge opposite each corner and its far vertex (-1 =
+    none); ``P2 (F,3,2)``: each face laid out in 2D; ``U (F,3,2)``: the far vertex across each
+    edge unfolded into that layout."""
+    m = len(F)
+    cap = 3 * m * (1 + (strips >= 3) + 4 * (strips >= 4))
+    I = np.empty(cap, np.int64)
+    J = np.empty(cap, np.int64)
+    W = np.empty(cap)
+    n = 0
+    for f in range(m):
+        for k in range(3):  # 2-strip: corner k to the far vertex across the edge opposite it
+            a, b = (k + 1) % 3, (k + 2) % 3
+            if nb[f, k] >= 0 and _cross(P2[f, k, 0], P2[f, k, 1], U[f, k, 0], U[f, k, 1],
+                                        P2[f, a, 0], P2[f, a, 1], P2[f, b, 0], P2[f, b, 1]):
+                I[n], J[n] = F[f, k], far[f, k]
+                W[n] = np.hypot(U[f, k, 0] - P2[f, k, 0], U[f, k, 1] - P2[f, k, 1])
+                n += 1
+        if strips >= 3:  # far vertex across edge k1 to far vertex across edge k2 (they meet at k3)
+            for k1 in range(3):
+                k2 = (k1 + 1) % 3
+                k3 = 3 - k1 - k2
+                if nb[f, k1] < 0 or nb[f, k2] < 0:
+                    continue
+                px, py, qx, qy = U[f, k1, 0], U[f, k1, 1], U[f, k2, 0], U[f, k2, 1]
+                if (_cross(px, py, qx, qy, P2[f, k2, 0], P2[f, k2, 1], P2[f, k3, 0], P2[f, k3, 1])
+                        and _cross(px, py, qx, qy, P2[f, k1, 0], P2[f, k1, 1], P2[f, k3, 0], P2[f, k3, 1])):
+                    I[n], J[n] = far[f, k1], far[f, k2]
+                    W[n] = np.hypot(px - qx, py - qy)
+                    n += 1
+        if strips >= 4:  # t0-t1-t2-t3 around t1's edge k shared with t2, each middle edge once
+            for k in range(3):
+                t2 = nb[f, k]
+                if t2 <= f:
+                    continue
+                a, b = (k + 1) % 3, (k + 2) % 3
+                qx, qy = U[f, k, 0], U[f, k, 1]  # t2's far vertex q in t1's frame
+                q = far[f, k]
+                for side in range(2):
+                    keep_c, other_c = (a, b) if side == 0 else (b, a)
+                    # t3: across t2's edge (vertex keep_c of t1, q), opposite t1's other_c vertex
+                    kk = 0
+                    for c in range(3):
+                        if F[t2, c] == F[f, other_c]:
+                            kk = c
+                    t3 = nb[t2, kk]
+                    if t3 < 0:
+                        continue
+                    r = far[t2, kk]
+                    lk = np.sqrt(((V[r] - V[F[f, keep_c]]) ** 2).sum())
+                    lq = np.sqrt(((V[r] - V[q]) ** 2).sum())
+                    # unfold r across the line (keep_c, q), away from other_c
+                    xx, xy = P2[f, keep_c, 0], P2[f, keep_c, 1]
+                    ex, ey = qx - xx, qy - xy
+                    L = max(np.sqrt(ex * ex + ey * ey), 1e-300)
+                    al = (lk * lk - lq * lq + L * L) / (2 * L)
+                    h = np.sqrt(max(lk * lk - al * al, 0.0))
+                    ux, uy = ex / L, ey / L
+                    nx, ny = -uy, ux
+                    sd = (P2[f, other_c, 0] - xx) * nx + (P2[f, other_c, 1] - xy) * ny
+                    sg = -1.0 if sd < 0 else 1.0
+                    rx = xx + al * ux - sg * h * nx
+                    ry = xy + al * uy - sg * h * ny
+                    for k0 in (a, b):  # t0 across t1's edge opposite corner k0
+                        c_other = b if k0 == a else a
+                        if nb[f, k0] < 0:
+                            continue
+                        px, py = U[f, k0, 0], U[f, k0, 1]
+                        if (_cross(px, py, rx, ry, P2[f, k, 0], P2[f, k, 1], P2[f, c_other, 0], P2[f, c_other, 1])
+                                and _cross(px, py, rx, ry, P2[f, a, 0], P2[f, a, 1], P2[f, b, 0], P2[f, b, 1])
+                                and _cross(px, py, rx, ry, P2[f, keep_c, 0], P2[f, keep_c, 1], qx, qy)):
+                            I[n], J[n] = far[f, k0], r
+                            W[n] = np.hypot(px - rx, py - ry)
+                            n += 1
+    return I[:n], J[:n], W[:n]

@@ -169,13 +169,43 @@ def _face_neighbours(faces: np.ndarray):
     return nb, far
 
 
+def face_layout(vertices: np.ndarray, faces: np.ndarray):
+    """Per-face 2D layout for unfolding: ``nb, far (F,3)`` (face across the edge opposite each
+    corner and its far vertex, -1 = none), ``P2 (F,3,2)`` (corner 0 at the origin, corner 1 on
+    +x) and ``U (F,3,2)`` (the far vertex across each edge unfolded into the face's plane, NaN =
+    none)."""
+    V, Fc = vertices, faces
+    nb, far = _face_neighbours(Fc)
+    T = V[Fc]  # (F,3,3)
+    e01 = T[:, 1] - T[:, 0]
+    l01 = np.linalg.norm(e01, axis=1)
+    ex = e01 / np.maximum(l01, 1e-300)[:, None]
+    e02 = T[:, 2] - T[:, 0]
+    cx = (e02 * ex).sum(1)
+    cy = np.linalg.norm(e02 - cx[:, None] * ex, axis=1)
+    P2 = np.zeros((len(Fc), 3, 2))
+    P2[:, 1, 0] = l01
+    P2[:, 2, 0] = cx
+    P2[:, 2, 1] = cy
+    U = np.full((len(Fc), 3, 2), np.nan)
+    for k in range(3):
+        f = np.nonzero(nb[:, k] >= 0)[0]
+        a, b = (k + 1) % 3, (k + 2) % 3
+        p = far[f, k]
+        la = np.linalg.norm(V[p] - T[f, a], axis=1)
+        lb = np.linalg.norm(V[p] - T[f, b], axis=1)
+        U[f, k] = _unfold(P2[f, a], P2[f, b], la, lb, P2[f, k])
+    return nb, far, P2, U
+
+
 def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4):
     """Symmetric edge list ``(i, j, w)`` of surface paths (see module docstring).
 
     ``strips``: 1 = mesh edges only, 2 = + unfolded adjacent-triangle pairs, 3 = + unfolded
-    strips of three triangles, 4 = + strips of four. Also returns the per-face layout
-    ``(nb, far, P2, U)`` (neighbour face and far vertex across each edge, 2D corners, unfolded far
-    vertices) used to join sources to their surroundings, or None for ``strips=1``.
+    strips of three triangles, 4 = + strips of four (the strip tests are one compiled loop over
+    the faces, ``vfa.geometry._knn_labels.strip_edges``). Also returns the per-face layout
+    ``(nb, far, P2, U)`` (:func:`face_layout`) used to join sources to their surroundings, or
+    None for ``strips=1``.
     """
     V = np.asarray(vertices, dtype=np.float64)
     Fc = np.asarray(faces, dtype=np.int64)
@@ -184,85 +214,13 @@ def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4
     J = [Fc[:, [1, 2, 0]].ravel()]
     W = [np.linalg.norm(V[I[0]] - V[J[0]], axis=1)]
     if strips >= 2:
-        nb, far = _face_neighbours(Fc)
-        T = V[Fc]  # (F,3,3)
-        # 2D layout of every triangle: corner 0 at origin, corner 1 on +x
-        e01 = T[:, 1] - T[:, 0]
-        l01 = np.linalg.norm(e01, axis=1)
-        ex = e01 / np.maximum(l01, 1e-300)[:, None]
-        e02 = T[:, 2] - T[:, 0]
-        cx = (e02 * ex).sum(1)
-        cy = np.linalg.norm(e02 - cx[:, None] * ex, axis=1)
-        P2 = np.zeros((len(Fc), 3, 2))
-        P2[:, 1, 0] = l01
-        P2[:, 2, 0] = cx
-        P2[:, 2, 1] = cy
-        # unfolded far vertex across each edge k (edge opposite corner k)
-        U = np.full((len(Fc), 3, 2), np.nan)
-        for k in range(3):
-            f = np.nonzero(nb[:, k] >= 0)[0]
-            a, b = (k + 1) % 3, (k + 2) % 3
-            p = far[f, k]
-            la = np.linalg.norm(V[p] - T[f, a], axis=1)
-            lb = np.linalg.norm(V[p] - T[f, b], axis=1)
-            U[f, k] = _unfold(P2[f, a], P2[f, b], la, lb, P2[f, k])
-            # 2-strip: corner k to the far vertex across edge k (each pair seen from both faces)
-            ok = _segments_cross(P2[f, k], U[f, k], P2[f, a], P2[f, b])
-            fo = f[ok]
-            I.append(Fc[fo, k])
-            J.append(far[fo, k])
-            W.append(np.linalg.norm(U[fo, k] - P2[fo, k], axis=1))
-        layout = (nb, far, P2, U)
-        if strips >= 3:
-            # 3-strip: far vertex across edge k1 to far vertex across edge k2; the two edges meet
-            # at the corner k3 (the third one), the segment must cross both edges.
-            for k1, k2 in ((0, 1), (1, 2), (2, 0)):
-                k3 = 3 - k1 - k2
-                f = np.nonzero((nb[:, k1] >= 0) & (nb[:, k2] >= 0))[0]
-                P, Q = U[f, k1], U[f, k2]
-                # edge k1 joins corners k2,k3; edge k2 joins corners k1,k3
-                ok = _segments_cross(P, Q, P2[f, k2], P2[f, k3]) & _segments_cross(
-                    P, Q, P2[f, k1], P2[f, k3]
-                )
-                fo = f[ok]
-                I.append(far[fo, k1])
-                J.append(far[fo, k2])
-                W.append(np.linalg.norm(U[fo, k1] - U[fo, k2], axis=1))
-        if strips >= 4:
-            # 4-strip t0-t1-t2-t3 around the middle edge k of t1 (shared with t2 = nb[t1, k]),
-            # each middle edge once (t1 < t2): far vertex of t0 to far vertex of t3, all unfolded
-            # into t1's frame; the segment must cross the three shared edges.
-            for k in range(3):
-                a, b = (k + 1) % 3, (k + 2) % 3
-                f = np.nonzero((nb[:, k] > np.arange(len(Fc))))[0]
-                t2 = nb[f, k]
-                Q = U[f, k]  # t2's far vertex in t1's frame
-                q = far[f, k]
-                for keep_c, other_c in ((a, b), (b, a)):
-                    # t3 across t2's edge (vertex keep_c of t1, q): opposite, in t2, to the vertex
-                    # Fc[t1, other_c]
-                    kk = np.argmax(Fc[t2] == Fc[f, other_c][:, None], axis=1)
-                    t3 = nb[t2, kk]
-                    r = far[t2, kk]
-                    g = t3 >= 0
-                    fg, rg, Qg = f[g], r[g], Q[g]
-                    lk = np.linalg.norm(V[rg] - V[Fc[fg, keep_c]], axis=1)
-                    lq = np.linalg.norm(V[rg] - V[q[g]], axis=1)
-                    Rg = _unfold(P2[fg, keep_c], Qg, lk, lq, P2[fg, other_c])
-                    cross_mid = _segments_cross  # alias for brevity
-                    for k0 in (a, b):  # t0 across t1's edge opposite corner k0 (joins k and the other)
-                        c_other = b if k0 == a else a
-                        h = nb[fg, k0] >= 0
-                        P = U[fg, k0]
-                        ok = (
-                            h
-                            & cross_mid(P, Rg, P2[fg, k], P2[fg, c_other])
-                            & cross_mid(P, Rg, P2[fg, a], P2[fg, b])
-                            & cross_mid(P, Rg, P2[fg, keep_c], Qg)
-                        )
-                        I.append(far[fg[ok], k0])
-                        J.append(rg[ok])
-                        W.append(np.linalg.norm(P[ok] - Rg[ok], axis=1))
+        from vfa.geometry._knn_labels import strip_edges
+
+        layout = face_layout(V, Fc)
+        i, j, w = strip_edges(V, Fc, *layout, strips)
+        I.append(i)
+        J.append(j)
+        W.append(w)
     I = np.concatenate(I)
     J = np.concatenate(J)
     W = np.concatenate(W)
