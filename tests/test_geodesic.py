@@ -70,6 +70,21 @@ def test_unfold_recovers_the_point_on_the_far_side():
     assert np.allclose(P, P0, atol=1e-9)
 
 
+def test_strip_edges_on_a_flat_mesh_are_straight_lines():
+    """Unfolding a flat strip is an isometry: every graph edge is the straight segment between
+    its end vertices, and each richer graph holds the poorer one's edges."""
+    from vfa.geometry.geodesic import build_surface_graph
+
+    V, F = disk_mesh(n=600)
+    edges = {}
+    for strips in (1, 2, 3, 4):
+        lo, hi, w, _ = build_surface_graph(V, F, strips)
+        assert np.allclose(w, np.linalg.norm(V[lo] - V[hi], axis=1), rtol=1e-9, atol=1e-12)
+        edges[strips] = set(zip(lo.tolist(), hi.tolist()))
+    assert edges[1] < edges[2] < edges[3] < edges[4]
+    assert len(edges[4]) > 3 * len(edges[1])
+
+
 @pytest.mark.parametrize("strips, max_median", [(1, 0.12), (2, 0.04), (4, 0.02)])
 def test_planar_disk_against_euclidean(strips, max_median):
     V, F = disk_mesh()

@@ -30,19 +30,21 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
     Returns ``index (n, k) int64`` (-1 = fewer than ``k`` sources reach the vertex) and
     ``dist (n, k) float64`` (inf there), each row sorted by distance.
 
-    One loop body (no helper calls: a call passing arrays costs reference counting per edge).
+    The queue is an indexed binary heap of label slots (vertex x k): a better offer lowers its
+    slot's key in place, so every pop settles a label. One loop body, no helper calls (a call
+    passing arrays costs reference counting per edge).
     """
-    tent_s = np.full((n, k), -1, np.int32)  # tentative labels of each vertex: source ...
-    tent_d = np.full((n, k), np.inf)  # ... distance ...
-    tent_done = np.zeros((n, k), np.bool_)  # ... and settled flag
+    tent_s = np.full(n * k, -1, np.int32)  # label slot v*k+t: source, distance, settled
+    tent_d = np.full(n * k, np.inf)
+    tent_done = np.zeros(n * k, np.bool_)
     ntent = np.zeros(n, np.int32)
     maxd = np.full(n, np.inf)  # the largest tentative distance once a vertex holds k labels
     out_s = np.full((n, k), -1, np.int64)
     out_d = np.full((n, k), np.inf)
-    nset = np.zeros(n, np.int64)
-    hd = np.empty(max(1024, 2 * n))  # binary min-heap of (distance, vertex, source)
-    hv = np.empty(len(hd), np.int64)
-    hs = np.empty(len(hd), np.int64)
+    nset = np.zeros(n, np.int32)
+    heap = np.empty(n * k, np.int32)  # slots, ordered by tent_d
+    hkey = np.empty(n * k)  # their keys
+    pos = np.full(n * k, -1, np.int32)  # where each slot sits in the heap
     size = 0
     nseed = len(seed_v)
     q = 0
@@ -54,32 +56,32 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
         else:
             if size == 0:
                 break
-            # pop the smallest label
-            d, v, s = hd[0], hv[0], hs[0]
+            top = heap[0]
             size -= 1
-            dl, vl, sl = hd[size], hv[size], hs[size]
+            last = heap[size]
+            dl = hkey[size]
             i = 0
-            while True:
+            while True:  # sift the last slot down from the root
                 c = 2 * i + 1
                 if c >= size:
                     break
-                if c + 1 < size and hd[c + 1] < hd[c]:
+                if c + 1 < size and hkey[c + 1] < hkey[c]:
                     c += 1
-                if hd[c] >= dl:
+                if hkey[c] >= dl:
                     break
-                hd[i], hv[i], hs[i] = hd[c], hv[c], hs[c]
+                heap[i] = heap[c]
+                hkey[i] = hkey[c]
+                pos[heap[i]] = i
                 i = c
             if size > 0:
-                hd[i], hv[i], hs[i] = dl, vl, sl
-            # settle it unless superseded or evicted
-            j = -1
-            for t in range(ntent[v]):
-                if tent_s[v, t] == s:
-                    j = t
-                    break
-            if j < 0 or tent_done[v, j] or tent_d[v, j] != d:
-                continue
-            tent_done[v, j] = True
+                heap[i] = last
+                hkey[i] = dl
+                pos[last] = i
+            pos[top] = -1
+            v = top // k
+            s = tent_s[top]
+            d = tent_d[top]
+            tent_done[top] = True
             out_s[v, nset[v]] = s
             out_d[v, nset[v]] = d
             nset[v] += 1
@@ -91,48 +93,51 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
                 w, nd = indices[e], d + weights[e]
             if nd >= maxd[w]:  # w holds k labels, all nearer: s is not among its k nearest
                 continue
+            base = w * k
             j = -1
-            for t in range(ntent[w]):
-                if tent_s[w, t] == s:
+            for t in range(base, base + ntent[w]):
+                if tent_s[t] == s:
                     j = t
                     break
             if j >= 0:
-                if tent_done[w, j] or nd >= tent_d[w, j]:
+                if tent_done[j] or nd >= tent_d[j]:
                     continue
             elif ntent[w] < k:
-                j = ntent[w]
+                j = base + ntent[w]
                 ntent[w] += 1
-                tent_s[w, j] = s
+                tent_s[j] = s
             else:  # replace the worst unsettled label (maxd says one is worse than nd)
                 worst = -1.0
-                for u in range(k):
-                    if not tent_done[w, u] and tent_d[w, u] > worst:
-                        worst = tent_d[w, u]
+                for u in range(base, base + k):
+                    if not tent_done[u] and tent_d[u] > worst:
+                        worst = tent_d[u]
                         j = u
                 if j < 0 or nd >= worst:
                     continue
-                tent_s[w, j] = s
-            tent_d[w, j] = nd
+                tent_s[j] = s
+            tent_d[j] = nd
             if ntent[w] == k:
-                m = tent_d[w, 0]
-                for u in range(1, k):
-                    if tent_d[w, u] > m:
-                        m = tent_d[w, u]
+                m = tent_d[base]
+                for u in range(base + 1, base + k):
+                    if tent_d[u] > m:
+                        m = tent_d[u]
                 maxd[w] = m
-            # push (nd, w, s)
-            if size == len(hd):
-                hd = np.concatenate((hd, np.empty(len(hd))))
-                hv = np.concatenate((hv, np.empty(len(hv), np.int64)))
-                hs = np.concatenate((hs, np.empty(len(hs), np.int64)))
-            i = size
+            # insert slot j, or lower its key: sift up
+            i = pos[j]
+            if i < 0:
+                i = size
+                size += 1
             while i > 0:
                 p = (i - 1) >> 1
-                if hd[p] <= nd:
+                if hkey[p] <= nd:
                     break
-                hd[i], hv[i], hs[i] = hd[p], hv[p], hs[p]
+                heap[i] = heap[p]
+                hkey[i] = hkey[p]
+                pos[heap[i]] = i
                 i = p
-            hd[i], hv[i], hs[i] = nd, w, s
-            size += 1
+            heap[i] = j
+            hkey[i] = nd
+            pos[j] = i
     return out_s, out_d
 
 
