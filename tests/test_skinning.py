@@ -49,13 +49,19 @@ def test_blend_translation_matches_loop_with_dropped_controllers():
             bad += 1
             continue
         ref[v] += (w[:, None] * t[index[v]]).sum(0) / w.sum()
-    assert np.allclose(out, ref, rtol=0, atol=1e-6)  # translations are blended in float32
+    assert np.allclose(out, ref, rtol=0, atol=1e-12)  # float64 throughout
     assert n_bad == bad
+    # a rigid transform of the result, in the same pass
+    from scipy.spatial.transform import Rotation
+
+    Rg, tg = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix(), np.array([0.5, -1.0, 2.0])
+    moved, n_bad2 = blend(rest, sw, t, valid, transform=(Rg, tg))
+    assert np.allclose(moved, ref @ Rg.T + tg, rtol=0, atol=1e-12) and n_bad2 == bad
     # all controllers valid takes the no-renormalisation path: same as the loop with all valid
     out_all, _ = blend(rest, sw, t)
     ref_all = rest + np.stack([(inverse_square_weights(dist[v:v + 1], 1e-4)[0][:, None] * t[index[v]]).sum(0)
                                for v in range(len(rest))])
-    assert np.allclose(out_all, ref_all, rtol=0, atol=1e-6)
+    assert np.allclose(out_all, ref_all, rtol=0, atol=1e-12)
 
 
 def test_vertex_with_all_controllers_dropped_is_counted():

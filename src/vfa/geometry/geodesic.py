@@ -19,7 +19,7 @@ Method (chosen by measurement, see ``benchmarks/bench_retarget.py``):
   On a perfectly regular mesh 3-strips add nothing (their segment runs through a vertex), hence 4.
 * Sources are surface points (triangle + barycentrics), joined to their triangle's corners and,
   unfolded, to the far corners of the three adjacent triangles by straight surface segments.
-* One ``k``-label Dijkstra (``vfa.geometry._knn_labels``, compiled with numba) from all sources
+* One ``k``-label Dijkstra (``vfa.geometry._kernels``, compiled with numba) from all sources
   at once: every vertex keeps the ``k`` best labels (source, distance) it has been offered and
   passes on only those, which is exact on the graph (a source among the ``k`` nearest of ``v`` is
   among the ``k`` nearest of every vertex on its shortest path to ``v``). The cost is that of about
@@ -203,7 +203,7 @@ def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4
 
     ``strips``: 1 = mesh edges only, 2 = + unfolded adjacent-triangle pairs, 3 = + unfolded
     strips of three triangles, 4 = + strips of four (the strip tests are one compiled loop over
-    the faces, ``vfa.geometry._knn_labels.strip_edges``). Also returns the per-face layout
+    the faces, ``vfa.geometry._kernels.strip_edges``). Also returns the per-face layout
     ``(nb, far, P2, U)`` (:func:`face_layout`) used to join sources to their surroundings, or
     None for ``strips=1``.
     """
@@ -214,7 +214,7 @@ def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4
     J = [Fc[:, [1, 2, 0]].ravel()]
     W = [np.linalg.norm(V[I[0]] - V[J[0]], axis=1)]
     if strips >= 2:
-        from vfa.geometry._knn_labels import strip_edges
+        from vfa.geometry._kernels import strip_edges
 
         layout = face_layout(V, Fc)
         i, j, w = strip_edges(V, Fc, *layout, strips)
@@ -384,7 +384,7 @@ class GeodesicSolver:
         """
         from scipy.spatial import cKDTree
 
-        from vfa.geometry._knn_labels import knn_labels
+        from vfa.geometry._kernels import knn_labels
 
         tri = np.asarray(tri, dtype=np.int64).reshape(-1)
         bary = np.asarray(bary, dtype=np.float64).reshape(-1, 3)

@@ -2,7 +2,7 @@
 
 Each vertex is driven by its ``k`` nearest controllers with ``w_ij = 1 / (d_ij^2 + eps)``,
 normalised over the row. Weights live in a sparse ``(V, K)`` matrix so that one frame's blend is
-two sparse products, and so that per-frame renormalisation over the controllers that could be
+one pass over its rows (two sparse products for the rigid option), and so that per-frame renormalisation over the controllers that could be
 tracked is exact: with ``m`` the ``(K,)`` 0/1 validity of the frame,
 
     ``v' = v + (W @ (m * t)) / (W @ m)``               (translations, the paper)
@@ -59,10 +59,9 @@ class SkinWeights:
         self.index, self.weight = idx, w
         self.matrix = csr_matrix((w[ok], (rows[ok], idx[ok])), shape=(V, self.n_controllers))
         self.matrix.sum_duplicates()
-        # float32 copy for the per-frame translation blend (displacements, not positions: float32
+        # float32 copy for the per-frame rigid blend (displacements, not positions: float32
         # keeps them to ~1e-7 relative, far below a micrometre at face scale)
         self.matrix32 = self.matrix.astype(np.float32)
-        self.matrix_row_ok = np.asarray(self.matrix.sum(axis=1)).ravel() > 1e-12
 
     @classmethod
     def from_knn(cls, index, dist, n_controllers: int, eps: float) -> "SkinWeights":
@@ -99,6 +98,7 @@ def blend(
     valid: np.ndarray | None = None,
     rotations: np.ndarray | None = None,
     centers: np.ndarray | None = None,
+    transform: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, int]:
     """Blend controller motions onto vertices.
 
@@ -108,9 +108,13 @@ def blend(
         translations: ``(K, 3)`` controller displacement ``c'_j - c_j``.
         valid: ``(K,)`` bool, controllers tracked this frame (None = all).
         rotations: ``(K, 3, 3)`` optional per-controller rotations (about ``centers (K, 3)``).
+        transform: ``(R (3,3), t (3,))``: a rigid motion applied to the result, ``x @ R.T + t``
+            (in the same pass over the vertices for a blend of translations).
 
-    Returns ``(V, 3)`` deformed positions and the number of vertices that had no valid controller
-    (they get the mean translation of the valid ones; all stay at rest if none is valid).
+    Returns ``(V, 3)`` deformed positions (float64) and the number of vertices that had no valid
+    controller (they get the mean translation of the valid ones; all stay at rest if none is
+    valid). A blend of translations is one compiled pass in float64
+    (:func:`vfa.geometry._kernels.blend_translations`).
     """
     K = weights.n_controllers
     t = np.asarray(translations, dtype=np.float64)
@@ -118,32 +122,33 @@ def blend(
         raise ValueError(f"translations should be ({K}, 3), got {t.shape}")
     m = np.ones(K) if valid is None else np.asarray(valid, dtype=np.float64)
     t = np.where(m[:, None] > 0, t, 0.0)
+    fallback = (t * m[:, None]).sum(0) / m.sum() if m.sum() > 0 else np.zeros(3)
     if rotations is None:
-        W32 = weights.matrix32
-        if m.all():  # every controller tracked: rows already sum to 1 (or 0 for no controller)
-            disp = (W32 @ t.astype(np.float32)).astype(np.float64)
-            row_ok = weights.matrix_row_ok
-            n_bad = int((~row_ok).sum())
-            if n_bad:
-                disp[~row_ok] = t.mean(0)
-            return rest + disp, n_bad
-        acc = (W32 @ np.concatenate([t * m[:, None], m[:, None]], axis=1).astype(np.float32)).astype(np.float64)
-        num, den = acc[:, :3], acc[:, 3]
-    else:
-        R = np.where(m[:, None, None] > 0, rotations, np.eye(3))
-        c = np.asarray(centers, dtype=np.float64)
-        # v' - v = sum_j w_j ((R_j - I) v + b_j) / sum_j w_j with b_j = t_j + (I - R_j) c_j: every
-        # term is a small displacement, so the float32 sparse product loses nothing that matters
-        b = t + c - np.einsum("kij,kj->ki", R, c)
-        cols = np.concatenate([(R - np.eye(3)).reshape(K, 9) * m[:, None], b * m[:, None], m[:, None]], axis=1)
-        acc = weights.matrix32 @ cols.astype(np.float32)
-        den = acc[:, 12].astype(np.float64)
-        A = acc[:, :9].reshape(-1, 3, 3)
-        num = (np.einsum("vij,vj->vi", A, rest.astype(np.float32)) + acc[:, 9:12]).astype(np.float64)
+        from vfa.geometry._kernels import blend_translations
+
+        W = weights.matrix
+        R, tr = (np.eye(3), np.zeros(3)) if transform is None else transform
+        out = np.empty((len(rest), 3))
+        n_bad = blend_translations(W.indptr, W.indices, W.data, np.ascontiguousarray(rest, dtype=np.float64),
+                                   t, m, fallback, np.ascontiguousarray(R, dtype=np.float64),
+                                   np.asarray(tr, dtype=np.float64), out)
+        return out, int(n_bad)
+    R = np.where(m[:, None, None] > 0, rotations, np.eye(3))
+    c = np.asarray(centers, dtype=np.float64)
+    # v' - v = sum_j w_j ((R_j - I) v + b_j) / sum_j w_j with b_j = t_j + (I - R_j) c_j: every
+    # term is a small displacement, so the float32 sparse product loses nothing that matters
+    b = t + c - np.einsum("kij,kj->ki", R, c)
+    cols = np.concatenate([(R - np.eye(3)).reshape(K, 9) * m[:, None], b * m[:, None], m[:, None]], axis=1)
+    acc = weights.matrix32 @ cols.astype(np.float32)
+    den = acc[:, 12].astype(np.float64)
+    A = acc[:, :9].reshape(-1, 3, 3)
+    num = (np.einsum("vij,vj->vi", A, rest.astype(np.float32)) + acc[:, 9:12]).astype(np.float64)
     ok = den > 1e-6
     disp = np.divide(num, den[:, None], out=np.zeros_like(num), where=ok[:, None])
     n_bad = int((~ok).sum())
     if n_bad:
-        if m.sum() > 0:
-            disp[~ok] = (t * m[:, None]).sum(0) / m.sum()
-    return rest + disp, n_bad
+        disp[~ok] = fallback
+    out = rest + disp
+    if transform is not None:
+        out = out @ np.asarray(transform[0]).T + np.asarray(transform[1])
+    return out, n_bad

@@ -225,16 +225,18 @@ class MeshRetargeter:
             parts.append((verts, ctrl, w / w.sum()))
         return parts
 
-    def _move_rigid_parts(self, out: np.ndarray, moved: np.ndarray, valid: np.ndarray) -> None:
-        """Overwrite ``out``'s rigid parts with the best rigid fit of their controllers (in place)."""
+    def _move_rigid_parts(self, out: np.ndarray, moved: np.ndarray, valid: np.ndarray, head=None) -> None:
+        """Overwrite ``out``'s rigid parts with the best rigid fit of their controllers (in place),
+        followed by the head's rigid motion ``head = (R, t)`` when given."""
         from vfa.retarget.rigid import apply_rigid, kabsch
 
         for verts, ctrl, w in self._rigid_parts:
             ok = valid[ctrl]
-            if ok.sum() < 3:
+            if ok.sum() < 3:  # stays blended like the rest (and moved with the head)
                 continue
             R, t = kabsch(self.rest_points[ctrl[ok]], moved[ctrl[ok]], w[ok])
-            out[verts] = apply_rigid(self.mesh.vertices[verts], R, t)
+            x = apply_rigid(self.mesh.vertices[verts], R, t)
+            out[verts] = x if head is None else apply_rigid(x, *head)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -391,17 +393,17 @@ class MeshRetargeter:
             t = np.where(valid[:, None], smooth_on_graph(t, self._neighbours, valid, *self.smooth_controllers), 0.0)
         if offsets is not None:  # measured motion (eyelids): after the filters, which would lag a blink
             t = t + added @ R_in
+        head_T = (R_h, t_h) if (self.head is not None or head_pose is not None) else None
         if self.blend_mode == "rigid":
             moved = self.rest_points + t
             R = kabsch_rotations(self.rest_points, moved, self._neighbours, valid)
-            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, rotations=R, centers=self.rest_points)
+            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, rotations=R, centers=self.rest_points,
+                               transform=head_T)
         else:
-            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
+            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, transform=head_T)
         self.stats["vertices_without_controller"] += n_bad
         if self._rigid_parts:
-            self._move_rigid_parts(out, self.rest_points + t, valid)
-        if self.head is not None or head_pose is not None:
-            out = out @ R_h.T + t_h
+            self._move_rigid_parts(out, self.rest_points + t, valid, head_T)
         self._last = out
         return out
 

@@ -1,4 +1,14 @@
-"""The compiled loop behind :meth:`vfa.geometry.geodesic.GeodesicSolver.knn` (numba).
+"""Compiled loops (numba) of the geometry stage: what numpy cannot vectorise or does in too many passes.
+
+- :func:`knn_labels`: the ``k`` nearest sources of every vertex, behind
+  :meth:`vfa.geometry.geodesic.GeodesicSolver.knn`;
+- :func:`strip_edges`: the unfolded-strip edges of the surface graph
+  (:func:`vfa.geometry.geodesic.build_surface_graph`);
+- :func:`blend_translations`: the per-frame blend of controller translations with an optional
+  rigid transform of the result (:func:`vfa.geometry.skinning.blend`).
+
+The first use after an install compiles them (a few seconds, once: ``cache=True`` keeps the
+machine code beside the module).
 
 ``k``-label Dijkstra: one priority queue of (distance, vertex, source) labels; a vertex keeps at
 most ``k`` tentative labels of distinct sources and is *settled* for a source when that label
@@ -235,3 +245,37 @@ def strip_edges(V, F, nb, far, P2, U, strips):
                             W[n] = np.hypot(px - rx, py - ry)
                             n += 1
     return I[:n], J[:n], W[:n]
+
+
+# ---------------------------------------------------------------------- per-frame blend
+@numba.njit(cache=True, nogil=True)
+def blend_translations(indptr, indices, data, rest, t, m, fallback, R, tr, out):
+    """``out[v] = R (rest[v] + d_v) + tr`` with ``d_v = sum_j w_vj m_j t_j / sum_j w_vj m_j`` over
+    the CSR row ``v`` (``indptr, indices, data``), or ``fallback (3,)`` where that sum is at most
+    1e-6 (no tracked controller). ``t (K,3)`` must be 0 where ``m (K,)`` is 0. Float64 throughout.
+    Returns the number of fallback rows."""
+    n_bad = 0
+    for v in range(len(rest)):
+        den = 0.0
+        x = 0.0
+        y = 0.0
+        z = 0.0
+        for e in range(indptr[v], indptr[v + 1]):
+            c = indices[e]
+            w = data[e] * m[c]
+            den += w
+            x += w * t[c, 0]
+            y += w * t[c, 1]
+            z += w * t[c, 2]
+        if den > 1e-6:
+            x = rest[v, 0] + x / den
+            y = rest[v, 1] + y / den
+            z = rest[v, 2] + z / den
+        else:
+            n_bad += 1
+            x = rest[v, 0] + fallback[0]
+            y = rest[v, 1] + fallback[1]
+            z = rest[v, 2] + fallback[2]
+        for i in range(3):
+            out[v, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + tr[i]
+    return n_bad
