@@ -92,6 +92,53 @@ def test_invert_flow_against_root_finding():
     assert np.all(np.linalg.norm(g(p) - q, axis=1) < 0.05)  # against the analytic map
 
 
+def _invert_flow_vectorised(flow_px, q, iters=30, tol_px=0.01, grid=False):
+    """The vectorised fixed-point iteration invert_flow_at ran before it was compiled: the
+    reference for its per-point loop (same steps, NaN handling and final residual)."""
+    q = np.asarray(q, dtype=np.float64)
+    p = q.copy()
+    H, W = flow_px.shape[:2]
+    sc = np.array([W / 2.0, H / 2.0])
+
+    def g(x):
+        return (bilinear(flow_px, x) + 1.0) * sc - 0.5 if grid else bilinear(flow_px, x)
+
+    res = np.full(len(q), np.inf)
+    active = np.ones(len(q), dtype=bool)
+    for _ in range(iters):
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            break
+        r = q[idx] - g(p[idx])
+        bad = ~np.isfinite(r).all(axis=1)
+        r[bad] = 0.0
+        res[idx] = np.where(bad, np.nan, np.linalg.norm(r, axis=1))
+        p[idx] += r
+        active[idx] = ~bad & (res[idx] > tol_px)
+    inside = (p[:, 0] >= -0.5) & (p[:, 0] <= W - 0.5) & (p[:, 1] >= -0.5) & (p[:, 1] <= H - 0.5)
+    return p, np.where(inside, np.linalg.norm(q - g(p), axis=1), np.inf)
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_invert_flow_matches_the_vectorised_iteration(grid):
+    from vfa.geometry.camera import pixel_to_grid
+
+    H, W = 48, 40
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    src = np.stack([u + 3 * np.sin(v / 7) + 1, v + 2 * np.cos(u / 5) - 1.5], -1)
+    src[30:36, 10:16] = np.nan  # no flow there
+    src[5:9, 30:] += 25.0  # a fold the iteration cannot settle in
+    flow = (pixel_to_grid(src, W, H) if grid else src).astype(np.float32)
+    rng = np.random.default_rng(3)
+    q = np.concatenate([rng.random((200, 2)) * [W + 10, H + 10] - 5, [[np.nan, 3.0], [np.inf, 2.0]]])
+    for iters, tol in ((30, 0.01), (3, 1e-6)):
+        p, res = invert_flow_at(flow, q, iters=iters, tol_px=tol, grid=grid)
+        p_ref, res_ref = _invert_flow_vectorised(flow, q, iters=iters, tol_px=tol, grid=grid)
+        assert np.array_equal(p, p_ref, equal_nan=True)
+        assert np.allclose(res, res_ref, rtol=1e-12, atol=0, equal_nan=True)
+        assert np.isinf(res).any() and np.isnan(res).any() and (res < 0.05).any() and (res > 1).any()
+
+
 def test_track_drops_background_jump_outside_and_nan():
     H = W = 32
     cam = frame_mesh(np.array([[0, 0, 0], [0.1, 0.1, 0.05], [-0.1, -0.1, 0]]), W, H, front=(0, 0, 1))

@@ -249,24 +249,25 @@ def strip_edges(V, F, nb, far, P2, U, strips):
 
 # ---------------------------------------------------------------------- per-frame blend
 @numba.njit(cache=True, nogil=True)
-def blend_translations(indptr, indices, data, rest, t, m, fallback, R, tr, out):
+def blend_translations(index, weight, rest, tm, fallback, R, tr, out):
     """``out[v] = R (rest[v] + d_v) + tr`` with ``d_v = sum_j w_vj m_j t_j / sum_j w_vj m_j`` over
-    the CSR row ``v`` (``indptr, indices, data``), or ``fallback (3,)`` where that sum is at most
-    1e-6 (no tracked controller). ``t (K,3)`` must be 0 where ``m (K,)`` is 0. Float64 throughout.
-    Returns the number of fallback rows."""
+    the row ``v`` of ``index, weight (V, n)`` (padding: weight 0), ``tm (K, 4) = [m t, m]`` (``m``
+    the 0/1 validity of the frame), or ``fallback (3,)`` where that sum is at most 1e-6 (no tracked
+    controller). Float64 throughout. Returns the number of fallback rows."""
     n_bad = 0
-    for v in range(len(rest)):
+    V, n = index.shape
+    for v in range(V):
         den = 0.0
         x = 0.0
         y = 0.0
         z = 0.0
-        for e in range(indptr[v], indptr[v + 1]):
-            c = indices[e]
-            w = data[e] * m[c]
-            den += w
-            x += w * t[c, 0]
-            y += w * t[c, 1]
-            z += w * t[c, 2]
+        for j in range(n):
+            c = index[v, j]
+            w = weight[v, j]
+            x += w * tm[c, 0]
+            y += w * tm[c, 1]
+            z += w * tm[c, 2]
+            den += w * tm[c, 3]
         if den > 1e-6:
             x = rest[v, 0] + x / den
             y = rest[v, 1] + y / den
@@ -279,3 +280,52 @@ def blend_translations(indptr, indices, data, rest, t, m, fallback, R, tr, out):
         for i in range(3):
             out[v, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + tr[i]
     return n_bad
+
+
+# ---------------------------------------------------------------------- flow inversion
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear2(img, x, y):
+    """``vfa.retarget.track.bilinear`` of a 2-channel ``img (H, W, 2)`` at one pixel, float64."""
+    H, W = img.shape[0], img.shape[1]
+    u = 0.0 if np.isnan(x) else min(max(x, 0.0), W - 1.0)
+    v = 0.0 if np.isnan(y) else min(max(y, 0.0), H - 1.0)
+    u0 = min(int(np.floor(u)), W - 2) if W > 1 else 0
+    v0 = min(int(np.floor(v)), H - 2) if H > 1 else 0
+    fu, fv = u - u0, v - v0
+    u1, v1 = min(u0 + 1, W - 1), min(v0 + 1, H - 1)
+    a0 = np.float64(img[v0, u0, 0]) * (1 - fu) + np.float64(img[v0, u1, 0]) * fu
+    b0 = np.float64(img[v1, u0, 0]) * (1 - fu) + np.float64(img[v1, u1, 0]) * fu
+    a1 = np.float64(img[v0, u0, 1]) * (1 - fu) + np.float64(img[v0, u1, 1]) * fu
+    b1 = np.float64(img[v1, u0, 1]) * (1 - fu) + np.float64(img[v1, u1, 1]) * fu
+    return a0 * (1 - fv) + b0 * fv, a1 * (1 - fv) + b1 * fv
+
+
+@numba.njit(cache=True, nogil=True)
+def invert_flow(flow, q, iters, tol_px, grid, p, res):
+    """Per point, the fixed-point iteration of ``vfa.retarget.track.invert_flow_at``
+    (``p <- p + (q - g(p))`` until the step is at most ``tol_px`` or the flow is NaN), then the
+    residual at the returned point (inf outside the image). Writes ``p (K,2)`` and ``res (K,)``."""
+    H, W = flow.shape[0], flow.shape[1]
+    sx, sy = W / 2.0, H / 2.0
+    for i in range(len(q)):
+        px, py = q[i, 0], q[i, 1]
+        for _ in range(iters):
+            gx, gy = _bilinear2(flow, px, py)
+            if grid:
+                gx, gy = (gx + 1.0) * sx - 0.5, (gy + 1.0) * sy - 0.5
+            rx, ry = q[i, 0] - gx, q[i, 1] - gy
+            if not (np.isfinite(rx) and np.isfinite(ry)):
+                break
+            px += rx
+            py += ry
+            if not np.sqrt(rx * rx + ry * ry) > tol_px:
+                break
+        p[i, 0], p[i, 1] = px, py
+        if px >= -0.5 and px <= W - 0.5 and py >= -0.5 and py <= H - 0.5:
+            gx, gy = _bilinear2(flow, px, py)
+            if grid:
+                gx, gy = (gx + 1.0) * sx - 0.5, (gy + 1.0) * sy - 0.5
+            rx, ry = q[i, 0] - gx, q[i, 1] - gy
+            res[i] = np.sqrt(rx * rx + ry * ry)
+        else:
+            res[i] = np.inf

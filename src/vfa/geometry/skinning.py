@@ -62,6 +62,9 @@ class SkinWeights:
         # float32 copy for the per-frame rigid blend (displacements, not positions: float32
         # keeps them to ~1e-7 relative, far below a micrometre at face scale)
         self.matrix32 = self.matrix.astype(np.float32)
+        # dense rows for the compiled blend of translations: padding -> controller 0, weight 0
+        self.blend_index = np.where(ok, idx, 0).astype(np.int32)
+        self.blend_weight = np.where(ok, w, 0.0)
 
     @classmethod
     def from_knn(cls, index, dist, n_controllers: int, eps: float) -> "SkinWeights":
@@ -126,12 +129,12 @@ def blend(
     if rotations is None:
         from vfa.geometry._kernels import blend_translations
 
-        W = weights.matrix
         R, tr = (np.eye(3), np.zeros(3)) if transform is None else transform
         out = np.empty((len(rest), 3))
-        n_bad = blend_translations(W.indptr, W.indices, W.data, np.ascontiguousarray(rest, dtype=np.float64),
-                                   t, m, fallback, np.ascontiguousarray(R, dtype=np.float64),
-                                   np.asarray(tr, dtype=np.float64), out)
+        tm = np.concatenate([t * m[:, None], m[:, None]], axis=1)
+        n_bad = blend_translations(weights.blend_index, weights.blend_weight,
+                                   np.ascontiguousarray(rest, dtype=np.float64), tm, fallback,
+                                   np.ascontiguousarray(R, dtype=np.float64), np.asarray(tr, dtype=np.float64), out)
         return out, int(n_bad)
     R = np.where(m[:, None, None] > 0, rotations, np.eye(3))
     c = np.asarray(centers, dtype=np.float64)

@@ -62,34 +62,17 @@ def invert_flow_at(flow_px: np.ndarray, q: np.ndarray, iters: int = 30, tol_px: 
     converges when ``g`` is close to a local translation (``|I - Dg| < 1``); the residual tells
     the caller which controllers did not.
     """
-    q = np.asarray(q, dtype=np.float64)
-    p = q.copy()
-    H, W = flow_px.shape[:2]
-    if grid:
-        sc = np.array([W / 2.0, H / 2.0])
+    from vfa.geometry._kernels import invert_flow
 
-        def g(x):
-            return (bilinear(flow_px, x) + 1.0) * sc - 0.5
-    else:
-
-        def g(x):
-            return bilinear(flow_px, x)
-
-    res = np.full(len(q), np.inf)
-    active = np.ones(len(q), dtype=bool)
-    for _ in range(iters):
-        idx = np.nonzero(active)[0]
-        if len(idx) == 0:
-            break
-        r = q[idx] - g(p[idx])
-        bad = ~np.isfinite(r).all(axis=1)  # NaN flow under the point: stop there
-        r[bad] = 0.0
-        res[idx] = np.where(bad, np.nan, np.linalg.norm(r, axis=1))
-        p[idx] += r
-        active[idx] = ~bad & (res[idx] > tol_px)
-    # final residual at the returned position
-    inside = (p[:, 0] >= -0.5) & (p[:, 0] <= W - 0.5) & (p[:, 1] >= -0.5) & (p[:, 1] <= H - 0.5)
-    res = np.where(inside, np.linalg.norm(q - g(p), axis=1), np.inf)
+    q = np.ascontiguousarray(q, dtype=np.float64).reshape(-1, 2)
+    flow = np.ascontiguousarray(flow_px)
+    if not np.issubdtype(flow.dtype, np.floating):
+        flow = flow.astype(np.float64)
+    p = np.empty_like(q)
+    res = np.empty(len(q))
+    # one compiled loop over the points (the same steps as a vectorised iteration over the still
+    # unconverged ones, which costs ~10 numpy calls per step)
+    invert_flow(flow, q, int(iters), float(tol_px), bool(grid), p, res)
     return p, res
 
 
