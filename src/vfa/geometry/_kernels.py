@@ -248,6 +248,24 @@ def strip_edges(V, F, nb, far, P2, U, strips):
 
 
 # ---------------------------------------------------------------------- per-frame blend
+@numba.njit(cache=True, nogil=True, inline="always")
+def _finish_row(out, v, rest, x, y, z, den, fallback, R, tr):
+    """Write ``R (rest[v] + (x, y, z) / den) + tr`` (or with ``fallback`` when ``den <= 1e-6``);
+    True for a fallback row."""
+    bad = not den > 1e-6
+    if bad:
+        x = rest[v, 0] + fallback[0]
+        y = rest[v, 1] + fallback[1]
+        z = rest[v, 2] + fallback[2]
+    else:
+        x = rest[v, 0] + x / den
+        y = rest[v, 1] + y / den
+        z = rest[v, 2] + z / den
+    for i in range(3):
+        out[v, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + tr[i]
+    return bad
+
+
 @numba.njit(cache=True, nogil=True)
 def blend_translations(index, weight, rest, tm, fallback, R, tr, out):
     """``out[v] = R (rest[v] + d_v) + tr`` with ``d_v = sum_j w_vj m_j t_j / sum_j w_vj m_j`` over
@@ -268,17 +286,28 @@ def blend_translations(index, weight, rest, tm, fallback, R, tr, out):
             y += w * tm[c, 1]
             z += w * tm[c, 2]
             den += w * tm[c, 3]
-        if den > 1e-6:
-            x = rest[v, 0] + x / den
-            y = rest[v, 1] + y / den
-            z = rest[v, 2] + z / den
-        else:
-            n_bad += 1
-            x = rest[v, 0] + fallback[0]
-            y = rest[v, 1] + fallback[1]
-            z = rest[v, 2] + fallback[2]
-        for i in range(3):
-            out[v, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + tr[i]
+        n_bad += _finish_row(out, v, rest, x, y, z, den, fallback, R, tr)
+    return n_bad
+
+
+@numba.njit(cache=True, nogil=True)
+def blend_translations_csr(indptr, indices, data, rest, tm, fallback, R, tr, out):
+    """:func:`blend_translations` over the CSR rows ``(indptr, indices, data)`` (rows of very
+    different lengths: smoothed weights)."""
+    n_bad = 0
+    for v in range(len(rest)):
+        den = 0.0
+        x = 0.0
+        y = 0.0
+        z = 0.0
+        for e in range(indptr[v], indptr[v + 1]):
+            c = indices[e]
+            w = data[e]
+            x += w * tm[c, 0]
+            y += w * tm[c, 1]
+            z += w * tm[c, 2]
+            den += w * tm[c, 3]
+        n_bad += _finish_row(out, v, rest, x, y, z, den, fallback, R, tr)
     return n_bad
 
 
@@ -329,3 +358,69 @@ def invert_flow(flow, q, iters, tol_px, grid, p, res):
             res[i] = np.sqrt(rx * rx + ry * ry)
         else:
             res[i] = np.inf
+
+
+# ---------------------------------------------------------------------- rigid fit
+@numba.njit(cache=True, nogil=True)
+def kabsch_weighted(P, Q, w):
+    """``vfa.retarget.rigid.kabsch`` for ``P, Q (N, 3)``, weights ``w (N,)`` with a positive sum:
+    ``(R (3,3), t (3,))``, float64, a proper rotation."""
+    sw = 0.0
+    cp = np.zeros(3)
+    cq = np.zeros(3)
+    for i in range(len(P)):
+        sw += w[i]
+        for a in range(3):
+            cp[a] += w[i] * P[i, a]
+            cq[a] += w[i] * Q[i, a]
+    cp /= sw
+    cq /= sw
+    H = np.zeros((3, 3))
+    for i in range(len(P)):
+        for a in range(3):
+            pa = (P[i, a] - cp[a]) * w[i]
+            for b in range(3):
+                H[a, b] += pa * (Q[i, b] - cq[b])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.linalg.det(Vt.T @ U.T)
+    D = np.eye(3)
+    D[2, 2] = -1.0 if d < 0 else 1.0
+    R = Vt.T @ D @ U.T
+    return R, cq - R @ cp
+
+
+@numba.njit(cache=True, nogil=True)
+def tukey_irls(P, Q, wi, R, t, min_scale, iters):
+    """The IRLS loop of ``vfa.retarget.rigid.robust_rigid`` from ``(R, t)``: Tukey-biweight
+    weights with the cut-off ``4.685 * max(median residual / 1.54, min_scale)``, refit, until the
+    fit moves by less than 1e-7 (rotation) and ``1e-4 * min_scale`` (translation), fewer than 3
+    points keep a weight, or ``iters`` refits. Returns ``(R, t, weights (N,))``."""
+    N = len(P)
+    w = wi.copy()
+    r = np.empty(N)
+    for _ in range(iters):
+        for i in range(N):
+            s = 0.0
+            for a in range(3):
+                x = R[a, 0] * P[i, 0] + R[a, 1] * P[i, 1] + R[a, 2] * P[i, 2] + t[a] - Q[i, a]
+                s += x * x
+            r[i] = np.sqrt(s)
+        pos = w > 0
+        med = np.median(r[pos]) if pos.any() else np.median(r)
+        c = 4.685 * max(med / 1.54, min_scale)  # the median norm of 3D Gaussian residuals is 1.54 sigma
+        w_new = np.zeros(N)
+        n_pos = 0
+        for i in range(N):
+            u = r[i] / c
+            if u < 1:
+                w_new[i] = wi[i] * (1 - u * u) ** 2
+            if w_new[i] > 0:
+                n_pos += 1
+        if n_pos < 3:
+            break
+        R_new, t_new = kabsch_weighted(P, Q, w_new)
+        done = np.abs(R_new - R).max() < 1e-7 and np.abs(t_new - t).max() < 1e-4 * min_scale
+        R, t, w = R_new, t_new, w_new
+        if done:
+            break
+    return R, t, w

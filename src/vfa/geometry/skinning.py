@@ -62,9 +62,11 @@ class SkinWeights:
         # float32 copy for the per-frame rigid blend (displacements, not positions: float32
         # keeps them to ~1e-7 relative, far below a micrometre at face scale)
         self.matrix32 = self.matrix.astype(np.float32)
-        # dense rows for the compiled blend of translations: padding -> controller 0, weight 0
-        self.blend_index = np.where(ok, idx, 0).astype(np.int32)
-        self.blend_weight = np.where(ok, w, 0.0)
+        # dense rows for the compiled blend of translations (padding -> controller 0, weight 0),
+        # unless padding would more than a quarter the work (rows of very different lengths)
+        self.blend_dense = idx.size <= 1.25 * max(self.matrix.nnz, 1)
+        self.blend_index = np.where(ok, idx, 0).astype(np.int32) if self.blend_dense else None
+        self.blend_weight = np.where(ok, w, 0.0) if self.blend_dense else None
 
     @classmethod
     def from_knn(cls, index, dist, n_controllers: int, eps: float) -> "SkinWeights":
@@ -127,14 +129,18 @@ def blend(
     t = np.where(m[:, None] > 0, t, 0.0)
     fallback = (t * m[:, None]).sum(0) / m.sum() if m.sum() > 0 else np.zeros(3)
     if rotations is None:
-        from vfa.geometry._kernels import blend_translations
+        from vfa.geometry._kernels import blend_translations, blend_translations_csr
 
         R, tr = (np.eye(3), np.zeros(3)) if transform is None else transform
         out = np.empty((len(rest), 3))
         tm = np.concatenate([t * m[:, None], m[:, None]], axis=1)
-        n_bad = blend_translations(weights.blend_index, weights.blend_weight,
-                                   np.ascontiguousarray(rest, dtype=np.float64), tm, fallback,
-                                   np.ascontiguousarray(R, dtype=np.float64), np.asarray(tr, dtype=np.float64), out)
+        args = (np.ascontiguousarray(rest, dtype=np.float64), tm, fallback,
+                np.ascontiguousarray(R, dtype=np.float64), np.asarray(tr, dtype=np.float64), out)
+        if weights.blend_dense:
+            n_bad = blend_translations(weights.blend_index, weights.blend_weight, *args)
+        else:
+            W = weights.matrix
+            n_bad = blend_translations_csr(W.indptr, W.indices, W.data, *args)
         return out, int(n_bad)
     R = np.where(m[:, None, None] > 0, rotations, np.eye(3))
     c = np.asarray(centers, dtype=np.float64)

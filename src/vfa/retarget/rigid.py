@@ -14,6 +14,8 @@ Rigid transforms are ``(R (3,3), t (3,))`` acting as ``x -> R x + t`` on row vec
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = ["kabsch", "robust_rigid", "apply_rigid", "invert_rigid", "STABLE_LANDMARKS", "rotation_angle_deg"]
@@ -36,20 +38,23 @@ def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> tuple[n
     """Best rigid ``(R, t)`` with ``Q ~ P @ R.T + t`` for ``P, Q (N, 3)`` and weights ``w (N,)``
     (None = equal), in float64. A proper rotation (det +1). Fewer than 3 points with positive
     weight, or all of them on a line, give the best rotation the data allow (identity when none)."""
-    P = np.asarray(P, dtype=np.float64)
-    Q = np.asarray(Q, dtype=np.float64)
-    w = np.ones(len(P)) if w is None else np.asarray(w, dtype=np.float64)
-    sw = w.sum()
-    if sw <= 0 or len(P) == 0:
+    from vfa.geometry._kernels import kabsch_weighted
+
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    Q = np.ascontiguousarray(Q, dtype=np.float64).reshape(-1, 3)
+    w = np.ones(len(P)) if w is None else np.ascontiguousarray(w, dtype=np.float64).reshape(-1)
+    if len(P) == 0 or w.sum() <= 0:
         return np.eye(3), np.zeros(3)
-    cp = (w[:, None] * P).sum(0) / sw
-    cq = (w[:, None] * Q).sum(0) / sw
-    H = ((P - cp) * w[:, None]).T @ (Q - cq)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    d = 1.0 if d == 0 else d
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    return R, cq - R @ cp
+    return kabsch_weighted(P, Q, w)  # compiled: the fit runs several times per frame
+
+
+@functools.lru_cache(maxsize=64)
+def _subsets(n: int, n_starts: int, seed: int) -> np.ndarray:
+    """``(n_starts, 4)`` random 4-point subsets of ``n`` points (seeded: the same every call)."""
+    rng = np.random.default_rng(seed)
+    sub = np.argsort(rng.random((n_starts, n)), axis=1)[:, :4]
+    sub.flags.writeable = False
+    return sub
 
 
 def _kabsch_batch(P: np.ndarray, Q: np.ndarray):
@@ -111,28 +116,18 @@ def robust_rigid(P: np.ndarray, Q: np.ndarray, valid: np.ndarray | None = None, 
     R, t = kabsch(Pi, Qi, wi)
     best = ((residual((R, t)) < tol) * wi).sum()
     if len(idx) >= 8 and n_starts > 0:  # minimal subsets, all at once
-        rng = np.random.default_rng(seed)
-        sub = np.argsort(rng.random((n_starts, len(idx))), axis=1)[:, :4]
+        sub = _subsets(len(idx), n_starts, seed)
         Rs, ts = _kabsch_batch(Pi[sub], Qi[sub])
         res = np.linalg.norm(np.einsum("sij,nj->sni", Rs, Pi) + ts[:, None] - Qi[None], axis=2)
         scores = ((res < tol) * wi).sum(1)
         k = int(np.argmax(scores))
         if scores[k] > best:
             R, t = Rs[k], ts[k]
-    w = wi.copy()
-    for _ in range(iters):
-        r = residual((R, t))
-        med = np.median(r[w > 0]) if (w > 0).any() else np.median(r)
-        c = 4.685 * max(med / 1.54, min_scale)  # the median norm of 3D Gaussian residuals is 1.54 sigma
-        u = r / c
-        w_new = wi * np.where(u < 1, (1 - u**2) ** 2, 0.0)
-        if (w_new > 0).sum() < 3:
-            break
-        R_new, t_new = kabsch(Pi, Qi, w_new)
-        done = np.abs(R_new - R).max() < 1e-7 and np.abs(t_new - t).max() < 1e-4 * min_scale
-        R, t, w = R_new, t_new, w_new
-        if done:
-            break
+    from vfa.geometry._kernels import tukey_irls
+
+    R, t, w = tukey_irls(np.ascontiguousarray(Pi), np.ascontiguousarray(Qi), np.ascontiguousarray(wi, dtype=np.float64),
+                         np.ascontiguousarray(R, dtype=np.float64), np.ascontiguousarray(t, dtype=np.float64),
+                         float(min_scale), int(iters))
     out_w = np.zeros(N)
     out_w[idx] = w
     return R, t, out_w
