@@ -122,6 +122,52 @@ def _rays_through(camera, uv: np.ndarray):
     return o, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def _landmark_pixels(mesh, camera, det_cam, r, landmarks_px):
+    """``(render, uv_det (N, 2), ids (N,))``: MediaPipe's landmarks on the render ``r`` of
+    ``det_cam`` (lid points moved onto the lid skin; an untextured render when a texture hides
+    the face), or the given ``landmarks_px`` in ``camera``'s pixels moved to ``det_cam``'s (ids -1)."""
+    from vfa.geometry.render import Renderer
+
+    if landmarks_px is None:
+        lm = detect_landmarks(r.color)
+        if lm is None and (mesh.texture is not None or mesh.vertex_colors is not None):
+            # a non-skin texture (a stylised head): the bare geometry may still read as a face;
+            # controllers are surface points, so either render gives valid ones
+            r = Renderer(mesh.untextured()).render(det_cam)
+            lm = detect_landmarks(r.color)
+        if lm is None:
+            raise InputError(NO_FACE_HELP, mesh.path)
+        return r, lid_points(lm[:, :2]), np.arange(len(lm))  # lid controllers on the lid skin
+    uv = np.asarray(landmarks_px, dtype=np.float64).reshape(-1, 2)
+    # camera pixels -> detection pixels (pixel centres kept, as Camera.resized)
+    sx, sy = det_cam.width / camera.width, det_cam.height / camera.height
+    uv_det = np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], axis=1)
+    return r, uv_det, np.full(len(uv), -1, dtype=np.int64)
+
+
+def _depth_jump(depth: np.ndarray, uv: np.ndarray, max_jump: float) -> np.ndarray:
+    """``(N,)`` True where the 3x3 neighbourhood of pixel ``uv`` in ``depth (H, W)`` touches the
+    background or spans more than ``max_jump``."""
+    Hd, Wd = depth.shape
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, Wd - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, Hd - 1)
+    win = []
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            win.append(depth[np.clip(vi + dv, 0, Hd - 1), np.clip(ui + du, 0, Wd - 1)])
+    win = np.stack(win, axis=1).astype(np.float64)
+    return (win <= 0).any(axis=1) | (win.max(1) - win.min(1) > max_jump)
+
+
+def _priorities(n: int) -> np.ndarray:
+    """Crowding priority of MediaPipe's ``n`` landmarks: 0 lips and eyelids, 1 irises, 2 the rest."""
+    prio = np.full(n, 2.0)
+    prio[_iris_landmarks()[_iris_landmarks() < n]] = 1
+    prio[lip_landmarks()[lip_landmarks() < n]] = 0
+    prio[eyelid_landmarks()[eyelid_landmarks() < n]] = 0
+    return prio
+
+
 def find_controllers(
     mesh,
     camera,
@@ -150,23 +196,7 @@ def find_controllers(
     scale = max(1.0, detect_size / max(camera.width, camera.height))
     det_cam = camera if scale == 1.0 else camera.resized(round(camera.width * scale), round(camera.height * scale))
     r = renderer.render(det_cam)
-    if landmarks_px is None:
-        lm = detect_landmarks(r.color)
-        if lm is None and (mesh.texture is not None or mesh.vertex_colors is not None):
-            # a non-skin texture (a stylised head): the bare geometry may still read as a face;
-            # controllers are surface points, so either render gives valid ones
-            r = Renderer(mesh.untextured()).render(det_cam)
-            lm = detect_landmarks(r.color)
-        if lm is None:
-            raise InputError(NO_FACE_HELP, mesh.path)
-        uv_det = lid_points(lm[:, :2])  # lid controllers on the lid skin, not the eyeball
-        ids = np.arange(len(lm))
-    else:
-        uv = np.asarray(landmarks_px, dtype=np.float64).reshape(-1, 2)
-        # camera pixels -> detection pixels (pixel centres kept, as Camera.resized)
-        sx, sy = det_cam.width / camera.width, det_cam.height / camera.height
-        uv_det = np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], axis=1)
-        ids = np.full(len(uv), -1, dtype=np.int64)
+    r, uv_det, ids = _landmark_pixels(mesh, camera, det_cam, r, landmarks_px)
     report = {"landmarks": len(uv_det)}
     Hd, Wd = r.depth.shape
     inside = (uv_det[:, 0] >= 0) & (uv_det[:, 0] <= Wd - 1) & (uv_det[:, 1] >= 0) & (uv_det[:, 1] <= Hd - 1)
@@ -174,27 +204,14 @@ def find_controllers(
     tri, bary, _ = renderer.cast(o, d)
     hit = inside & (tri >= 0)
     report["off_surface"] = int((~hit).sum())
-    # depth discontinuity in the 3x3 neighbourhood of the landmark pixel
-    ui = np.clip(np.round(uv_det[:, 0]).astype(int), 0, Wd - 1)
-    vi = np.clip(np.round(uv_det[:, 1]).astype(int), 0, Hd - 1)
-    win = []
-    for dv in (-1, 0, 1):
-        for du in (-1, 0, 1):
-            win.append(r.depth[np.clip(vi + dv, 0, Hd - 1), np.clip(ui + du, 0, Wd - 1)])
-    win = np.stack(win, axis=1).astype(np.float64)
-    jump = (win <= 0).any(axis=1) | (win.max(1) - win.min(1) > depth_jump_rel * mesh.scale)
+    jump = _depth_jump(r.depth, uv_det, depth_jump_rel * mesh.scale)
     bad_depth = hit & jump
     report["depth_discontinuity"] = int(bad_depth.sum())
     keep = hit & ~jump
     pts = np.einsum("kc,kcd->kd", bary, mesh.vertices[mesh.faces[np.maximum(tri, 0)]])
     # crowding, in the camera's pixels; lips and eyelids first, irises next, then the rest
     uv_cam = camera.project(pts)[:, :2]
-    prio = np.zeros(len(uv_det))
-    if landmarks_px is None:
-        prio[:] = 2
-        prio[_iris_landmarks()[_iris_landmarks() < len(prio)]] = 1
-        prio[lip_landmarks()[lip_landmarks() < len(prio)]] = 0
-        prio[eyelid_landmarks()[eyelid_landmarks() < len(prio)]] = 0
+    prio = _priorities(len(uv_det)) if landmarks_px is None else np.zeros(len(uv_det))
     order = [i for i in np.lexsort((np.arange(len(prio)), prio)) if keep[i]]
     kept = _crowding(uv_cam, order, ids, min_spacing_px)
     report["crowded"] = int(keep.sum()) - len(kept)

@@ -155,43 +155,8 @@ class MeshRetargeter:
         self.outlier_m = None if outlier_rel is None else outlier_rel * mesh.scale
         self.min_valid = max(1, int(np.ceil(min_valid_fraction * K)))
         self.strict = strict
-        c = self.controllers
-        if weights == "geodesic":
-            self.solver = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir)
-            knn = self.solver.knn(c.tri, c.bary, k=k)
-        else:
-            self.solver = None
-            knn = knn_euclidean(mesh.vertices, c.points, k=k)
-        self.knn = knn
-        self.skin = SkinWeights.from_knn(knn.index, knn.dist, K, eps=(eps_rel * mesh.scale) ** 2)
-        if smooth_vertices is not None:
-            from vfa.retarget.filters import smoothed_weights
-
-            self.skin = smoothed_weights(self.skin, mesh.faces, *smooth_vertices)
-        self.source_uv = camera.project(c.points.astype(np.float64))[:, :2]
-        # rest positions read through the same path as the frames (bilinear depth of the source
-        # render at the controller pixel, unprojected), so that an identity flow with the source
-        # depth gives exactly zero motion; controllers whose rest depth cannot be read (silhouette)
-        # are never tracked
-        from vfa.geometry.render import Renderer
-
-        self.rest_depth = Renderer(mesh).render(camera, shading="none").depth
-        rest = track_controllers(
-            np.stack(np.meshgrid(np.arange(camera.width, dtype=np.float64),
-                                 np.arange(camera.height, dtype=np.float64)), axis=-1),
-            self.rest_depth.astype(np.float64), camera, self.source_uv, max_depth_jump_m=self.depth_jump_m)
-        self.trackable = rest.valid
-        self.rest_points = np.where(rest.valid[:, None], rest.positions, c.points)
-        self._source_rest = (self.rest_points.copy(), self.trackable.copy())
-        # geodesic neighbourhoods of the controllers (rigid option, outlier test): the k nearest
-        # controllers of the corner vertex with the largest barycentric weight
-        corner = mesh.faces[c.tri, np.argmax(c.bary, axis=1)]
-        if weights == "geodesic":
-            nbr = knn.index[corner]
-        else:  # the ablation changes the blending weights only, not the tracking
-            gknn = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir).knn(c.tri, c.bary, k=k)
-            nbr = gknn.index[corner]
-        self._neighbours = np.where(nbr >= 0, nbr, np.arange(K)[:, None])
+        self._build_weights(weights, k, eps_rel, smooth_vertices, cache_dir)
+        self._read_rest()
         from vfa.retarget.rigid import STABLE_LANDMARKS
 
         self.head = head
@@ -206,6 +171,51 @@ class MeshRetargeter:
         si = mesh.source_index
         self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
         self.reset()
+
+    def _build_weights(self, weights: str, k: int, eps_rel: float, smooth_vertices, cache_dir) -> None:
+        """``self.knn``, ``self.skin`` (the blending weights) and ``self._neighbours (K, k)`` (each
+        controller's geodesic neighbourhood: rigid option, outlier test, rigid parts)."""
+        mesh, c = self.mesh, self.controllers
+        K = len(c)
+        if weights == "geodesic":
+            self.solver = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir)
+            knn = self.solver.knn(c.tri, c.bary, k=k)
+        else:
+            self.solver = None
+            knn = knn_euclidean(mesh.vertices, c.points, k=k)
+        self.knn = knn
+        self.skin = SkinWeights.from_knn(knn.index, knn.dist, K, eps=(eps_rel * mesh.scale) ** 2)
+        if smooth_vertices is not None:
+            from vfa.retarget.filters import smoothed_weights
+
+            self.skin = smoothed_weights(self.skin, mesh.faces, *smooth_vertices)
+        # geodesic neighbourhoods of the controllers: the k nearest controllers of the corner
+        # vertex with the largest barycentric weight
+        corner = mesh.faces[c.tri, np.argmax(c.bary, axis=1)]
+        if weights == "geodesic":
+            nbr = knn.index[corner]
+        else:  # the ablation changes the blending weights only, not the tracking
+            gknn = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir).knn(c.tri, c.bary, k=k)
+            nbr = gknn.index[corner]
+        self._neighbours = np.where(nbr >= 0, nbr, np.arange(K)[:, None])
+
+    def _read_rest(self) -> None:
+        """Rest positions read through the same path as the frames (bilinear depth of the source
+        render at the controller pixel, unprojected), so that an identity flow with the source
+        depth gives exactly zero motion; controllers whose rest depth cannot be read (silhouette)
+        are never tracked. Sets ``source_uv``, ``rest_depth``, ``trackable``, ``rest_points``."""
+        from vfa.geometry.render import Renderer
+
+        mesh, camera, c = self.mesh, self.camera, self.controllers
+        self.source_uv = camera.project(c.points.astype(np.float64))[:, :2]
+        self.rest_depth = Renderer(mesh).render(camera, shading="none").depth
+        rest = track_controllers(
+            np.stack(np.meshgrid(np.arange(camera.width, dtype=np.float64),
+                                 np.arange(camera.height, dtype=np.float64)), axis=-1),
+            self.rest_depth.astype(np.float64), camera, self.source_uv, max_depth_jump_m=self.depth_jump_m)
+        self.trackable = rest.valid
+        self.rest_points = np.where(rest.valid[:, None], rest.positions, c.points)
+        self._source_rest = (self.rest_points.copy(), self.trackable.copy())
 
     def _find_rigid_parts(self, k: int) -> list:
         """``[(vertices (n,), controllers (m,), weights (m,))]`` of the components without a controller."""
@@ -326,6 +336,30 @@ class MeshRetargeter:
         y = self._head_euro(x)[0]
         return Rotation.from_rotvec(y[:3]).as_matrix(), y[3:]
 
+    def _usable(self, tr) -> np.ndarray:
+        """``(K,)`` the controllers of this frame's tracking ``tr`` to blend: tracked, trackable at
+        rest, not outliers (:meth:`_outliers`); counts the frame and the dropped ones in ``stats``."""
+        self.stats["frames"] += 1
+        for r, n in tr.counts.items():
+            self.stats[f"dropped_{r}"] += n
+        valid = tr.valid & self.trackable
+        if self.outlier_m is not None and valid.any():
+            out_mask = self._outliers(tr.positions - self.rest_points, valid)
+            tr.counts["outlier"] = int(out_mask.sum())
+            self.stats["dropped_outlier"] += int(out_mask.sum())
+            valid = valid & ~out_mask
+        return valid
+
+    def _fallback(self, tr, valid: np.ndarray) -> np.ndarray:
+        """Too few controllers: raise when ``strict``, else warn, count and keep the previous frame."""
+        msg = (f"only {int(valid.sum())} of {len(valid)} controllers could be tracked in this frame "
+               f"(dropped: {', '.join(f'{k} {v}' for k, v in tr.counts.items() if v)})")
+        if self.strict:
+            raise InputError(msg)
+        self.stats["frames_fallback"] += 1
+        warnings.warn(msg + "; keeping the previous frame", RuntimeWarning, stacklevel=3)
+        return self.mesh.vertices.copy() if self._last is None else self._last.copy()
+
     def deform_cleaned(self, flow, animated_depth, offsets=None, head_pose=None) -> np.ndarray:
         """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``.
 
@@ -337,23 +371,9 @@ class MeshRetargeter:
         measured elsewhere (``vfa animate --head depth``): the controllers' own rigid motion is
         factored out as with ``head='controllers'`` and this one applied instead."""
         tr = self.track(flow, animated_depth)
-        self.stats["frames"] += 1
-        for r, n in tr.counts.items():
-            self.stats[f"dropped_{r}"] += n
-        valid = tr.valid & self.trackable
-        if self.outlier_m is not None and valid.any():
-            out_mask = self._outliers(tr.positions - self.rest_points, valid)
-            tr.counts["outlier"] = int(out_mask.sum())
-            self.stats["dropped_outlier"] += int(out_mask.sum())
-            valid = valid & ~out_mask
+        valid = self._usable(tr)
         if valid.sum() < self.min_valid:
-            msg = (f"only {int(valid.sum())} of {len(valid)} controllers could be tracked in this frame "
-                   f"(dropped: {', '.join(f'{k} {v}' for k, v in tr.counts.items() if v)})")
-            if self.strict:
-                raise InputError(msg)
-            self.stats["frames_fallback"] += 1
-            warnings.warn(msg + "; keeping the previous frame", RuntimeWarning, stacklevel=2)
-            return self.mesh.vertices.copy() if self._last is None else self._last.copy()
+            return self._fallback(tr, valid)
         X = tr.positions
         if self.temporal_alpha < 1:
             if self._filtered is None:
