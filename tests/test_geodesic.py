@@ -274,6 +274,22 @@ def test_cache_round_trip_and_corrupt_entry(tmp_path):
     assert np.array_equal(KNNResult.load(path).dist, r1.dist)
 
 
+def test_edge_distance_from_matches_networkx():
+    import networkx as nx
+
+    from vfa.geometry.geodesic import edge_distance_from
+
+    V, F = sphere_mesh(subdiv=2, seed=9)
+    G = nx.Graph()
+    for f in F:
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            G.add_edge(int(f[a]), int(f[b]), weight=float(np.linalg.norm(V[f[a]] - V[f[b]])))
+    src = [3, 17, 101]
+    ref = nx.multi_source_dijkstra_path_length(G, src)
+    d = edge_distance_from(V, F, src)
+    assert np.allclose(d, [ref[i] for i in range(len(V))], rtol=1e-12, atol=0)
+
+
 def test_bad_input():
     V, F = sphere_mesh(subdiv=1)
     with pytest.raises(ValueError, match="vertices"):

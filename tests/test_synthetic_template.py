@@ -5,8 +5,8 @@ import itertools
 import numpy as np
 import pytest
 
-from vfa.synthetic.expressions import (EXPRESSIONS, ExpressionRig, TrajectoryConfig,
-                                            geodesic_from, talking_trajectory)
+from vfa.geometry.geodesic import edge_distance_from
+from vfa.synthetic.expressions import EXPRESSIONS, ExpressionRig, TrajectoryConfig, talking_trajectory
 from vfa.synthetic.identity import identity_shape, sample_identity
 from vfa.synthetic.interior import split_loop
 from vfa.synthetic.refine import build_refinement, split_for, vertex_count
@@ -223,5 +223,5 @@ def test_identities_vary_and_splits_are_disjoint():
     for s in shapes:
         width = np.linalg.norm(s[454] - s[234])
         assert 0.12 < width < 0.16
-    d = geodesic_from(shapes[0], face_template("astronaut").faces, [1])
+    d = edge_distance_from(shapes[0], face_template("astronaut").faces, [1])
     assert np.isfinite(d).all()

@@ -48,6 +48,7 @@ __all__ = [
     "KNNResult",
     "knn_geodesic",
     "knn_euclidean",
+    "edge_distance_from",
     "surface_points",
     "mesh_hash",
     "default_cache_dir",
@@ -370,6 +371,14 @@ class GeodesicSolver:
         G, _ = self._graph(np.array([tri]), np.asarray(bary, dtype=np.float64).reshape(1, 3))
         return dijkstra(G, directed=True, indices=self.n)[: self.n]
 
+    def distance_from_vertices(self, sources) -> np.ndarray:
+        """Graph distance ``(V,)`` of every vertex from the nearest of the vertex set ``sources``
+        (one multi-source Dijkstra; inf on components without a source)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        src = np.asarray(sources, dtype=np.int64).reshape(-1)
+        return np.asarray(dijkstra(self._vertex_graph(), directed=False, indices=src, min_only=True))
+
     def knn(self, tri, bary, k: int = 10) -> KNNResult:
         """The ``k`` nearest sources of every vertex by geodesic distance (exact on the surface
         graph: one ``k``-label Dijkstra, module docstring).
@@ -456,6 +465,13 @@ def knn_geodesic(vertices, faces, tri, bary, k: int = 10, strips: int = 4, cache
     if path is not None:
         res.save(path)
     return res
+
+
+def edge_distance_from(vertices, faces, sources) -> np.ndarray:
+    """Mesh-edge (Dijkstra) distance ``(V,)`` from the nearest of the vertex set ``sources``:
+    :meth:`GeodesicSolver.distance_from_vertices` on the edge graph (``strips=1``), the coarse,
+    cheap geodesic the synthetic world's expression fields are defined with."""
+    return GeodesicSolver(vertices, faces, strips=1).distance_from_vertices(sources)
 
 
 def knn_euclidean(vertices, points, k: int = 10) -> KNNResult:

@@ -1,8 +1,8 @@
 """Expressions as blend fields on the template surface, rigid head motion, talking trajectories.
 
 An :class:`ExpressionRig` holds, for every vertex of a mesh, the fields of the expressions in
-:data:`EXPRESSIONS`, all defined on the 468-vertex template from geodesic (edge-graph) distances
-to facial features, so the mouth hole separates the lips: the upper lip never follows the jaw.
+:data:`EXPRESSIONS`, all defined on the 468-vertex template from geodesic (edge-graph,
+:func:`vfa.geometry.geodesic.edge_distance_from`) distances to facial features, so the mouth hole separates the lips: the upper lip never follows the jaw.
 
 - linear fields ``disp (E_lin, V, 3)`` (metres at parameter 1): smile, frown, pucker, lip_press,
   brow (+1 raise, -1 lower), cheek_puff;
@@ -27,8 +27,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
+
+from vfa.geometry.geodesic import edge_distance_from
 
 EXPRESSIONS = ("jaw_open", "smile", "frown", "pucker", "lip_press", "brow", "blink_right",
                "blink_left", "cheek_puff")
@@ -50,17 +51,11 @@ _CHIN = 152
 
 
 def _graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """Symmetric edge-length adjacency ``(V, V)`` (the harmonic fields' uniform Laplacian)."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     w = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
     g = sp.coo_matrix((w, (e[:, 0], e[:, 1])), shape=(len(vertices),) * 2).tocsr()
     return g.maximum(g.T)
-
-
-def geodesic_from(vertices, faces, sources) -> np.ndarray:
-    """Edge-graph (Dijkstra) distance ``(V,)`` from the vertex set ``sources``."""
-    g = _graph(np.asarray(vertices), np.asarray(faces))
-    d = csgraph.dijkstra(g, directed=False, indices=np.asarray(sources, dtype=np.int64), min_only=True)
-    return np.asarray(d)
 
 
 def _harmonic(vertices, faces, fixed: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -146,9 +141,9 @@ class ExpressionRig:
         upper_in, lower_in = upper[1:-1], lower[1:-1]
         # the jaw weight is pinned away from the corners, which stretch like real lip corners
         upper_pin, lower_pin = upper[3:-3], lower[3:-3]
-        d_mouth = geodesic_from(v, f, mouth)
-        d_upper = geodesic_from(v, f, upper_in)
-        d_lower = geodesic_from(v, f, lower_in)
+        d_mouth = edge_distance_from(v, f, mouth)
+        d_upper = edge_distance_from(v, f, upper_in)
+        d_lower = edge_distance_from(v, f, lower_in)
         mouth_c = v[mouth].mean(0)
 
         # jaw weight: 1 on the lower lip and chin, 0 on the upper lip and above the nose base
@@ -168,11 +163,11 @@ class ExpressionRig:
         # smile: corners up, out and back; cheeks up
         for k, c in enumerate(corners):
             sgn = -1.0 if k == 0 else 1.0
-            g = np.exp(-((geodesic_from(v, f, [c]) / (0.16 * width)) ** 2))
+            g = np.exp(-((edge_distance_from(v, f, [c]) / (0.16 * width)) ** 2))
             disp[0] += g[:, None] * np.array([sgn * 0.008, 0.009, -0.004])
             disp[1] += g[:, None] * np.array([sgn * 0.002, -0.007, -0.001])
         for k, c in enumerate(_CHEEKS):
-            g = np.exp(-((geodesic_from(v, f, [c]) / (0.14 * width)) ** 2))
+            g = np.exp(-((edge_distance_from(v, f, [c]) / (0.14 * width)) ** 2))
             disp[0] += g[:, None] * np.array([0.0, 0.003, 0.0015])
         # the chin-side lower lip stays put for frown except near the corners
         # pucker: lips forward and towards the mouth centre
@@ -193,13 +188,13 @@ class ExpressionRig:
         disp[3, :, 2] = -0.0015 * (w_up + w_lo)
         # brow: raise (+1); -1 lowers and knits
         for k, ids in enumerate(_BROWS):
-            g = np.exp(-((geodesic_from(v, f, list(ids)) / (0.2 * width)) ** 2))
+            g = np.exp(-((edge_distance_from(v, f, list(ids)) / (0.2 * width)) ** 2))
             sgn = 1.0 if k == 0 else -1.0
             disp[4] += g[:, None] * np.array([-sgn * 0.0006, 0.006, 0.0])
         # cheek puff: cheeks out along their normal, lips slightly pressed forward
         normals = _vertex_normals(v, f)
         for c in _CHEEKS:
-            g = np.exp(-((geodesic_from(v, f, [c]) / (0.2 * width)) ** 2))
+            g = np.exp(-((edge_distance_from(v, f, [c]) / (0.2 * width)) ** 2))
             disp[5] += 0.007 * g[:, None] * normals
         disp[5, :, 2] += 0.002 * near_mouth
         del near_mouth
@@ -215,7 +210,7 @@ class ExpressionRig:
             lo_ang = np.interp(v[up, 0], v[lo, 0][o], ang(v[lo])[o])
             target = lo_ang + 0.15 * (ang(v[up]) - lo_ang)  # meet a little above the lower lid
             delta = ang(v[up]) - target  # rotating by +a about x lowers atan2(y, z) by a
-            d_eye = geodesic_from(v, f, loop)
+            d_eye = edge_distance_from(v, f, loop)
             far = np.flatnonzero(d_eye > 0.16 * width)
             lid = up[1:-1]
             fixed = np.unique(np.concatenate([lid, lo, far]))

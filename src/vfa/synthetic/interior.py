@@ -52,7 +52,7 @@ def split_loop(vertices: np.ndarray, faces: np.ndarray, loop: np.ndarray) -> tup
     Which half is upper is decided on the surface, not by the loop's own heights (closed lips
     overlap): the half whose geodesic neighbourhood (within 8 mm) lies higher is the upper one.
     """
-    from vfa.synthetic.expressions import geodesic_from
+    from vfa.geometry.geodesic import edge_distance_from
 
     v = np.asarray(vertices)
     loop = np.asarray(loop)
@@ -60,8 +60,8 @@ def split_loop(vertices: np.ndarray, faces: np.ndarray, loop: np.ndarray) -> tup
     i0, i1 = int(np.argmin(v[loop, 0])), int(np.argmax(v[loop, 0]))
     seg_a = loop[[(i0 + k) % m for k in range((i1 - i0) % m + 1)]]
     seg_b = loop[[(i1 + k) % m for k in range((i0 - i1) % m + 1)]]
-    da = geodesic_from(v, faces, seg_a[1:-1])
-    db = geodesic_from(v, faces, seg_b[1:-1])
+    da = edge_distance_from(v, faces, seg_a[1:-1])
+    db = edge_distance_from(v, faces, seg_b[1:-1])
     ra = (da < 0.008) & (da < db)
     rb = (db < 0.008) & (db < da)
     if v[ra, 1].mean() >= v[rb, 1].mean():
