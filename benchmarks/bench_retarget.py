@@ -4,11 +4,15 @@
 
 Prints, for each mesh size:
   * geodesic solver build (graph) and k=10 weight time for K controllers, cold and from cache;
-  * geodesic accuracy against exact distances: the test mesh is a jittered icosphere cap
-    (a face-sized 10 cm radius sphere), where exact geodesics are great-circle arcs;
+  * geodesic accuracy against exact distances over the pairs the weights use (each vertex's 10
+    nearest controllers): the test mesh is a jittered icosphere cap (a face-sized 10 cm radius
+    sphere), where exact geodesics are great-circle arcs;
   * the authors' approach, one heat-method solve per vertex (potpourri3d), timed on the 10k mesh
     over a sample of vertices and extrapolated to all vertices (said so in the output);
   * per-frame deform (tracking + unprojection + blend) at 256x256 with an oracle-like smooth flow.
+
+Wall times scale with the machine's load (printed first); CPU times less so. The first run after
+an install also compiles the numba kernels once (``vfa.geometry._kernels``, cached on disk).
 """
 
 from __future__ import annotations
@@ -54,19 +58,20 @@ def bench_weights(V, F, K, authors: bool):
 
     tri, bary = controllers_on(V, F, K)
     with tempfile.TemporaryDirectory() as cache:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         s = GeodesicSolver.cached(V, F, cache_dir=cache)
-        t_build = time.perf_counter() - t0
+        t_build, c_build = time.perf_counter() - t0, time.process_time() - c0
         t0 = time.perf_counter()
         s2 = GeodesicSolver.cached(V, F, cache_dir=cache)
         t_load = time.perf_counter() - t0
-    s.knn(tri, bary, k=10)  # warm-up: imports, component labels
-    times = []
+    s.knn(tri, bary, k=10)  # warm-up: imports, compiled-code cache
+    times, cpu = [], []
     for _ in range(3):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = s2.knn(tri, bary, k=10)
         times.append(time.perf_counter() - t0)
-    t_knn = float(np.median(times))
+        cpu.append(time.process_time() - c0)
+    t_knn, c_knn = float(np.median(times)), float(np.median(cpu))
     # accuracy: exact great-circle arcs to the chosen controllers
     R = np.linalg.norm(V, axis=1).mean()
     P = surface_points(V, F, tri, bary)
@@ -84,7 +89,8 @@ def bench_weights(V, F, K, authors: bool):
     agree = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(exact_knn, res.index[sample])])
     print(f"  V={len(V):,} F={len(F):,} K={K}: graph build {t_build:.2f} s (cached load {t_load:.3f} s), "
           f"k=10 weights {t_knn:.3f} s (median of 3)")
-    print(f"    cold total (build + weights) {t_build + t_knn:.2f} s; with the graph cached {t_load + t_knn:.2f} s")
+    print(f"    cold total (build + weights) {t_build + t_knn:.2f} s wall, {c_build + c_knn:.2f} s CPU "
+          f"(build {c_build:.2f} + weights {c_knn:.2f}); with the graph cached {t_load + t_knn:.2f} s wall")
     print(f"    geodesic error vs exact arcs: median {100 * np.median(rel):.2f}% (vertices among the "
           f"controllers {100 * np.median(rel_near):.2f}%), p95 {100 * np.percentile(rel, 95):.2f}%; "
           f"k-NN label agreement {100 * agree:.1f}%")
@@ -127,17 +133,19 @@ def bench_deform(V, F, K, frames: int):
     t_build = time.perf_counter() - t0
     depth = rts["translation"].rest_depth
     v, u = np.mgrid[0:256, 0:256].astype(np.float64)
-    out = {}
+    out, cpu = {}, {}
     for mode, rt in rts.items():
-        ts = []
+        ts, cs = [], []
         for f in range(frames):
             a = 2.0 * np.sin(f / 5)
             src = np.stack([u + a * np.sin(v / 40), v + a * np.cos(u / 50)], -1)
             flow = pixel_to_grid(src, 256, 256).astype(np.float32)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rt.deform(flow, depth)
             ts.append(time.perf_counter() - t0)
+            cs.append(time.process_time() - c0)
         out[mode] = ts
+        cpu[mode] = cs
         tr = rt.track(flow, depth)
     t0 = time.perf_counter()
     for _ in range(frames):
@@ -149,6 +157,7 @@ def bench_deform(V, F, K, frames: int):
           f"(p90 {1e3 * np.percentile(out['translation'], 90):.1f}); with vfa animate's NETWORK_FILTERS "
           f"{1e3 * np.median(out['network']):.1f} ms; per-controller rigid blend {1e3 * np.median(out['rigid']):.1f} ms; "
           f"of which tracking {1e3 * t_track:.2f} ms; {int(tr.valid.sum())}/{K} controllers tracked")
+    print("    CPU per frame (median): " + ", ".join(f"{m} {1e3 * np.median(c):.1f} ms" for m, c in cpu.items()))
 
 
 def main(argv=None):

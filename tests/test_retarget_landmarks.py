@@ -143,3 +143,37 @@ def test_offsets_move_their_controllers_in_the_blend(setup):
     assert np.abs(moved - still).max() > 1e-3
     with pytest.raises(ValueError, match="offsets should be"):
         rt.deform_cleaned(flow, depth, offsets=(off[:3], mask))
+
+
+def test_offsets_one_euro_filters_the_offsets_alone(setup):
+    """offsets_one_euro: the offsets blended are the One-Euro filter of the given ones (the first
+    frame passes through), on top of the unchanged flow deformation."""
+    from vfa.geometry.skinning import blend
+    from vfa.retarget.filters import OneEuro
+
+    mesh, cam, ctrl, rt = setup
+    flow, depth = oracle_flow(mesh.vertices, mesh, cam)
+    rt.reset()
+    still = rt.deform_cleaned(flow, depth)
+    mask = np.zeros(len(ctrl), bool)
+    mask[[159, 145]] = True
+    offs = []
+    for a in (0.0, 0.002, 0.002, 0.0005):
+        off = np.zeros((len(ctrl), 3))
+        off[159], off[145] = (0.0, -a, 0.0), (a / 2, 0.0, 0.0)
+        offs.append(off)
+    rt.offsets_one_euro = (1.0, 50.0)
+    rt.reset()
+    ref_filter = OneEuro(rt.fps, 1.0, 50.0)
+    valid = rt.trackable.copy()
+    on = valid & mask
+    lagged = False
+    for off in offs:
+        moved = rt.deform_cleaned(flow, depth, offsets=(off, mask))
+        f = np.where(on[:, None], ref_filter(np.where(on[:, None], off, 0.0), on), 0.0)
+        ref, _ = blend(mesh.vertices, rt.skin, f, valid)
+        np.testing.assert_allclose(moved - still, ref - mesh.vertices, atol=1e-6)
+        lagged |= np.abs(f - np.where(on[:, None], off, 0.0)).max() > 1e-4
+    assert lagged  # the filter did something
+    rt.offsets_one_euro = None
+    rt.reset()

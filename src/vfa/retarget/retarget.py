@@ -31,7 +31,8 @@ __all__ = ["MeshRetargeter", "to_numpy_frame", "NETWORK_FILTERS"]
 #: The filters ``vfa animate --motion vfa`` rigs with (not in the paper), chosen on the synthetic
 #: ground truth (``benchmarks/surface_quality.py``): each lowered the network path's error as
 #: well as its roughness or jitter. The exact flow needs none (temporal filters only add lag).
-NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "one_euro": (1.0, 50.0), "head_one_euro": (1.0, 5.0)}
+NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "one_euro": (1.0, 50.0), "head_one_euro": (1.0, 5.0),
+                   "offsets_one_euro": (3.0, 500.0)}
 
 
 def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:
@@ -100,6 +101,9 @@ class MeshRetargeter:
             30 unless the caller sets it); None = off.
         head_one_euro: ``(min_cutoff_hz, beta)``: the same for the rigid head motion (rotation
             vector and translation); None = off.
+        offsets_one_euro: ``(min_cutoff_hz, beta)``: the same for the ``offsets`` of
+            :meth:`deform_cleaned` (eyelids), on their own (they skip the controllers' filters,
+            which would lag a blink); None = off.
         rigid_parts: True (default): a connected component of the mesh that holds no controller
             (teeth, eyeballs) moves rigidly, by the best rigid fit (weighted Kabsch, float64,
             weights ``1/d^2`` from its centroid) of the motion of the controller nearest to its
@@ -132,6 +136,7 @@ class MeshRetargeter:
         one_euro: tuple | None = None,
         head_one_euro: tuple | None = None,
         rigid_parts: bool | int | str = True,
+        offsets_one_euro: tuple | None = None,
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
@@ -162,6 +167,7 @@ class MeshRetargeter:
         self.head = head
         self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
         self.one_euro, self.head_one_euro = one_euro, head_one_euro
+        self.offsets_one_euro = offsets_one_euro
         self.fps = 30.0
         stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
         self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
@@ -257,6 +263,7 @@ class MeshRetargeter:
         self.last_head = (np.eye(3), np.zeros(3))  # the rigid head motion factored out of the last frame
         self._euro = None
         self._head_euro = None
+        self._offsets_euro = None
         self.stats = {"frames": 0, "frames_fallback": 0, "vertices_without_controller": 0}
         self.stats.update({f"dropped_{r}": 0 for r in REASONS + ("outlier",)})
 
@@ -388,7 +395,14 @@ class MeshRetargeter:
             if off.shape != X.shape or np.shape(mask) != (len(X),):
                 raise ValueError(f"offsets should be ({len(X)}, 3) with a ({len(X)},) mask, "
                                  f"got {off.shape} and {np.shape(mask)}")
-            added = np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
+            on = valid & np.asarray(mask, dtype=bool)
+            added = np.where(on[:, None], off, 0.0)
+            if self.offsets_one_euro is not None:
+                from vfa.retarget.filters import OneEuro
+
+                if self._offsets_euro is None:
+                    self._offsets_euro = OneEuro(self.fps, *self.offsets_one_euro)
+                added = np.where(on[:, None], self._offsets_euro(added, on), 0.0)
         R_h, t_h = np.eye(3), np.zeros(3)
         R_in = R_h
         if self.head is not None or head_pose is not None:
