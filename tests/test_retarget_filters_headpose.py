@@ -191,3 +191,22 @@ def test_offsets_bypass_the_temporal_filters():
     out = rt.deform_cleaned(flow, depth, offsets=(np.tile(d, (K, 1)), np.ones(K, bool)))
     inner = np.linalg.norm(mesh.vertices[:, :2], axis=1) < 0.05
     assert np.abs((out - mesh.vertices)[inner] - d).max() < 2e-4
+
+
+def test_head_pose_dead_band_is_a_backlash():
+    """dead_band: motion inside the band is held; beyond it the pose follows by the excess."""
+    from scipy.spatial.transform import Rotation
+
+    from vfa.retarget.headpose import DepthHeadPose
+
+    hp = DepthHeadPose.__new__(DepthHeadPose)
+    hp.dead_band = (0.5, 0.001)
+    hp._held = (np.eye(3), np.zeros(3))
+    rot = lambda deg: Rotation.from_rotvec(np.radians(deg) * np.array([0.0, 0.0, 1.0])).as_matrix()  # noqa: E731
+    R, d = hp._backlash(rot(0.3), np.array([0.0005, 0.0, 0.0]))
+    assert np.allclose(R, np.eye(3)) and np.allclose(d, 0.0)
+    R, d = hp._backlash(rot(2.0), np.array([0.003, 0.0, 0.0]))
+    assert np.isclose(np.degrees(Rotation.from_matrix(R).magnitude()), 1.5)
+    assert np.allclose(d, [0.002, 0.0, 0.0])
+    R, d = hp._backlash(rot(1.8), np.array([0.0025, 0.0, 0.0]))  # back inside the band: held
+    assert np.isclose(np.degrees(Rotation.from_matrix(R).magnitude()), 1.5) and np.allclose(d, [0.002, 0, 0])

@@ -53,12 +53,15 @@ class DepthHeadPose:
         detector: ``image -> (478, 3) | None`` (default :func:`vfa.retarget.controllers.detect_landmarks`).
         min_points: fewest skull points with depth for a measurement.
         outlier_m: the robust fit's noise floor (metres in the driving camera).
+        dead_band: ``(degrees, metres)``: backlash on the measured motion (driving camera): the
+            pose follows the fit only by what exceeds this rotation / skull-centroid move from the
+            pose it holds, so a still head stays still; None = off.
 
     ``observe(color, depth_m, K) -> (R (3,3), t (3,))`` world rigid motion of the avatar from rest.
     """
 
     def __init__(self, retargeter, detector=None, min_points: int = 8, outlier_m: float = 0.002,
-                 landmarks=STABLE_LANDMARKS):
+                 landmarks=STABLE_LANDMARKS, dead_band: tuple | None = None):
         self.rt = retargeter
         self.detect = detector or LastDetection()
         c = retargeter.controllers
@@ -74,11 +77,13 @@ class DepthHeadPose:
         self._common = np.array([pos[int(i)] for i in c.landmark[stable]], dtype=np.int64)
         self._avatar_cam = c.points[stable].astype(np.float64) @ self._R_a.T + self._t_a  # (S, 3)
         self.min_points, self.outlier_m = int(min_points), float(outlier_m)
+        self.dead_band = dead_band
         self.reset()
 
     def reset(self) -> None:
         self._ref = None
         self._pose = (np.eye(3), np.zeros(3))
+        self._held = (np.eye(3), np.zeros(3))  # dead band: the (R_c, delta) followed so far
         self.stats = {"frames": 0, "frames_held_no_face": 0, "frames_held_no_depth": 0, "mean_inliers": 0.0}
         self._inliers = []
 
@@ -118,11 +123,30 @@ class DepthHeadPose:
         self._inliers.append(int((w > 0).sum()))
         self.stats["mean_inliers"] = float(np.mean(self._inliers))
         delta = R_c @ self._c_d + t_c - self._c_d  # the driving skull centroid's displacement
+        if self.dead_band is not None:
+            R_c, delta = self._backlash(R_c, delta)
         R_a, t_a, c_a = self._R_a, self._t_a, self._c_a
         R_w = R_a.T @ R_c @ R_a
         t_w = R_a.T @ (R_c @ (t_a - c_a) + c_a + self.scale * delta - t_a)
         self._pose = (R_w, t_w)
         return self._pose
+
+    def _backlash(self, R_c: np.ndarray, delta: np.ndarray):
+        """Move the held ``(R, delta)`` towards the measured one by what exceeds the dead band."""
+        from scipy.spatial.transform import Rotation
+
+        band_rad, band_m = np.radians(self.dead_band[0]), float(self.dead_band[1])
+        R_h, d_h = self._held
+        rv = Rotation.from_matrix(R_c @ R_h.T).as_rotvec()
+        ang = float(np.linalg.norm(rv))
+        if ang > band_rad:
+            R_h = Rotation.from_rotvec(rv * (1 - band_rad / ang)).as_matrix() @ R_h
+        dd = delta - d_h
+        n = float(np.linalg.norm(dd))
+        if n > band_m:
+            d_h = d_h + dd * (1 - band_m / n)
+        self._held = (R_h, d_h)
+        return R_h, d_h
 
     def _set_reference(self, X, ok):
         self._ref, self._ref_ok = np.where(ok[:, None], X, 0.0), ok
