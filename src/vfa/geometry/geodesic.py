@@ -1,4 +1,4 @@
-"""Geodesic k-nearest controllers on a triangle mesh, in about a second for 100k vertices.
+"""Geodesic k-nearest controllers on a triangle mesh: exact on a surface graph, a few seconds at 100k vertices.
 
 The paper weights each vertex by its 10 nearest controllers in *geodesic* distance, so that the
 upper lip is not driven by the lower lip across the mouth gap. The authors ran one heat-method
