@@ -70,6 +70,21 @@ def test_unfold_recovers_the_point_on_the_far_side():
     assert np.allclose(P, P0, atol=1e-9)
 
 
+def test_strip_edges_on_a_flat_mesh_are_straight_lines():
+    """Unfolding a flat strip is an isometry: every graph edge is the straight segment between
+    its end vertices, and each richer graph holds the poorer one's edges."""
+    from vfa.geometry.geodesic import build_surface_graph
+
+    V, F = disk_mesh(n=600)
+    edges = {}
+    for strips in (1, 2, 3, 4):
+        lo, hi, w, _ = build_surface_graph(V, F, strips)
+        assert np.allclose(w, np.linalg.norm(V[lo] - V[hi], axis=1), rtol=1e-9, atol=1e-12)
+        edges[strips] = set(zip(lo.tolist(), hi.tolist()))
+    assert edges[1] < edges[2] < edges[3] < edges[4]
+    assert len(edges[4]) > 3 * len(edges[1])
+
+
 @pytest.mark.parametrize("strips, max_median", [(1, 0.12), (2, 0.04), (4, 0.02)])
 def test_planar_disk_against_euclidean(strips, max_median):
     V, F = disk_mesh()
@@ -143,25 +158,47 @@ def brute_knn(s, tri, bary, k):
 def test_knn_matches_brute_force_dijkstra():
     V, F = sphere_mesh(subdiv=4)
     rng = np.random.default_rng(5)
-    # sources on a cap only: vertices far from it exercise the far-field completion
+    # sources on a cap only: the far side of the sphere is far from every source
     cap = np.nonzero(V[F].mean(1)[:, 2] > 0.3)[0]
     tri = rng.choice(cap, 60, replace=False)
     bary = rng.dirichlet([1, 1, 1], 60)
     s = GeodesicSolver(V, F)
-    res = s.knn(tri, bary, k=10, chunk=7)
+    res = s.knn(tri, bary, k=10)
     ref_i, ref_d = brute_knn(s, tri, bary, 10)
-    near = np.isfinite(res.dist).all(1) & (ref_d[:, -1] <= s.last_limit)
-    assert near.mean() > 0.3
-    # within the Dijkstra radius: identical to the brute force on the same graph
-    assert np.allclose(res.dist[near], ref_d[near])
-    assert np.mean(np.sort(res.index[near], 1) == np.sort(ref_i[near], 1)) > 0.99
-    # beyond it: upper bounds, close to the true k-nearest distances
-    far = ~near
-    assert np.all(res.dist[far] >= ref_d[far] - 1e-9)
-    assert np.median(res.dist[far] / ref_d[far]) < 1.05
-    # rows sorted, indices valid
+    # everywhere, near the sources and on the far side: the brute force on the same graph
+    assert np.allclose(res.dist, ref_d, rtol=1e-12, atol=0)
+    assert np.mean(res.index == ref_i) > 0.999  # (exact ties may swap)
     assert np.all(np.diff(res.dist, axis=1) >= 0)
     assert res.index.min() >= 0 and res.index.max() < 60
+
+
+def test_knn_pairs_against_potpourri3d_exact_geodesics():
+    """The pairs the weights use (each vertex's 10 nearest sources) against exact polyhedral
+    geodesics (potpourri3d's edge-flip solver) on a bumpy, irregular mesh; sources at vertices."""
+    pp3d = pytest.importorskip("potpourri3d")
+    V, F = sphere_mesh(subdiv=3, jitter=0.25, seed=7)
+    V = V * (1 + 0.08 * np.sin(3 * V[:, :1]) * np.cos(2 * V[:, 1:2]))
+    rng = np.random.default_rng(8)
+    src = rng.choice(np.nonzero(V[:, 2] > 0.2)[0], 40, replace=False)  # a "face": one side
+    tri = np.array([np.nonzero((F == v).any(1))[0][0] for v in src])
+    bary = (F[tri] == src[:, None]).astype(float)
+    res = GeodesicSolver(V, F).knn(tri, bary, k=10)
+    ef = pp3d.EdgeFlipGeodesicSolver(V, F)
+    rel = []
+    for v in rng.choice(len(V), 60, replace=False):  # near the sources and on the far side
+        for j in range(10):
+            s_v = int(src[res.index[v, j]])
+            if s_v == v:
+                continue
+            path = ef.find_geodesic_path(int(v), s_v)
+            ex = np.linalg.norm(np.diff(path, axis=0), axis=1).sum()
+            rel.append((res.dist[v, j] - ex) / ex)
+    rel = np.array(rel)
+    assert len(rel) > 500
+    assert np.median(rel) < 0.015
+    assert np.percentile(rel, 95) < 0.05
+    # edge-flip paths are locally shortest, so a few may be longer than the graph's global ones
+    assert np.mean(rel >= -1e-6) > 0.9
 
 
 def test_slit_separates_lips_euclidean_does_not():
@@ -235,6 +272,22 @@ def test_cache_round_trip_and_corrupt_entry(tmp_path):
     path = tmp_path / "x.npz"
     r1.save(path)
     assert np.array_equal(KNNResult.load(path).dist, r1.dist)
+
+
+def test_edge_distance_from_matches_networkx():
+    import networkx as nx
+
+    from vfa.geometry.geodesic import edge_distance_from
+
+    V, F = sphere_mesh(subdiv=2, seed=9)
+    G = nx.Graph()
+    for f in F:
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            G.add_edge(int(f[a]), int(f[b]), weight=float(np.linalg.norm(V[f[a]] - V[f[b]])))
+    src = [3, 17, 101]
+    ref = nx.multi_source_dijkstra_path_length(G, src)
+    d = edge_distance_from(V, F, src)
+    assert np.allclose(d, [ref[i] for i in range(len(V))], rtol=1e-12, atol=0)
 
 
 def test_bad_input():

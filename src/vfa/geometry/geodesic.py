@@ -1,4 +1,4 @@
-"""Geodesic k-nearest controllers on a triangle mesh, in about a second for 100k vertices.
+"""Geodesic k-nearest controllers on a triangle mesh: exact on a surface graph, a few seconds at 100k vertices.
 
 The paper weights each vertex by its 10 nearest controllers in *geodesic* distance, so that the
 upper lip is not driven by the lower lip across the mouth gap. The authors ran one heat-method
@@ -19,14 +19,12 @@ Method (chosen by measurement, see ``benchmarks/bench_retarget.py``):
   On a perfectly regular mesh 3-strips add nothing (their segment runs through a vertex), hence 4.
 * Sources are surface points (triangle + barycentrics), joined to their triangle's corners and,
   unfolded, to the far corners of the three adjacent triangles by straight surface segments.
-* One C Dijkstra (``scipy.sparse.csgraph``) per source, truncated at a radius ``limit`` that
-  covers the ``k`` nearest sources of the vertices among the controllers; sources are processed
-  in chunks (memory ``chunk x V``), the reached (vertex, source, distance) triples are sorted
-  once and the ``k`` best kept per vertex. The radius is doubled until every connected
-  component holding sources has at least one vertex with all the sources it can have.
-* Vertices with fewer than ``k`` sources inside the radius (the back of a head, far from every
-  landmark) take the missing ones through their nearest fully-labelled vertex ``u``:
-  ``d(v, s) ~= d(v, u) + d(u, s)`` (an upper bound, exact when the path passes through ``u``).
+* One ``k``-label Dijkstra (``vfa.geometry._kernels``, compiled with numba) from all sources
+  at once: every vertex keeps the ``k`` best labels (source, distance) it has been offered and
+  passes on only those, which is exact on the graph (a source among the ``k`` nearest of ``v`` is
+  among the ``k`` nearest of every vertex on its shortest path to ``v``). The cost is that of about
+  ``k`` single-source Dijkstras over the whole mesh, whatever the number of sources, and no vertex
+  is far from the sources any more: the back of a head gets its exact graph distances too.
 * Components (separate eyeballs, teeth, ...) that hold no source are bound to the ``k`` nearest
   sources by Euclidean distance (``KNNResult.euclidean_fallback``): they have no surface path to any
   controller, and Euclidean proximity makes an eyeball follow its eyelids and teeth the lips.
@@ -50,6 +48,7 @@ __all__ = [
     "KNNResult",
     "knn_geodesic",
     "knn_euclidean",
+    "edge_distance_from",
     "surface_points",
     "mesh_hash",
     "default_cache_dir",
@@ -171,13 +170,43 @@ def _face_neighbours(faces: np.ndarray):
     return nb, far
 
 
+def face_layout(vertices: np.ndarray, faces: np.ndarray):
+    """Per-face 2D layout for unfolding: ``nb, far (F,3)`` (face across the edge opposite each
+    corner and its far vertex, -1 = none), ``P2 (F,3,2)`` (corner 0 at the origin, corner 1 on
+    +x) and ``U (F,3,2)`` (the far vertex across each edge unfolded into the face's plane, NaN =
+    none)."""
+    V, Fc = vertices, faces
+    nb, far = _face_neighbours(Fc)
+    T = V[Fc]  # (F,3,3)
+    e01 = T[:, 1] - T[:, 0]
+    l01 = np.linalg.norm(e01, axis=1)
+    ex = e01 / np.maximum(l01, 1e-300)[:, None]
+    e02 = T[:, 2] - T[:, 0]
+    cx = (e02 * ex).sum(1)
+    cy = np.linalg.norm(e02 - cx[:, None] * ex, axis=1)
+    P2 = np.zeros((len(Fc), 3, 2))
+    P2[:, 1, 0] = l01
+    P2[:, 2, 0] = cx
+    P2[:, 2, 1] = cy
+    U = np.full((len(Fc), 3, 2), np.nan)
+    for k in range(3):
+        f = np.nonzero(nb[:, k] >= 0)[0]
+        a, b = (k + 1) % 3, (k + 2) % 3
+        p = far[f, k]
+        la = np.linalg.norm(V[p] - T[f, a], axis=1)
+        lb = np.linalg.norm(V[p] - T[f, b], axis=1)
+        U[f, k] = _unfold(P2[f, a], P2[f, b], la, lb, P2[f, k])
+    return nb, far, P2, U
+
+
 def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4):
     """Symmetric edge list ``(i, j, w)`` of surface paths (see module docstring).
 
     ``strips``: 1 = mesh edges only, 2 = + unfolded adjacent-triangle pairs, 3 = + unfolded
-    strips of three triangles, 4 = + strips of four. Also returns the per-face layout
-    ``(nb, far, P2, U)`` (neighbour face and far vertex across each edge, 2D corners, unfolded far
-    vertices) used to join sources to their surroundings, or None for ``strips=1``.
+    strips of three triangles, 4 = + strips of four (the strip tests are one compiled loop over
+    the faces, ``vfa.geometry._kernels.strip_edges``). Also returns the per-face layout
+    ``(nb, far, P2, U)`` (:func:`face_layout`) used to join sources to their surroundings, or
+    None for ``strips=1``.
     """
     V = np.asarray(vertices, dtype=np.float64)
     Fc = np.asarray(faces, dtype=np.int64)
@@ -186,85 +215,13 @@ def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4
     J = [Fc[:, [1, 2, 0]].ravel()]
     W = [np.linalg.norm(V[I[0]] - V[J[0]], axis=1)]
     if strips >= 2:
-        nb, far = _face_neighbours(Fc)
-        T = V[Fc]  # (F,3,3)
-        # 2D layout of every triangle: corner 0 at origin, corner 1 on +x
-        e01 = T[:, 1] - T[:, 0]
-        l01 = np.linalg.norm(e01, axis=1)
-        ex = e01 / np.maximum(l01, 1e-300)[:, None]
-        e02 = T[:, 2] - T[:, 0]
-        cx = (e02 * ex).sum(1)
-        cy = np.linalg.norm(e02 - cx[:, None] * ex, axis=1)
-        P2 = np.zeros((len(Fc), 3, 2))
-        P2[:, 1, 0] = l01
-        P2[:, 2, 0] = cx
-        P2[:, 2, 1] = cy
-        # unfolded far vertex across each edge k (edge opposite corner k)
-        U = np.full((len(Fc), 3, 2), np.nan)
-        for k in range(3):
-            f = np.nonzero(nb[:, k] >= 0)[0]
-            a, b = (k + 1) % 3, (k + 2) % 3
-            p = far[f, k]
-            la = np.linalg.norm(V[p] - T[f, a], axis=1)
-            lb = np.linalg.norm(V[p] - T[f, b], axis=1)
-            U[f, k] = _unfold(P2[f, a], P2[f, b], la, lb, P2[f, k])
-            # 2-strip: corner k to the far vertex across edge k (each pair seen from both faces)
-            ok = _segments_cross(P2[f, k], U[f, k], P2[f, a], P2[f, b])
-            fo = f[ok]
-            I.append(Fc[fo, k])
-            J.append(far[fo, k])
-            W.append(np.linalg.norm(U[fo, k] - P2[fo, k], axis=1))
-        layout = (nb, far, P2, U)
-        if strips >= 3:
-            # 3-strip: far vertex across edge k1 to far vertex across edge k2; the two edges meet
-            # at the corner k3 (the third one), the segment must cross both edges.
-            for k1, k2 in ((0, 1), (1, 2), (2, 0)):
-                k3 = 3 - k1 - k2
-                f = np.nonzero((nb[:, k1] >= 0) & (nb[:, k2] >= 0))[0]
-                P, Q = U[f, k1], U[f, k2]
-                # edge k1 joins corners k2,k3; edge k2 joins corners k1,k3
-                ok = _segments_cross(P, Q, P2[f, k2], P2[f, k3]) & _segments_cross(
-                    P, Q, P2[f, k1], P2[f, k3]
-                )
-                fo = f[ok]
-                I.append(far[fo, k1])
-                J.append(far[fo, k2])
-                W.append(np.linalg.norm(U[fo, k1] - U[fo, k2], axis=1))
-        if strips >= 4:
-            # 4-strip t0-t1-t2-t3 around the middle edge k of t1 (shared with t2 = nb[t1, k]),
-            # each middle edge once (t1 < t2): far vertex of t0 to far vertex of t3, all unfolded
-            # into t1's frame; the segment must cross the three shared edges.
-            for k in range(3):
-                a, b = (k + 1) % 3, (k + 2) % 3
-                f = np.nonzero((nb[:, k] > np.arange(len(Fc))))[0]
-                t2 = nb[f, k]
-                Q = U[f, k]  # t2's far vertex in t1's frame
-                q = far[f, k]
-                for keep_c, other_c in ((a, b), (b, a)):
-                    # t3 across t2's edge (vertex keep_c of t1, q): opposite, in t2, to the vertex
-                    # Fc[t1, other_c]
-                    kk = np.argmax(Fc[t2] == Fc[f, other_c][:, None], axis=1)
-                    t3 = nb[t2, kk]
-                    r = far[t2, kk]
-                    g = t3 >= 0
-                    fg, rg, Qg = f[g], r[g], Q[g]
-                    lk = np.linalg.norm(V[rg] - V[Fc[fg, keep_c]], axis=1)
-                    lq = np.linalg.norm(V[rg] - V[q[g]], axis=1)
-                    Rg = _unfold(P2[fg, keep_c], Qg, lk, lq, P2[fg, other_c])
-                    cross_mid = _segments_cross  # alias for brevity
-                    for k0 in (a, b):  # t0 across t1's edge opposite corner k0 (joins k and the other)
-                        c_other = b if k0 == a else a
-                        h = nb[fg, k0] >= 0
-                        P = U[fg, k0]
-                        ok = (
-                            h
-                            & cross_mid(P, Rg, P2[fg, k], P2[fg, c_other])
-                            & cross_mid(P, Rg, P2[fg, a], P2[fg, b])
-                            & cross_mid(P, Rg, P2[fg, keep_c], Qg)
-                        )
-                        I.append(far[fg[ok], k0])
-                        J.append(rg[ok])
-                        W.append(np.linalg.norm(P[ok] - Rg[ok], axis=1))
+        from vfa.geometry._kernels import strip_edges
+
+        layout = face_layout(V, Fc)
+        i, j, w = strip_edges(V, Fc, *layout, strips)
+        I.append(i)
+        J.append(j)
+        W.append(w)
     I = np.concatenate(I)
     J = np.concatenate(J)
     W = np.concatenate(W)
@@ -306,10 +263,11 @@ class GeodesicSolver:
         lo, hi, w, self._layout = build_surface_graph(V, F, strips)
         # dedupe (min length per vertex pair); csgraph treats 0 as "no edge": floor tiny lengths
         key = lo * self.n + hi
-        order = np.lexsort((w, key))
-        key, w = key[order], w[order]
-        first = np.r_[True, key[1:] != key[:-1]]
-        key, w = key[first], np.maximum(w[first], 1e-12 * max(self._scale(), 1e-300))
+        order = np.argsort(key)
+        key = key[order]
+        first = np.nonzero(np.r_[True, key[1:] != key[:-1]])[0]
+        w = np.minimum.reduceat(w[order], first) if len(first) else w[:0]
+        key, w = key[first], np.maximum(w, 1e-12 * max(self._scale(), 1e-300))
         self._i, self._j, self._w = key // self.n, key % self.n, w
         self.n_edges = len(w)
         self._vgraph = None
@@ -359,16 +317,15 @@ class GeodesicSolver:
     def _scale(self) -> float:
         return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0))) if self.n else 1.0
 
-    def _graph(self, tri: np.ndarray, bary: np.ndarray):
-        """CSR graph with one extra node per source, with out-edges only (a source emits; no
-        path passes through it), to its triangle's corners and the unfolded far corners of the
-        adjacent triangles. The vertex rows are the cached surface graph's, unchanged."""
-        from scipy.sparse import csr_matrix
-
+    def _source_edges(self, tri: np.ndarray, bary: np.ndarray):
+        """Straight surface segments from each source (a surface point) to its triangle's
+        corners and to the unfolded far corners of the adjacent triangles: ``(source, vertex,
+        length)`` arrays, one (the shortest) per pair, sorted by source. Also the points
+        ``(S, 3)``."""
         S = len(tri)
         pts = surface_points(self.vertices, self.faces, tri, bary)
         corners = self.faces[tri]  # (S,3)
-        sn = np.arange(self.n, self.n + S)
+        sn = np.arange(S)
         nodes = [corners.ravel()]
         snode = [np.repeat(sn, 3)]
         sw = [np.linalg.norm(self.vertices[corners] - pts[:, None, :], axis=2).ravel()]
@@ -385,14 +342,22 @@ class GeodesicSolver:
                 sw.append(np.linalg.norm(U[tri[ok], k] - p2[ok], axis=1))
         nodes, snode = np.concatenate(nodes), np.concatenate(snode)
         sw = np.maximum(np.concatenate(sw), 1e-12 * max(self._scale(), 1e-300))
-        # one entry per (source, vertex), the shortest, rows in order
         o = np.lexsort((sw, nodes, snode))
         snode, nodes, sw = snode[o], nodes[o], sw[o]
         first = np.r_[True, (snode[1:] != snode[:-1]) | (nodes[1:] != nodes[:-1])]
-        snode, nodes, sw = snode[first], nodes[first], sw[first]
+        return snode[first], nodes[first], sw[first], pts
+
+    def _graph(self, tri: np.ndarray, bary: np.ndarray):
+        """CSR graph with one extra node per source, with out-edges only (a source emits; no
+        path passes through it): :meth:`_source_edges`. The vertex rows are the cached surface
+        graph's, unchanged."""
+        from scipy.sparse import csr_matrix
+
+        S = len(tri)
+        snode, nodes, sw, pts = self._source_edges(tri, bary)
         base = self._vertex_graph()
         N = self.n + S
-        counts = np.bincount(snode - self.n, minlength=S)
+        counts = np.bincount(snode, minlength=S)
         indptr = np.concatenate([base.indptr, base.indptr[-1] + np.cumsum(counts)])
         G = csr_matrix((np.concatenate([base.data, sw]), np.concatenate([base.indices, nodes]), indptr),
                        shape=(N, N))
@@ -406,23 +371,29 @@ class GeodesicSolver:
         G, _ = self._graph(np.array([tri]), np.asarray(bary, dtype=np.float64).reshape(1, 3))
         return dijkstra(G, directed=True, indices=self.n)[: self.n]
 
-    def knn(self, tri, bary, k: int = 10, limit: float | None = None, chunk: int = 64,
-            limit_factor: float = 2.0) -> KNNResult:
-        """The ``k`` nearest sources of every vertex by geodesic distance.
+    def distance_from_vertices(self, sources) -> np.ndarray:
+        """Graph distance ``(V,)`` of every vertex from the nearest of the vertex set ``sources``
+        (one multi-source Dijkstra; inf on components without a source)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        src = np.asarray(sources, dtype=np.int64).reshape(-1)
+        return np.asarray(dijkstra(self._vertex_graph(), directed=False, indices=src, min_only=True))
+
+    def knn(self, tri, bary, k: int = 10) -> KNNResult:
+        """The ``k`` nearest sources of every vertex by geodesic distance (exact on the surface
+        graph: one ``k``-label Dijkstra, module docstring).
 
         Args:
             tri: ``(K,)`` triangle of each source; bary: ``(K,3)`` its barycentrics.
             k: neighbours per vertex.
-            limit: Dijkstra radius (mesh units). Default: ``limit_factor`` x the median over
-                sources of the Euclidean distance to their ``k``-th nearest other source, which covers the ``k``
-                nearest sources of vertices among the sources; vertices beyond it are completed
-                through their nearest complete vertex (module docstring).
-            chunk: sources per Dijkstra call (memory ``chunk x V`` float64).
 
         Returns a :class:`KNNResult`. Vertices of components without any source get the ``k``
-        nearest sources by Euclidean distance (``euclidean_fallback`` True).
+        nearest sources by Euclidean distance (``euclidean_fallback`` True); vertices of
+        components with fewer than ``k`` sources keep those (the rest of the row -1 / inf).
         """
         from scipy.spatial import cKDTree
+
+        from vfa.geometry._kernels import knn_labels
 
         tri = np.asarray(tri, dtype=np.int64).reshape(-1)
         bary = np.asarray(bary, dtype=np.float64).reshape(-1, 3)
@@ -435,34 +406,15 @@ class GeodesicSolver:
             raise ValueError("source triangle index out of range")
         if not np.all(np.isfinite(bary)):
             raise ValueError("source barycentrics must be finite")
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got {k}")
         k_eff = min(k, S)
-        G, pts = self._graph(tri, bary)
-        if limit is None:
-            if S > 1:
-                dd, _ = cKDTree(pts).query(pts, k=min(k_eff + 1, S))
-                limit = limit_factor * float(np.median(dd.reshape(S, -1)[:, -1]))
-            else:
-                limit = np.inf
-            limit = limit if limit > 0 else np.inf
-        # sources each vertex can reach: those on its connected component (at most k_eff)
-        labels = self.component_labels
-        n_src = np.bincount(labels[self.faces[tri, 0]], minlength=labels.max() + 1)
-        need = np.minimum(n_src[labels], k_eff)
-        while True:
-            best_d, best_i = self._truncated_pass(G, S, k_eff, limit, chunk)
-            found = np.isfinite(best_d).sum(axis=1)
-            complete = (found >= need) & (need > 0)
-            # every component with sources needs a complete vertex to complete the others from
-            comp_ok = np.bincount(labels[complete], minlength=len(n_src)) > 0
-            if np.all(comp_ok | (n_src == 0)) or not np.isfinite(limit):
-                break
-            limit = 2 * limit if limit < 0.5 * self._scale() else np.inf
-        self.last_limit = limit
-        # vertices with fewer sources than they can reach within the radius: complete them
-        # through the nearest complete vertex of the same component
-        if ((~complete) & (need > 0)).any():
-            best_d, best_i = self._complete_far(G, best_d, best_i, complete)
-        best_i = np.where(np.isfinite(best_d), best_i, -1)
+        snode, nodes, sw, pts = self._source_edges(tri, bary)
+        if getattr(self, "_csr64", None) is None:
+            G = self._vertex_graph()
+            self._csr64 = (G.indptr.astype(np.int64), G.indices.astype(np.int64), G.data)
+        best_i, best_d = knn_labels(*self._csr64, nodes.astype(np.int64), snode.astype(np.int64), sw,
+                                    self.n, k_eff)
         # components without any source: Euclidean
         fallback = ~np.isfinite(best_d[:, 0])
         if fallback.any():
@@ -493,71 +445,6 @@ class GeodesicSolver:
             )
         return self._vgraph
 
-    def _truncated_pass(self, G, S, k_eff, limit, chunk):
-        """Dijkstra from every source node truncated at ``limit``; the ``k_eff`` nearest found
-        per vertex as ``(V, k_eff)`` distance (inf = not found) and index arrays."""
-        from scipy.sparse.csgraph import dijkstra
-
-        Vn = self.n
-        vs, ss, ds = [], [], []
-        for c0 in range(0, S, chunk):
-            idx = np.arange(c0, min(S, c0 + chunk))
-            D = dijkstra(G, directed=True, indices=Vn + idx, limit=limit)[:, :Vn]  # (c, V)
-            r, v = np.nonzero(D < np.inf)
-            vs.append(v)
-            ss.append(idx[r])
-            ds.append(D[r, v])
-        v = np.concatenate(vs)
-        s_ = np.concatenate(ss)
-        d = np.concatenate(ds)
-        # one sort by (vertex, distance): the fractional part orders distances within a vertex
-        # (measured faster than an integer sort plus a per-row partition)
-        span = float(d.max()) * 1.000001 + 1e-300 if len(d) else 1.0
-        order = np.argsort(v + d / span, kind="stable")
-        v, s_, d = v[order], s_[order], d[order]
-        starts = np.searchsorted(v, np.arange(Vn))
-        rank = np.arange(len(v)) - starts[v]
-        keep = rank < k_eff
-        best_d = np.full((Vn, k_eff), np.inf)
-        best_i = np.full((Vn, k_eff), -1, dtype=np.int64)
-        best_d[v[keep], rank[keep]] = d[keep]
-        best_i[v[keep], rank[keep]] = s_[keep]
-        return best_d, best_i
-
-    def _complete_far(self, G, best_d, best_i, complete):
-        """Fill missing labels of incomplete vertices: ``d(v,s) = d(v,u) + d(u,s)`` with ``u`` the
-        nearest complete vertex (one multi-source Dijkstra)."""
-        from scipy.sparse.csgraph import dijkstra
-
-        Vn, k = best_d.shape
-        Gv = self._vertex_graph()
-        seeds = np.nonzero(complete)[0]
-        dvu, _, src = dijkstra(Gv, directed=True, indices=seeds, min_only=True, return_predecessors=True)
-        inc = np.nonzero(~complete & (src >= 0))[0]
-        if len(inc) == 0:
-            return best_d, best_i
-        u = src[inc]
-        via_d = dvu[inc, None] + best_d[u]  # (n,k)
-        via_i = best_i[u]
-        own_d, own_i = best_d[inc], best_i[inc]
-        cand_d = np.concatenate([own_d, via_d], axis=1)
-        cand_i = np.concatenate([own_i, via_i], axis=1)
-        # a source found directly and through u: keep the smaller (the direct one is exact-ish)
-        o = np.argsort(cand_d, axis=1, kind="stable")
-        cand_d = np.take_along_axis(cand_d, o, axis=1)
-        cand_i = np.take_along_axis(cand_i, o, axis=1)
-        # mark later duplicates of a source id in the row
-        dup = np.zeros_like(cand_i, dtype=bool)
-        for j in range(1, cand_i.shape[1]):
-            dup[:, j] = ((cand_i[:, :j] == cand_i[:, j : j + 1]) & (cand_i[:, j : j + 1] >= 0)).any(axis=1)
-        cand_d = np.where(dup | (cand_i < 0), np.inf, cand_d)
-        o = np.argsort(cand_d, axis=1, kind="stable")[:, :k]
-        best_d = best_d.copy()
-        best_i = best_i.copy()
-        best_d[inc] = np.take_along_axis(cand_d, o, axis=1)
-        best_i[inc] = np.take_along_axis(cand_i, o, axis=1)
-        return best_d, best_i
-
 
 # ---------------------------------------------------------------------- one-off functions
 def knn_geodesic(vertices, faces, tri, bary, k: int = 10, strips: int = 4, cache_dir=None) -> KNNResult:
@@ -578,6 +465,13 @@ def knn_geodesic(vertices, faces, tri, bary, k: int = 10, strips: int = 4, cache
     if path is not None:
         res.save(path)
     return res
+
+
+def edge_distance_from(vertices, faces, sources) -> np.ndarray:
+    """Mesh-edge (Dijkstra) distance ``(V,)`` from the nearest of the vertex set ``sources``:
+    :meth:`GeodesicSolver.distance_from_vertices` on the edge graph (``strips=1``), the coarse,
+    cheap geodesic the synthetic world's expression fields are defined with."""
+    return GeodesicSolver(vertices, faces, strips=1).distance_from_vertices(sources)
 
 
 def knn_euclidean(vertices, points, k: int = 10) -> KNNResult:

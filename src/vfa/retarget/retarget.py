@@ -31,7 +31,8 @@ __all__ = ["MeshRetargeter", "to_numpy_frame", "NETWORK_FILTERS"]
 #: The filters ``vfa animate --motion vfa`` rigs with (not in the paper), chosen on the synthetic
 #: ground truth (``benchmarks/surface_quality.py``): each lowered the network path's error as
 #: well as its roughness or jitter. The exact flow needs none (temporal filters only add lag).
-NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "one_euro": (1.0, 50.0), "head_one_euro": (1.0, 5.0)}
+NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "one_euro": (1.0, 50.0), "head_one_euro": (1.0, 5.0),
+                   "offsets_one_euro": (3.0, 500.0)}
 
 
 def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:
@@ -100,6 +101,9 @@ class MeshRetargeter:
             30 unless the caller sets it); None = off.
         head_one_euro: ``(min_cutoff_hz, beta)``: the same for the rigid head motion (rotation
             vector and translation); None = off.
+        offsets_one_euro: ``(min_cutoff_hz, beta)``: the same for the ``offsets`` of
+            :meth:`deform_cleaned` (eyelids), on their own (they skip the controllers' filters,
+            which would lag a blink); None = off.
         rigid_parts: True (default): a connected component of the mesh that holds no controller
             (teeth, eyeballs) moves rigidly, by the best rigid fit (weighted Kabsch, float64,
             weights ``1/d^2`` from its centroid) of the motion of the controller nearest to its
@@ -132,6 +136,7 @@ class MeshRetargeter:
         one_euro: tuple | None = None,
         head_one_euro: tuple | None = None,
         rigid_parts: bool | int | str = True,
+        offsets_one_euro: tuple | None = None,
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
@@ -155,7 +160,29 @@ class MeshRetargeter:
         self.outlier_m = None if outlier_rel is None else outlier_rel * mesh.scale
         self.min_valid = max(1, int(np.ceil(min_valid_fraction * K)))
         self.strict = strict
-        c = self.controllers
+        self._build_weights(weights, k, eps_rel, smooth_vertices, cache_dir)
+        self._read_rest()
+        from vfa.retarget.rigid import STABLE_LANDMARKS
+
+        self.head = head
+        self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
+        self.one_euro, self.head_one_euro = one_euro, head_one_euro
+        self.offsets_one_euro = offsets_one_euro
+        self.fps = 30.0
+        stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
+        self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
+        self._rigid_tol = 0.004 * mesh.scale
+        self._rigid_k = "geodesic" if rigid_parts in (True, "geodesic") else int(rigid_parts)
+        self._rigid_parts = self._find_rigid_parts(k) if rigid_parts else []
+        si = mesh.source_index
+        self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
+        self.reset()
+
+    def _build_weights(self, weights: str, k: int, eps_rel: float, smooth_vertices, cache_dir) -> None:
+        """``self.knn``, ``self.skin`` (the blending weights) and ``self._neighbours (K, k)`` (each
+        controller's geodesic neighbourhood: rigid option, outlier test, rigid parts)."""
+        mesh, c = self.mesh, self.controllers
+        K = len(c)
         if weights == "geodesic":
             self.solver = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir)
             knn = self.solver.knn(c.tri, c.bary, k=k)
@@ -168,13 +195,25 @@ class MeshRetargeter:
             from vfa.retarget.filters import smoothed_weights
 
             self.skin = smoothed_weights(self.skin, mesh.faces, *smooth_vertices)
-        self.source_uv = camera.project(c.points.astype(np.float64))[:, :2]
-        # rest positions read through the same path as the frames (bilinear depth of the source
-        # render at the controller pixel, unprojected), so that an identity flow with the source
-        # depth gives exactly zero motion; controllers whose rest depth cannot be read (silhouette)
-        # are never tracked
+        # geodesic neighbourhoods of the controllers: the k nearest controllers of the corner
+        # vertex with the largest barycentric weight
+        corner = mesh.faces[c.tri, np.argmax(c.bary, axis=1)]
+        if weights == "geodesic":
+            nbr = knn.index[corner]
+        else:  # the ablation changes the blending weights only, not the tracking
+            gknn = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir).knn(c.tri, c.bary, k=k)
+            nbr = gknn.index[corner]
+        self._neighbours = np.where(nbr >= 0, nbr, np.arange(K)[:, None])
+
+    def _read_rest(self) -> None:
+        """Rest positions read through the same path as the frames (bilinear depth of the source
+        render at the controller pixel, unprojected), so that an identity flow with the source
+        depth gives exactly zero motion; controllers whose rest depth cannot be read (silhouette)
+        are never tracked. Sets ``source_uv``, ``rest_depth``, ``trackable``, ``rest_points``."""
         from vfa.geometry.render import Renderer
 
+        mesh, camera, c = self.mesh, self.camera, self.controllers
+        self.source_uv = camera.project(c.points.astype(np.float64))[:, :2]
         self.rest_depth = Renderer(mesh).render(camera, shading="none").depth
         rest = track_controllers(
             np.stack(np.meshgrid(np.arange(camera.width, dtype=np.float64),
@@ -183,29 +222,6 @@ class MeshRetargeter:
         self.trackable = rest.valid
         self.rest_points = np.where(rest.valid[:, None], rest.positions, c.points)
         self._source_rest = (self.rest_points.copy(), self.trackable.copy())
-        # geodesic neighbourhoods of the controllers (rigid option, outlier test): the k nearest
-        # controllers of the corner vertex with the largest barycentric weight
-        corner = mesh.faces[c.tri, np.argmax(c.bary, axis=1)]
-        if weights == "geodesic":
-            nbr = knn.index[corner]
-        else:  # the ablation changes the blending weights only, not the tracking
-            gknn = GeodesicSolver.cached(mesh.vertices, mesh.faces, cache_dir=cache_dir).knn(c.tri, c.bary, k=k)
-            nbr = gknn.index[corner]
-        self._neighbours = np.where(nbr >= 0, nbr, np.arange(K)[:, None])
-        from vfa.retarget.rigid import STABLE_LANDMARKS
-
-        self.head = head
-        self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
-        self.one_euro, self.head_one_euro = one_euro, head_one_euro
-        self.fps = 30.0
-        stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
-        self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
-        self._rigid_tol = 0.004 * mesh.scale
-        self._rigid_k = "geodesic" if rigid_parts in (True, "geodesic") else int(rigid_parts)
-        self._rigid_parts = self._find_rigid_parts(k) if rigid_parts else []
-        si = mesh.source_index
-        self._identity_order = len(si) == mesh.n_vertices and np.array_equal(si, np.arange(len(si)))
-        self.reset()
 
     def _find_rigid_parts(self, k: int) -> list:
         """``[(vertices (n,), controllers (m,), weights (m,))]`` of the components without a controller."""
@@ -225,16 +241,18 @@ class MeshRetargeter:
             parts.append((verts, ctrl, w / w.sum()))
         return parts
 
-    def _move_rigid_parts(self, out: np.ndarray, moved: np.ndarray, valid: np.ndarray) -> None:
-        """Overwrite ``out``'s rigid parts with the best rigid fit of their controllers (in place)."""
+    def _move_rigid_parts(self, out: np.ndarray, moved: np.ndarray, valid: np.ndarray, head=None) -> None:
+        """Overwrite ``out``'s rigid parts with the best rigid fit of their controllers (in place),
+        followed by the head's rigid motion ``head = (R, t)`` when given."""
         from vfa.retarget.rigid import apply_rigid, kabsch
 
         for verts, ctrl, w in self._rigid_parts:
             ok = valid[ctrl]
-            if ok.sum() < 3:
+            if ok.sum() < 3:  # stays blended like the rest (and moved with the head)
                 continue
             R, t = kabsch(self.rest_points[ctrl[ok]], moved[ctrl[ok]], w[ok])
-            out[verts] = apply_rigid(self.mesh.vertices[verts], R, t)
+            x = apply_rigid(self.mesh.vertices[verts], R, t)
+            out[verts] = x if head is None else apply_rigid(x, *head)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -245,6 +263,7 @@ class MeshRetargeter:
         self.last_head = (np.eye(3), np.zeros(3))  # the rigid head motion factored out of the last frame
         self._euro = None
         self._head_euro = None
+        self._offsets_euro = None
         self.stats = {"frames": 0, "frames_fallback": 0, "vertices_without_controller": 0}
         self.stats.update({f"dropped_{r}": 0 for r in REASONS + ("outlier",)})
 
@@ -324,6 +343,30 @@ class MeshRetargeter:
         y = self._head_euro(x)[0]
         return Rotation.from_rotvec(y[:3]).as_matrix(), y[3:]
 
+    def _usable(self, tr) -> np.ndarray:
+        """``(K,)`` the controllers of this frame's tracking ``tr`` to blend: tracked, trackable at
+        rest, not outliers (:meth:`_outliers`); counts the frame and the dropped ones in ``stats``."""
+        self.stats["frames"] += 1
+        for r, n in tr.counts.items():
+            self.stats[f"dropped_{r}"] += n
+        valid = tr.valid & self.trackable
+        if self.outlier_m is not None and valid.any():
+            out_mask = self._outliers(tr.positions - self.rest_points, valid)
+            tr.counts["outlier"] = int(out_mask.sum())
+            self.stats["dropped_outlier"] += int(out_mask.sum())
+            valid = valid & ~out_mask
+        return valid
+
+    def _fallback(self, tr, valid: np.ndarray) -> np.ndarray:
+        """Too few controllers: raise when ``strict``, else warn, count and keep the previous frame."""
+        msg = (f"only {int(valid.sum())} of {len(valid)} controllers could be tracked in this frame "
+               f"(dropped: {', '.join(f'{k} {v}' for k, v in tr.counts.items() if v)})")
+        if self.strict:
+            raise InputError(msg)
+        self.stats["frames_fallback"] += 1
+        warnings.warn(msg + "; keeping the previous frame", RuntimeWarning, stacklevel=3)
+        return self.mesh.vertices.copy() if self._last is None else self._last.copy()
+
     def deform_cleaned(self, flow, animated_depth, offsets=None, head_pose=None) -> np.ndarray:
         """As :meth:`deform`, in the cleaned mesh's vertex order, float64 ``(V, 3)``.
 
@@ -335,23 +378,9 @@ class MeshRetargeter:
         measured elsewhere (``vfa animate --head depth``): the controllers' own rigid motion is
         factored out as with ``head='controllers'`` and this one applied instead."""
         tr = self.track(flow, animated_depth)
-        self.stats["frames"] += 1
-        for r, n in tr.counts.items():
-            self.stats[f"dropped_{r}"] += n
-        valid = tr.valid & self.trackable
-        if self.outlier_m is not None and valid.any():
-            out_mask = self._outliers(tr.positions - self.rest_points, valid)
-            tr.counts["outlier"] = int(out_mask.sum())
-            self.stats["dropped_outlier"] += int(out_mask.sum())
-            valid = valid & ~out_mask
+        valid = self._usable(tr)
         if valid.sum() < self.min_valid:
-            msg = (f"only {int(valid.sum())} of {len(valid)} controllers could be tracked in this frame "
-                   f"(dropped: {', '.join(f'{k} {v}' for k, v in tr.counts.items() if v)})")
-            if self.strict:
-                raise InputError(msg)
-            self.stats["frames_fallback"] += 1
-            warnings.warn(msg + "; keeping the previous frame", RuntimeWarning, stacklevel=2)
-            return self.mesh.vertices.copy() if self._last is None else self._last.copy()
+            return self._fallback(tr, valid)
         X = tr.positions
         if self.temporal_alpha < 1:
             if self._filtered is None:
@@ -366,7 +395,14 @@ class MeshRetargeter:
             if off.shape != X.shape or np.shape(mask) != (len(X),):
                 raise ValueError(f"offsets should be ({len(X)}, 3) with a ({len(X)},) mask, "
                                  f"got {off.shape} and {np.shape(mask)}")
-            added = np.where((valid & np.asarray(mask, dtype=bool))[:, None], off, 0.0)
+            on = valid & np.asarray(mask, dtype=bool)
+            added = np.where(on[:, None], off, 0.0)
+            if self.offsets_one_euro is not None:
+                from vfa.retarget.filters import OneEuro
+
+                if self._offsets_euro is None:
+                    self._offsets_euro = OneEuro(self.fps, *self.offsets_one_euro)
+                added = np.where(on[:, None], self._offsets_euro(added, on), 0.0)
         R_h, t_h = np.eye(3), np.zeros(3)
         R_in = R_h
         if self.head is not None or head_pose is not None:
@@ -391,17 +427,17 @@ class MeshRetargeter:
             t = np.where(valid[:, None], smooth_on_graph(t, self._neighbours, valid, *self.smooth_controllers), 0.0)
         if offsets is not None:  # measured motion (eyelids): after the filters, which would lag a blink
             t = t + added @ R_in
+        head_T = (R_h, t_h) if (self.head is not None or head_pose is not None) else None
         if self.blend_mode == "rigid":
             moved = self.rest_points + t
             R = kabsch_rotations(self.rest_points, moved, self._neighbours, valid)
-            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, rotations=R, centers=self.rest_points)
+            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, rotations=R, centers=self.rest_points,
+                               transform=head_T)
         else:
-            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid)
+            out, n_bad = blend(self.mesh.vertices, self.skin, t, valid, transform=head_T)
         self.stats["vertices_without_controller"] += n_bad
         if self._rigid_parts:
-            self._move_rigid_parts(out, self.rest_points + t, valid)
-        if self.head is not None or head_pose is not None:
-            out = out @ R_h.T + t_h
+            self._move_rigid_parts(out, self.rest_points + t, valid, head_T)
         self._last = out
         return out
 

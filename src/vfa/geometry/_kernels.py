@@ -1,0 +1,426 @@
+"""Compiled loops (numba) of the geometry stage: what numpy cannot vectorise or does in too many passes.
+
+- :func:`knn_labels`: the ``k`` nearest sources of every vertex, behind
+  :meth:`vfa.geometry.geodesic.GeodesicSolver.knn`;
+- :func:`strip_edges`: the unfolded-strip edges of the surface graph
+  (:func:`vfa.geometry.geodesic.build_surface_graph`);
+- :func:`blend_translations`: the per-frame blend of controller translations with an optional
+  rigid transform of the result (:func:`vfa.geometry.skinning.blend`).
+
+The first use after an install compiles them (a few seconds, once: ``cache=True`` keeps the
+machine code beside the module).
+
+``k``-label Dijkstra: one priority queue of (distance, vertex, source) labels; a vertex keeps at
+most ``k`` tentative labels of distinct sources and is *settled* for a source when that label
+leaves the queue. Exact on the graph: if source ``s`` is among the ``k`` nearest of ``v`` and the
+shortest path from ``s`` to ``v`` passes through ``u``, then ``s`` is also among the ``k`` nearest
+of ``u`` (any ``k`` sources nearer to ``u`` would be nearer to ``v`` through ``u``), so dropping
+labels that are not among a vertex's ``k`` best never loses a needed path. Each vertex settles at
+most ``k`` labels: the cost is about ``k`` single-source Dijkstras over the whole graph, whatever
+the number of sources.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numba
+
+
+@numba.njit(cache=True, nogil=True)
+def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
+    """The ``k`` nearest sources of every vertex of a graph.
+
+    Args:
+        indptr, indices, weights: CSR adjacency of the ``n`` vertices (directed rows; parallel
+            edges allowed, weights > 0).
+        seed_v, seed_s, seed_d: ``(E,)`` initial labels: source ``seed_s`` reaches vertex
+            ``seed_v`` at distance ``seed_d`` (a source's edges to its surroundings).
+        k: labels per vertex.
+
+    Returns ``index (n, k) int64`` (-1 = fewer than ``k`` sources reach the vertex) and
+    ``dist (n, k) float64`` (inf there), each row sorted by distance.
+
+    The queue is an indexed binary heap of label slots (vertex x k): a better offer lowers its
+    slot's key in place, so every pop settles a label. One loop body, no helper calls (a call
+    passing arrays costs reference counting per edge).
+    """
+    tent_s = np.full(n * k, -1, np.int32)  # label slot v*k+t: source, distance, settled
+    tent_d = np.full(n * k, np.inf)
+    tent_done = np.zeros(n * k, np.bool_)
+    ntent = np.zeros(n, np.int32)
+    maxd = np.full(n, np.inf)  # the largest tentative distance once a vertex holds k labels
+    out_s = np.full((n, k), -1, np.int64)
+    out_d = np.full((n, k), np.inf)
+    nset = np.zeros(n, np.int32)
+    heap = np.empty(n * k, np.int32)  # slots, ordered by tent_d
+    hkey = np.empty(n * k)  # their keys
+    pos = np.full(n * k, -1, np.int32)  # where each slot sits in the heap
+    size = 0
+    nseed = len(seed_v)
+    q = 0
+    while True:
+        if q < nseed:  # first the seeds, each as a one-edge relaxation
+            v, s, d = -1, seed_s[q], 0.0
+            lo, hi = q, q + 1
+            q += 1
+        else:
+            if size == 0:
+                break
+            top = heap[0]
+            size -= 1
+            last = heap[size]
+            dl = hkey[size]
+            i = 0
+            while True:  # sift the last slot down from the root
+                c = 2 * i + 1
+                if c >= size:
+                    break
+                if c + 1 < size and hkey[c + 1] < hkey[c]:
+                    c += 1
+                if hkey[c] >= dl:
+                    break
+                heap[i] = heap[c]
+                hkey[i] = hkey[c]
+                pos[heap[i]] = i
+                i = c
+            if size > 0:
+                heap[i] = last
+                hkey[i] = dl
+                pos[last] = i
+            pos[top] = -1
+            v = top // k
+            s = tent_s[top]
+            d = tent_d[top]
+            tent_done[top] = True
+            out_s[v, nset[v]] = s
+            out_d[v, nset[v]] = d
+            nset[v] += 1
+            lo, hi = indptr[v], indptr[v + 1]
+        for e in range(lo, hi):
+            if v < 0:
+                w, nd = seed_v[e], seed_d[e]
+            else:
+                w, nd = indices[e], d + weights[e]
+            if nd >= maxd[w]:  # w holds k labels, all nearer: s is not among its k nearest
+                continue
+            base = w * k
+            j = -1
+            for t in range(base, base + ntent[w]):
+                if tent_s[t] == s:
+                    j = t
+                    break
+            if j >= 0:
+                if tent_done[j] or nd >= tent_d[j]:
+                    continue
+            elif ntent[w] < k:
+                j = base + ntent[w]
+                ntent[w] += 1
+                tent_s[j] = s
+            else:  # replace the worst unsettled label (maxd says one is worse than nd)
+                worst = -1.0
+                for u in range(base, base + k):
+                    if not tent_done[u] and tent_d[u] > worst:
+                        worst = tent_d[u]
+                        j = u
+                if j < 0 or nd >= worst:
+                    continue
+                tent_s[j] = s
+            tent_d[j] = nd
+            if ntent[w] == k:
+                m = tent_d[base]
+                for u in range(base + 1, base + k):
+                    if tent_d[u] > m:
+                        m = tent_d[u]
+                maxd[w] = m
+            # insert slot j, or lower its key: sift up
+            i = pos[j]
+            if i < 0:
+                i = size
+                size += 1
+            while i > 0:
+                p = (i - 1) >> 1
+                if hkey[p] <= nd:
+                    break
+                heap[i] = heap[p]
+                hkey[i] = hkey[p]
+                pos[heap[i]] = i
+                i = p
+            heap[i] = j
+            hkey[i] = nd
+            pos[j] = i
+    return out_s, out_d
+
+
+# ---------------------------------------------------------------------- surface graph edges
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cross(px, py, qx, qy, ax, ay, bx, by):
+    """Whether segment PQ crosses segment AB strictly inside AB (2D); as
+    ``vfa.geometry.geodesic._segments_cross``."""
+    dx, dy = qx - px, qy - py
+    ex, ey = bx - ax, by - ay
+    den = dx * ey - dy * ex
+    if not abs(den) > 1e-12 * (np.sqrt(dx * dx + dy * dy) * np.sqrt(ex * ex + ey * ey) + 1e-300):
+        return False
+    s = ((ax - px) * ey - (ay - py) * ex) / den
+    r = ((ax - px) * dy - (ay - py) * dx) / den
+    return s > 0 and s < 1 and r > 1e-9 and r < 1 - 1e-9
+
+
+@numba.njit(cache=True, nogil=True)
+def strip_edges(V, F, nb, far, P2, U, strips):
+    """The 2-, 3- and 4-strip edges of ``vfa.geometry.geodesic.build_surface_graph`` (its module
+    docstring), one loop over the faces: ``(i, j, w)`` arrays, unordered, with duplicates.
+
+    ``nb, far (F,3)``: the face across the edge opposite each corner and its far vertex (-1 =
+    none); ``P2 (F,3,2)``: each face laid out in 2D; ``U (F,3,2)``: the far vertex across each
+    edge unfolded into that layout."""
+    m = len(F)
+    cap = 3 * m * (1 + (strips >= 3) + 4 * (strips >= 4))
+    I = np.empty(cap, np.int64)
+    J = np.empty(cap, np.int64)
+    W = np.empty(cap)
+    n = 0
+    for f in range(m):
+        for k in range(3):  # 2-strip: corner k to the far vertex across the edge opposite it
+            a, b = (k + 1) % 3, (k + 2) % 3
+            if nb[f, k] >= 0 and _cross(P2[f, k, 0], P2[f, k, 1], U[f, k, 0], U[f, k, 1],
+                                        P2[f, a, 0], P2[f, a, 1], P2[f, b, 0], P2[f, b, 1]):
+                I[n], J[n] = F[f, k], far[f, k]
+                W[n] = np.hypot(U[f, k, 0] - P2[f, k, 0], U[f, k, 1] - P2[f, k, 1])
+                n += 1
+        if strips >= 3:  # far vertex across edge k1 to far vertex across edge k2 (they meet at k3)
+            for k1 in range(3):
+                k2 = (k1 + 1) % 3
+                k3 = 3 - k1 - k2
+                if nb[f, k1] < 0 or nb[f, k2] < 0:
+                    continue
+                px, py, qx, qy = U[f, k1, 0], U[f, k1, 1], U[f, k2, 0], U[f, k2, 1]
+                if (_cross(px, py, qx, qy, P2[f, k2, 0], P2[f, k2, 1], P2[f, k3, 0], P2[f, k3, 1])
+                        and _cross(px, py, qx, qy, P2[f, k1, 0], P2[f, k1, 1], P2[f, k3, 0], P2[f, k3, 1])):
+                    I[n], J[n] = far[f, k1], far[f, k2]
+                    W[n] = np.hypot(px - qx, py - qy)
+                    n += 1
+        if strips >= 4:  # t0-t1-t2-t3 around t1's edge k shared with t2, each middle edge once
+            for k in range(3):
+                t2 = nb[f, k]
+                if t2 <= f:
+                    continue
+                a, b = (k + 1) % 3, (k + 2) % 3
+                qx, qy = U[f, k, 0], U[f, k, 1]  # t2's far vertex q in t1's frame
+                q = far[f, k]
+                for side in range(2):
+                    keep_c, other_c = (a, b) if side == 0 else (b, a)
+                    # t3: across t2's edge (vertex keep_c of t1, q), opposite t1's other_c vertex
+                    kk = 0
+                    for c in range(3):
+                        if F[t2, c] == F[f, other_c]:
+                            kk = c
+                    t3 = nb[t2, kk]
+                    if t3 < 0:
+                        continue
+                    r = far[t2, kk]
+                    lk = np.sqrt(((V[r] - V[F[f, keep_c]]) ** 2).sum())
+                    lq = np.sqrt(((V[r] - V[q]) ** 2).sum())
+                    # unfold r across the line (keep_c, q), away from other_c
+                    xx, xy = P2[f, keep_c, 0], P2[f, keep_c, 1]
+                    ex, ey = qx - xx, qy - xy
+                    L = max(np.sqrt(ex * ex + ey * ey), 1e-300)
+                    al = (lk * lk - lq * lq + L * L) / (2 * L)
+                    h = np.sqrt(max(lk * lk - al * al, 0.0))
+                    ux, uy = ex / L, ey / L
+                    nx, ny = -uy, ux
+                    sd = (P2[f, other_c, 0] - xx) * nx + (P2[f, other_c, 1] - xy) * ny
+                    sg = -1.0 if sd < 0 else 1.0
+                    rx = xx + al * ux - sg * h * nx
+                    ry = xy + al * uy - sg * h * ny
+                    for k0 in (a, b):  # t0 across t1's edge opposite corner k0
+                        c_other = b if k0 == a else a
+                        if nb[f, k0] < 0:
+                            continue
+                        px, py = U[f, k0, 0], U[f, k0, 1]
+                        if (_cross(px, py, rx, ry, P2[f, k, 0], P2[f, k, 1], P2[f, c_other, 0], P2[f, c_other, 1])
+                                and _cross(px, py, rx, ry, P2[f, a, 0], P2[f, a, 1], P2[f, b, 0], P2[f, b, 1])
+                                and _cross(px, py, rx, ry, P2[f, keep_c, 0], P2[f, keep_c, 1], qx, qy)):
+                            I[n], J[n] = far[f, k0], r
+                            W[n] = np.hypot(px - rx, py - ry)
+                            n += 1
+    return I[:n], J[:n], W[:n]
+
+
+# ---------------------------------------------------------------------- per-frame blend
+@numba.njit(cache=True, nogil=True, inline="always")
+def _finish_row(out, v, rest, x, y, z, den, fallback, R, tr):
+    """Write ``R (rest[v] + (x, y, z) / den) + tr`` (or with ``fallback`` when ``den <= 1e-6``);
+    True for a fallback row."""
+    bad = not den > 1e-6
+    if bad:
+        x = rest[v, 0] + fallback[0]
+        y = rest[v, 1] + fallback[1]
+        z = rest[v, 2] + fallback[2]
+    else:
+        x = rest[v, 0] + x / den
+        y = rest[v, 1] + y / den
+        z = rest[v, 2] + z / den
+    for i in range(3):
+        out[v, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + tr[i]
+    return bad
+
+
+@numba.njit(cache=True, nogil=True)
+def blend_translations(index, weight, rest, tm, fallback, R, tr, out):
+    """``out[v] = R (rest[v] + d_v) + tr`` with ``d_v = sum_j w_vj m_j t_j / sum_j w_vj m_j`` over
+    the row ``v`` of ``index, weight (V, n)`` (padding: weight 0), ``tm (K, 4) = [m t, m]`` (``m``
+    the 0/1 validity of the frame), or ``fallback (3,)`` where that sum is at most 1e-6 (no tracked
+    controller). Float64 throughout. Returns the number of fallback rows."""
+    n_bad = 0
+    V, n = index.shape
+    for v in range(V):
+        den = 0.0
+        x = 0.0
+        y = 0.0
+        z = 0.0
+        for j in range(n):
+            c = index[v, j]
+            w = weight[v, j]
+            x += w * tm[c, 0]
+            y += w * tm[c, 1]
+            z += w * tm[c, 2]
+            den += w * tm[c, 3]
+        n_bad += _finish_row(out, v, rest, x, y, z, den, fallback, R, tr)
+    return n_bad
+
+
+@numba.njit(cache=True, nogil=True)
+def blend_translations_csr(indptr, indices, data, rest, tm, fallback, R, tr, out):
+    """:func:`blend_translations` over the CSR rows ``(indptr, indices, data)`` (rows of very
+    different lengths: smoothed weights)."""
+    n_bad = 0
+    for v in range(len(rest)):
+        den = 0.0
+        x = 0.0
+        y = 0.0
+        z = 0.0
+        for e in range(indptr[v], indptr[v + 1]):
+            c = indices[e]
+            w = data[e]
+            x += w * tm[c, 0]
+            y += w * tm[c, 1]
+            z += w * tm[c, 2]
+            den += w * tm[c, 3]
+        n_bad += _finish_row(out, v, rest, x, y, z, den, fallback, R, tr)
+    return n_bad
+
+
+# ---------------------------------------------------------------------- flow inversion
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear2(img, x, y):
+    """``vfa.retarget.track.bilinear`` of a 2-channel ``img (H, W, 2)`` at one pixel, float64."""
+    H, W = img.shape[0], img.shape[1]
+    u = 0.0 if np.isnan(x) else min(max(x, 0.0), W - 1.0)
+    v = 0.0 if np.isnan(y) else min(max(y, 0.0), H - 1.0)
+    u0 = min(int(np.floor(u)), W - 2) if W > 1 else 0
+    v0 = min(int(np.floor(v)), H - 2) if H > 1 else 0
+    fu, fv = u - u0, v - v0
+    u1, v1 = min(u0 + 1, W - 1), min(v0 + 1, H - 1)
+    a0 = np.float64(img[v0, u0, 0]) * (1 - fu) + np.float64(img[v0, u1, 0]) * fu
+    b0 = np.float64(img[v1, u0, 0]) * (1 - fu) + np.float64(img[v1, u1, 0]) * fu
+    a1 = np.float64(img[v0, u0, 1]) * (1 - fu) + np.float64(img[v0, u1, 1]) * fu
+    b1 = np.float64(img[v1, u0, 1]) * (1 - fu) + np.float64(img[v1, u1, 1]) * fu
+    return a0 * (1 - fv) + b0 * fv, a1 * (1 - fv) + b1 * fv
+
+
+@numba.njit(cache=True, nogil=True)
+def invert_flow(flow, q, iters, tol_px, grid, p, res):
+    """Per point, the fixed-point iteration of ``vfa.retarget.track.invert_flow_at``
+    (``p <- p + (q - g(p))`` until the step is at most ``tol_px`` or the flow is NaN), then the
+    residual at the returned point (inf outside the image). Writes ``p (K,2)`` and ``res (K,)``."""
+    H, W = flow.shape[0], flow.shape[1]
+    sx, sy = W / 2.0, H / 2.0
+    for i in range(len(q)):
+        px, py = q[i, 0], q[i, 1]
+        for _ in range(iters):
+            gx, gy = _bilinear2(flow, px, py)
+            if grid:
+                gx, gy = (gx + 1.0) * sx - 0.5, (gy + 1.0) * sy - 0.5
+            rx, ry = q[i, 0] - gx, q[i, 1] - gy
+            if not (np.isfinite(rx) and np.isfinite(ry)):
+                break
+            px += rx
+            py += ry
+            if not np.sqrt(rx * rx + ry * ry) > tol_px:
+                break
+        p[i, 0], p[i, 1] = px, py
+        if px >= -0.5 and px <= W - 0.5 and py >= -0.5 and py <= H - 0.5:
+            gx, gy = _bilinear2(flow, px, py)
+            if grid:
+                gx, gy = (gx + 1.0) * sx - 0.5, (gy + 1.0) * sy - 0.5
+            rx, ry = q[i, 0] - gx, q[i, 1] - gy
+            res[i] = np.sqrt(rx * rx + ry * ry)
+        else:
+            res[i] = np.inf
+
+
+# ---------------------------------------------------------------------- rigid fit
+@numba.njit(cache=True, nogil=True)
+def kabsch_weighted(P, Q, w):
+    """``vfa.retarget.rigid.kabsch`` for ``P, Q (N, 3)``, weights ``w (N,)`` with a positive sum:
+    ``(R (3,3), t (3,))``, float64, a proper rotation."""
+    sw = 0.0
+    cp = np.zeros(3)
+    cq = np.zeros(3)
+    for i in range(len(P)):
+        sw += w[i]
+        for a in range(3):
+            cp[a] += w[i] * P[i, a]
+            cq[a] += w[i] * Q[i, a]
+    cp /= sw
+    cq /= sw
+    H = np.zeros((3, 3))
+    for i in range(len(P)):
+        for a in range(3):
+            pa = (P[i, a] - cp[a]) * w[i]
+            for b in range(3):
+                H[a, b] += pa * (Q[i, b] - cq[b])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.linalg.det(Vt.T @ U.T)
+    D = np.eye(3)
+    D[2, 2] = -1.0 if d < 0 else 1.0
+    R = Vt.T @ D @ U.T
+    return R, cq - R @ cp
+
+
+@numba.njit(cache=True, nogil=True)
+def tukey_irls(P, Q, wi, R, t, min_scale, iters):
+    """The IRLS loop of ``vfa.retarget.rigid.robust_rigid`` from ``(R, t)``: Tukey-biweight
+    weights with the cut-off ``4.685 * max(median residual / 1.54, min_scale)``, refit, until the
+    fit moves by less than 1e-7 (rotation) and ``1e-4 * min_scale`` (translation), fewer than 3
+    points keep a weight, or ``iters`` refits. Returns ``(R, t, weights (N,))``."""
+    N = len(P)
+    w = wi.copy()
+    r = np.empty(N)
+    for _ in range(iters):
+        for i in range(N):
+            s = 0.0
+            for a in range(3):
+                x = R[a, 0] * P[i, 0] + R[a, 1] * P[i, 1] + R[a, 2] * P[i, 2] + t[a] - Q[i, a]
+                s += x * x
+            r[i] = np.sqrt(s)
+        pos = w > 0
+        med = np.median(r[pos]) if pos.any() else np.median(r)
+        c = 4.685 * max(med / 1.54, min_scale)  # the median norm of 3D Gaussian residuals is 1.54 sigma
+        w_new = np.zeros(N)
+        n_pos = 0
+        for i in range(N):
+            u = r[i] / c
+            if u < 1:
+                w_new[i] = wi[i] * (1 - u * u) ** 2
+            if w_new[i] > 0:
+                n_pos += 1
+        if n_pos < 3:
+            break
+        R_new, t_new = kabsch_weighted(P, Q, w_new)
+        done = np.abs(R_new - R).max() < 1e-7 and np.abs(t_new - t).max() < 1e-4 * min_scale
+        R, t, w = R_new, t_new, w_new
+        if done:
+            break
+    return R, t, w
