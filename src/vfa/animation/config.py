@@ -22,7 +22,9 @@ import dataclasses
 import math
 from typing import Any
 
-__all__ = ["ModelConfig", "PRESETS"]
+__all__ = ["ModelConfig", "PRESETS", "DEPTH_BETA_INPUTS"]
+
+DEPTH_BETA_INPUTS = ("decoder", "warped")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +45,11 @@ class ModelConfig:
             layers are built without activation); keep ``False`` to import LIA weights.
         depth_dict_size: ``M``, basis vectors per level of the depth motion dictionaries
             (paper: 5; 0 disables them); must be ``<=`` the smallest pyramid width.
+        depth_beta_input: which feature the depth dictionaries' magnitudes ``beta`` are read
+            from (ablation, issue 16): ``"decoder"`` the level's decoder feature ``h_i`` before
+            any warping (VFA's default), or ``"warped"`` the warped, masked encoder feature
+            ``m_i * f_w(x_i^enc, phi_i)`` (the authors' code; the feature the paper's
+            ``x_i^depth`` adds the offsets to).
         flow_channels: widths of the dense flow generator's U-Net, from full resolution down
             (each further entry halves the resolution).
         image_channels: channels of the network tensors, RGB + normalised depth (4).
@@ -55,6 +62,7 @@ class ModelConfig:
     motion_mlp_layers: int = 5
     motion_mlp_activation: bool = False
     depth_dict_size: int = 5
+    depth_beta_input: str = "decoder"
     flow_channels: tuple[int, ...] = (32, 64, 128, 256)
     image_channels: int = 4
 
@@ -82,6 +90,9 @@ class ModelConfig:
                 f"depth_dict_size should be in [0, {min(self.level_channels)}] (smallest level "
                 f"width), got {self.depth_dict_size}"
             )
+        if self.depth_beta_input not in DEPTH_BETA_INPUTS:
+            raise ValueError(f"depth_beta_input should be one of {DEPTH_BETA_INPUTS}, got "
+                             f"{self.depth_beta_input!r}")
         if not self.flow_channels or min(self.flow_channels) < 1:
             raise ValueError(f"flow_channels should be positive widths, got {self.flow_channels}")
         if 2 ** (len(self.flow_channels) - 1) > self.size // 4:

@@ -7,7 +7,9 @@ per resolution (8 px .. size). At level ``i``:
   ``phi_i = identity + tanh(logits[:2])`` (backward flow, ``grid_sample`` coordinates,
   ``align_corners=False``) and ``m_i = sigmoid(logits[2])`` (occlusion mask);
 * ``x_i' = m_i * f_w(x_i^enc, phi_i)`` warps the source encoder feature of that level;
-* with depth dictionaries, ``x_i^depth = x_i' + sum_j beta_ij d_ij``;
+* with depth dictionaries, ``x_i^depth = x_i' + sum_j beta_ij d_ij``, ``beta_i`` read from the
+  decoder feature ``h_i`` (default) or from ``x_i'`` (``ModelConfig.depth_beta_input="warped"``,
+  the authors' code);
 * refinement, coarse to fine: ``rgb_i = to_rgbs[i](x_i') + up(rgb_{i-1})``,
   ``depth_i = to_depths[i](x_i^depth) + up(depth_{i-1})``;
 * the next level decodes from ``x_i' + (1 - m_i) * h_i`` (inpainting of occluded parts by the
@@ -137,7 +139,8 @@ class Generator(nn.Module):
             feat_warp = warp(feat, flow) * mask.to(feat.dtype)
             x_depth = feat_warp
             if len(self.depth_dicts):
-                offset, beta, beta_logits = self.depth_dicts[i](out, latent, beta_logits)
+                beta_from = out if self.config.depth_beta_input == "decoder" else feat_warp
+                offset, beta, beta_logits = self.depth_dicts[i](beta_from, latent, beta_logits)
                 x_depth = feat_warp + offset.to(feat_warp.dtype)
                 betas.append(beta)
             rgb = self.to_rgbs[i](feat_warp, rgb)
