@@ -206,12 +206,12 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
     from vfa.outputs import OutputSet
 
     with OutputSet(out_dir, ANIMATE_OUTPUTS) as out:
-        summary = _animate(avatar, driving, out.dir, opts, progress)
+        summary = _animate(avatar, driving, out.dir, opts, progress, shown_dir=out_dir)
         out.commit()
     return summary
 
 
-def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progress: bool) -> dict:
+def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progress: bool, shown_dir=None) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -237,7 +237,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         torch.set_num_threads(opts.threads)
     animator = None
     if opts.motion == "vfa":
-        from vfa.animation.model import Animator
+        from vfa.animation.inference import Animator
 
         ckpt = opts.checkpoint or bundled_checkpoint()
         if ckpt is None:
@@ -246,9 +246,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         if not Path(ckpt).exists():
             raise InputError("no such checkpoint", ckpt)
         try:  # a save_model file/directory, a trainer checkpoint step-*.pt, or LIA's vox.pt
-            from vfa.training.trainer import load_model_weights
-
-            animator = Animator(load_model_weights(ckpt), device=opts.device, batch_size=opts.batch_size)
+            animator = Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size)
         except InputError:
             raise
         except Exception as err:  # a broken or foreign file
@@ -428,7 +426,7 @@ def _animate(avatar, driving, out_dir: Path, opts: AnimateOptions | None, progre
         fr = setup.frame
         file_camera = dataclasses.replace(setup.camera, R=setup.camera.R @ fr.R, t=setup.camera.t / fr.scale)
         centre = fr.to_file(0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0)))
-        write_viewer(out_dir, file_camera, centre, fps, n_glb, T, preview=opts.preview)
+        write_viewer(out_dir, file_camera, centre, fps, n_glb, T, preview=opts.preview, shown_dir=shown_dir)
         with atomic_path(out_dir / "animation.npz") as tmp:
             write_npz_streaming(tmp, "positions", positions,
                                 faces=_source_faces(mesh), fps=np.float64(fps),
