@@ -1,0 +1,295 @@
+"""The paper's Tables 1-3 from scratch on the synthetic world: every model trained by the project's
+trainer at one budget, evaluated on the held-out identities.
+
+    python benchmarks/paper_tables.py gen    --data runs/synth64 --size 64     # vfa synth
+    python benchmarks/paper_tables.py train  --data runs/synth64 --out runs/paper_tables --steps 300
+    python benchmarks/paper_tables.py eval   --data runs/synth64 --out runs/paper_tables
+    python benchmarks/paper_tables.py tables --out runs/paper_tables          # print from results.json
+    python benchmarks/paper_tables.py all    ...                             # the three in a row
+
+Models (``MODELS``): VFA (``tiny-64`` widened to 24 channels at its two finest levels so that
+M = 20 fits; M = 5, beta from the decoder feature), FOMM, OSFV and DaGAN (``<arch>-64``), and the
+ablations: M = 0 / 10 / 20, beta from the warped masked feature. Each trains ``--steps`` optimizer
+steps of batch ``--batch`` at one learning rate on the same data and seed (stage ``generator``);
+VFA then distils its dense flow generator for ``--flow-steps`` steps (stage ``flow``, not part of
+the reconstruction metrics: the baselines' own flow needs none). ``train`` skips a model whose run
+already has its ``model.safetensors``.
+
+Evaluation (same-identity reconstruction, as the paper): per test clip, source = frame 0, driving
+= every ``--stride``-th later frame. L1 in 0..255 over RGB, depth L1 in the network's normalised
+units ([-1,1], all pixels), L_sm (:func:`vfa.training.losses.smooth_loss` on depth); for the flow
+ablation, the end-point error in pixels against the synthetic world's exact flow and the L1 of the
+source warped by that flow. LPIPS, AKD, AED, CSIM and video FID print "n/m" (not measured): they
+need networks this script does not have (``vfa evaluate``, issue 16 item 1).
+
+Cost is printed: wall time and steps per model; results land in ``<out>/results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+WIDE_64 = {"channels": [32, 32, 32, 24, 24]}  # tiny-64 with M <= 24 possible
+
+# name -> (TrainConfig.model, model_overrides, has a dense flow stage)
+MODELS: dict[str, tuple[str, dict, bool]] = {
+    "vfa": ("tiny-64", dict(WIDE_64), True),
+    "fomm": ("fomm-64", {}, False),
+    "osfv": ("osfv-64", {}, False),
+    "dagan": ("dagan-64", {}, False),
+    "vfa-m0": ("tiny-64", dict(WIDE_64, depth_dict_size=0), False),
+    "vfa-m10": ("tiny-64", dict(WIDE_64, depth_dict_size=10), False),
+    "vfa-m20": ("tiny-64", dict(WIDE_64, depth_dict_size=20), False),
+    "vfa-beta-warped": ("tiny-64", dict(WIDE_64, depth_beta_input="warped"), False),
+}
+
+PAPER_T1 = {  # MMFace4D columns of Table 1: L1, LPIPS, AKD, AED, CSIM, depth L1, L_sm
+    "FOMM": (10.61, 0.123, 2.822, 0.537, 0.839, 0.040, 0.019),
+    "OSFV": (9.32, 0.121, 2.612, 0.528, 0.842, 0.037, 0.017),
+    "DaGAN": (8.13, 0.104, 2.502, 0.529, 0.844, 0.036, 0.015),
+    "VFA": (8.04, 0.104, 2.312, 0.440, 0.844, 0.030, 0.015),
+}
+PAPER_T2 = {"FOMM": (46.86, 42.55, 42.29), "OSFV": (45.18, 42.81, 42.18), "DaGAN": (46.02, 42.01, 41.18),
+            "VFA": (44.47, 40.87, 40.69)}
+PAPER_T3 = {0: (8.64, 0.118, 0.043), 5: (8.04, 0.104, 0.030), 10: (8.71, 0.116, 0.036), 20: (8.73, 0.119, 0.035)}
+
+
+def _log(msg):
+    print(f"paper_tables: {msg}", file=sys.stderr, flush=True)
+
+
+def cmd_gen(a):
+    subprocess.run([sys.executable, "-m", "vfa.cli", "synth", "--out", a.data, "--size", str(a.size),
+                    "--people", str(a.people), "--test-people", str(a.test_people), "--clips-per-person",
+                    str(a.clips), "--frames", str(a.frames), "--vertices", "4000", "--seed", str(a.seed)],
+                   check=True)
+
+
+def _train_one(a, name, stage="generator", init=None):
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    model, overrides, _ = MODELS[name]
+    out = Path(a.out) / name / stage
+    done = sorted(out.glob("*/model.safetensors"))
+    if done:
+        _log(f"{name} {stage}: already trained ({done[-1]})")
+        return done[-1], None
+    steps = a.steps if stage == "generator" else a.flow_steps
+    cfg = TrainConfig(model=model, model_overrides=overrides, stage=stage, init=init, data=a.data, split="train",
+                      batch_size=a.batch, steps=steps, lr=a.lr, ckpt_every=steps, log_every=25, image_every=0,
+                      pairs_per_clip=16, seed=a.seed, keep_checkpoints=1, desc=f"{name}-{stage}",
+                      max_minutes=a.max_minutes)
+    t = time.time()
+    res = Trainer(cfg, out_dir=out).run()
+    sec = time.time() - t
+    path = Path(res["run_dir"]) / "model.safetensors"
+    _log(f"{name} {stage}: {res['step']} steps in {sec / 60:.1f} min -> {path}")
+    return path, {"steps": int(res["step"]), "minutes": round(sec / 60, 2)}
+
+
+def cmd_train(a):
+    torch.set_num_threads(a.threads)
+    cost_path = Path(a.out) / "cost.json"
+    cost = json.loads(cost_path.read_text()) if cost_path.is_file() else {}
+    for name in a.models or list(MODELS):
+        path, c = _train_one(a, name)
+        if c is not None:
+            cost[name] = c
+        if MODELS[name][2]:
+            _, c = _train_one(a, name, "flow", init=str(path))
+            if c is not None:
+                cost[f"{name}-flow"] = c
+        cost_path.parent.mkdir(parents=True, exist_ok=True)
+        cost_path.write_text(json.dumps(cost, indent=1))
+
+
+@torch.no_grad()
+def evaluate(model, data: str, split: str = "test", stride: int = 4) -> dict:
+    """Same-identity reconstruction metrics of one model (see the module docstring)."""
+    from vfa.animation.layers import identity_grid, warp
+    from vfa.data import layout
+    from vfa.data.correspondence import ClipFlows
+    from vfa.data.depthnorm import DepthNorm
+    from vfa.data.preprocess import resize_color, resize_depth, to_tensor
+    from vfa.training.losses import flow_loss, smooth_loss
+
+    size = model.config.size
+    model = model.eval()
+    has_dense = hasattr(model, "flow_generator")
+    acc: dict[str, list] = {}
+
+    def add(k, v):
+        acc.setdefault(k, []).append(float(v))
+
+    refs = layout.list_clips(data, split)
+    if not refs:
+        raise SystemExit(f"no {split} clips under {data}")
+    for ref in refs:
+        meta = layout.read_meta(ref)
+        norm = DepthNorm.from_dict(meta["depth_norm"])
+        n = int(meta["n_frames"])
+        idx = [0] + list(range(stride, n, stride))
+        frames = layout.read_frames(ref, idx)
+        ts = [to_tensor(resize_color(f.color, size), resize_depth(f.depth, size), norm) for f in frames]
+        drv = torch.stack(ts[1:])
+        src = ts[0][None].expand(len(drv), -1, -1, -1)
+        out = model(src, drv)
+        pred = out["rgbd"].clamp(-1, 1)
+        add("l1", ((pred[:, :3] - drv[:, :3]).abs() * 127.5).mean())
+        add("depth_l1", (pred[:, 3] - drv[:, 3]).abs().mean())
+        add("l_sm", smooth_loss(pred[:, 3:], drv[:, 3:]))
+        add("base_l1", ((src[:, :3] - drv[:, :3]).abs() * 127.5).mean())
+        add("base_depth_l1", (src[:, 3] - drv[:, 3]).abs().mean())
+        flows = {"own": out["flow"]}
+        if has_dense:
+            flows["dense"] = model.dense_flow(src, drv)["flow"]
+        gt = None
+        if ref.gt_path.is_file():
+            cf = ClipFlows(ref.gt_path, (meta["width"], meta["height"]), size)
+            pairs = [cf(0, j) for j in idx[1:]]
+            gt = torch.stack([torch.from_numpy(f) for f, _ in pairs]).to(drv.dtype)
+            ok = torch.stack([torch.from_numpy(v) for _, v in pairs])
+            add("base_flow_epe_px", flow_loss(identity_grid(size, size).expand(len(drv), -1, -1, -1), gt, ok))
+        for k, f in flows.items():
+            add(f"{k}_warp_l1", ((warp(src, f)[:, :3] - drv[:, :3]).abs() * 127.5).mean())
+            if gt is not None:
+                add(f"{k}_flow_epe_px", flow_loss(f, gt, ok))
+    r = {k: float(np.mean(v)) for k, v in acc.items()}
+    r["clips"], r["pairs"] = len(refs), len(refs) * (len(idx) - 1)
+    return r
+
+
+def cmd_eval(a):
+    from vfa.animation.persist import load_pretrained
+
+    torch.set_num_threads(a.threads)
+    res_path = Path(a.out) / "results.json"
+    results = json.loads(res_path.read_text()) if res_path.is_file() else {}
+    for name in a.models or list(MODELS):
+        stage = "flow" if MODELS[name][2] else "generator"
+        paths = sorted((Path(a.out) / name / stage).glob("*/model.safetensors"))
+        if not paths:
+            _log(f"{name}: not trained, skipped")
+            continue
+        t = time.time()
+        model = load_pretrained(paths[-1])
+        results[name] = dict(evaluate(model, a.data, a.split, a.stride), model=str(paths[-1]),
+                             parameters=sum(p.numel() for p in model.parameters()))
+        _log(f"{name}: evaluated in {time.time() - t:.0f} s: l1 {results[name]['l1']:.2f}")
+        res_path.write_text(json.dumps(results, indent=1))
+
+
+def _f(v, fmt):
+    return "n/m" if v is None else format(v, fmt)
+
+
+def cmd_tables(a):
+    results = json.loads((Path(a.out) / "results.json").read_text())
+    cost_path = Path(a.out) / "cost.json"
+    cost = json.loads(cost_path.read_text()) if cost_path.is_file() else {}
+    lines = []
+    p = lines.append
+    first = next(iter(results.values()))
+    p(f"Synthetic world {a.data}: {first['clips']} held-out clips, {first['pairs']} pairs "
+      f"(source = frame 0, driving = every {a.stride}th frame). Ours | paper (MMFace4D).")
+    p("")
+    p("Table 1. Same-identity reconstruction (lower is better but CSIM)")
+    p("| Method | L1 | LPIPS | AKD | AED | CSIM | Depth L1 | L_sm | paper L1 | paper Depth L1 | paper L_sm |")
+    p("|---|---|---|---|---|---|---|---|---|---|---|")
+    for label, key in (("FOMM", "fomm"), ("OSFV", "osfv"), ("DaGAN", "dagan"), ("VFA (ours)", "vfa")):
+        r = results.get(key)
+        pp = PAPER_T1[label.split()[0]]
+        if r is None:
+            p(f"| {label} | not run | | | | | | | {pp[0]} | {pp[5]} | {pp[6]} |")
+            continue
+        p(f"| {label} | {r['l1']:.2f} | n/m | n/m | n/m | n/m | {r['depth_l1']:.4f} | {r['l_sm']:.4f} | "
+          f"{pp[0]} | {pp[5]} | {pp[6]} |")
+    r = results.get("vfa") or first
+    p(f"| no motion (output = source) | {r['base_l1']:.2f} | | | | | {r['base_depth_l1']:.4f} | | | | |")
+    p("")
+    p("Table 2. Cross-identity motion retargeting, video FID (Vox2->Vox2, MM->Vox2, MM->MM)")
+    p("| Method | ours | paper |")
+    p("|---|---|---|")
+    for label in ("FOMM", "OSFV", "DaGAN", "VFA"):
+        p(f"| {label} | n/m (needs the video-FID network's weights) | {' / '.join(map(str, PAPER_T2[label]))} |")
+    p("")
+    p("Table 3. Depth motion dictionary size M (VFA)")
+    p("| M | L1 | LPIPS | Depth L1 | paper L1 | paper LPIPS | paper Depth L1 |")
+    p("|---|---|---|---|---|---|---|")
+    for m, key in ((0, "vfa-m0"), (5, "vfa"), (10, "vfa-m10"), (20, "vfa-m20")):
+        r, pp = results.get(key), PAPER_T3[m]
+        ours = f"{r['l1']:.2f} | n/m | {r['depth_l1']:.4f}" if r else "not run | | "
+        p(f"| {m} | {ours} | {pp[0]} | {pp[1]} | {pp[2]} |")
+    p("")
+    p("Ablations beyond the paper (VFA, M = 5)")
+    p("| Variant | L1 | Depth L1 | flow EPE px | warped-source L1 |")
+    p("|---|---|---|---|---|")
+    for label, key in (("beta from the decoder feature (default)", "vfa"),
+                       ("beta from the warped masked feature (authors' code)", "vfa-beta-warped")):
+        r = results.get(key)
+        if r:
+            p(f"| {label} | {r['l1']:.2f} | {r['depth_l1']:.4f} | {_f(r.get('own_flow_epe_px'), '.2f')} | "
+              f"{r['own_warp_l1']:.2f} |")
+    r = results.get("vfa")
+    if r and "dense_flow_epe_px" in r:
+        p(f"| flow at inference: generator's own final flow | | | {_f(r.get('own_flow_epe_px'), '.2f')} | "
+          f"{r['own_warp_l1']:.2f} |")
+        p(f"| flow at inference: distilled dense flow (default) | | | {_f(r.get('dense_flow_epe_px'), '.2f')} | "
+          f"{r['dense_warp_l1']:.2f} |")
+        p(f"| no motion (identity flow) | | | {_f(r.get('base_flow_epe_px'), '.2f')} | {r['base_l1']:.2f} |")
+    for key in ("fomm", "osfv", "dagan"):
+        r = results.get(key)
+        if r:
+            p(f"| {key.upper()}'s own flow | | | {_f(r.get('own_flow_epe_px'), '.2f')} | {r['own_warp_l1']:.2f} |")
+    p("")
+    if cost:
+        total = sum(c["minutes"] for c in cost.values())
+        p("Cost: " + ", ".join(f"{k} {c['steps']} steps {c['minutes']:.1f} min" for k, c in cost.items())
+          + f"; {total:.1f} min of training in all (1 CPU thread).")
+    print("\n".join(lines))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    cmds = {}
+    for name in ("gen", "train", "eval", "tables", "all"):
+        s = sub.add_parser(name)
+        s.add_argument("--data", default="runs/synth64")
+        s.add_argument("--out", default="runs/paper_tables")
+        s.add_argument("--models", nargs="*", choices=list(MODELS), help="a subset (default: all)")
+        s.add_argument("--steps", type=int, default=300, help="generator-stage optimizer steps per model")
+        s.add_argument("--flow-steps", type=int, default=100, help="VFA dense flow distillation steps")
+        s.add_argument("--batch", type=int, default=4)
+        s.add_argument("--lr", type=float, default=1e-3)
+        s.add_argument("--max-minutes", type=float, default=0.0, help="wall-clock cap per run (0: none)")
+        s.add_argument("--seed", type=int, default=0)
+        s.add_argument("--stride", type=int, default=4)
+        s.add_argument("--split", default="test")
+        s.add_argument("--threads", type=int, default=1)
+        s.add_argument("--size", type=int, default=64)
+        s.add_argument("--people", type=int, default=6)
+        s.add_argument("--test-people", type=int, default=2)
+        s.add_argument("--clips", type=int, default=2)
+        s.add_argument("--frames", type=int, default=32)
+        cmds[name] = s
+    a = p.parse_args(argv)
+    if a.cmd == "all":
+        cmd_train(a)
+        cmd_eval(a)
+        cmd_tables(a)
+    else:
+        {"gen": cmd_gen, "train": cmd_train, "eval": cmd_eval, "tables": cmd_tables}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
