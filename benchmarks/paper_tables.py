@@ -168,12 +168,44 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4) -> dict:
     return r
 
 
+@torch.no_grad()
+def sample_strip(models: dict, data: str, path: Path, split: str = "test", frames=(8, 16, 24, 31)) -> Path:
+    """A picture: per driving frame of the first test clip, a colour row and a depth row of
+    source | driving | each model's output (in ``models`` order); written to ``path`` (PNG)."""
+    from PIL import Image
+
+    from vfa.data import layout
+    from vfa.data.depthnorm import DepthNorm
+    from vfa.data.preprocess import resize_color, resize_depth, to_tensor
+
+    ref = layout.list_clips(data, split)[0]
+    meta = layout.read_meta(ref)
+    norm = DepthNorm.from_dict(meta["depth_norm"])
+    n = int(meta["n_frames"])
+    idx = [0] + [min(i, n - 1) for i in frames]
+    size = next(iter(models.values())).config.size
+    ts = [to_tensor(resize_color(f.color, size), resize_depth(f.depth, size), norm)
+          for f in layout.read_frames(ref, idx)]
+    drv = torch.stack(ts[1:])
+    src = ts[0][None].expand(len(drv), -1, -1, -1)
+    cols = [src, drv] + [m.eval()(src, drv)["rgbd"].clamp(-1, 1) for m in models.values()]
+    rows = []
+    for b in range(len(drv)):
+        rows.append(torch.cat([(c[b, :3] + 1) / 2 for c in cols], dim=-1))
+        rows.append(torch.cat([((c[b, 3:4] + 1) / 2).expand(3, -1, -1) for c in cols], dim=-1))
+    img = (torch.cat(rows, dim=-2).permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(img).resize((img.shape[1] * 2, img.shape[0] * 2), Image.NEAREST).save(path)
+    return path
+
+
 def cmd_eval(a):
     from vfa.animation.persist import load_pretrained
 
     torch.set_num_threads(a.threads)
     res_path = Path(a.out) / "results.json"
     results = json.loads(res_path.read_text()) if res_path.is_file() else {}
+    loaded = {}
     for name in a.models or list(MODELS):
         stage = "flow" if MODELS[name][2] else "generator"
         paths = sorted((Path(a.out) / name / stage).glob("*/model.safetensors"))
@@ -182,10 +214,16 @@ def cmd_eval(a):
             continue
         t = time.time()
         model = load_pretrained(paths[-1])
+        if name in ("fomm", "osfv", "dagan", "vfa"):
+            loaded[name] = model
         results[name] = dict(evaluate(model, a.data, a.split, a.stride), model=str(paths[-1]),
                              parameters=sum(p.numel() for p in model.parameters()))
         _log(f"{name}: evaluated in {time.time() - t:.0f} s: l1 {results[name]['l1']:.2f}")
         res_path.write_text(json.dumps(results, indent=1))
+    if loaded:
+        order = {k: loaded[k] for k in ("fomm", "osfv", "dagan", "vfa") if k in loaded}
+        p = sample_strip(order, a.data, Path(a.out) / "samples.png", a.split)
+        _log(f"samples (source | driving | {' | '.join(order)}; colour above depth): {p}")
 
 
 def _f(v, fmt):

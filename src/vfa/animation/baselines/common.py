@@ -399,6 +399,14 @@ class KeypointAnimator(nn.Module):
     def animate(self, source: Tensor, kp_source: dict, kp_driving: dict) -> dict[str, Any]:
         raise NotImplementedError
 
+    def animation_parameters(self):
+        """Parameters the trainer's generator stage trains: all of them (no separate flow stage)."""
+        yield from self.parameters()
+
+    def dense_flow_parameters(self):
+        """None: a keypoint model's flow is its own; there is no distilled dense flow generator."""
+        yield from ()
+
     def num_parameters(self) -> dict[str, int]:
         counts = {n: sum(p.numel() for p in m.parameters()) for n, m in self.named_children()}
         counts["total"] = sum(p.numel() for p in self.parameters())
