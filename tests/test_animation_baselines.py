@@ -258,3 +258,34 @@ def test_depth_aware_attention_against_a_loop():
         torch.testing.assert_close(attn[0, i], a)
         ref[:, i] = sum(a[j] * v[:, j] for j in range(n))
     torch.testing.assert_close(out[0].flatten(1), 0.7 * ref + f[0].flatten(1))
+
+
+def test_osfv_driving_keypoints_use_the_source_canonical_keypoints(models):
+    """face-vid2vid: x_d = R_d x_c(S) + t_d + delta_d, the canonical keypoints of the *source*."""
+    m = models["osfv"]
+    src, drv = _frames(1, 10), _frames(1, 11)
+    with torch.no_grad():
+        kp_s = m.keypoints(src, source=True)
+        kp_d = m.keypoints(drv, source=False, source_kp=kp_s)
+        he = m.he_estimator(drv)
+        ref = transform_keypoints(m.kp_detector(src)["value"], he["yaw"], he["pitch"], he["roll"], he["t"], he["exp"])
+    torch.testing.assert_close(kp_d["canonical"], kp_s["canonical"])
+    torch.testing.assert_close(kp_d["value"], ref)
+
+
+def test_fomm_learns_a_pair():
+    """Ten Adam steps of the project's L1 on one pair lower it (the model trains)."""
+    torch.manual_seed(6)
+    m = build("fomm", {"size": 64, "num_kp": 4})
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    src = torch.nn.functional.avg_pool2d(_frames(2, 12), 9, stride=1, padding=4) * 3  # smooth images
+    drv = torch.roll(src, 2, dims=-1)
+    losses = []
+    for _ in range(10):
+        out = m(src, drv)
+        loss = (out["rgbd"] - drv).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert max(losses[-3:]) < 0.85 * losses[0], losses
