@@ -289,3 +289,27 @@ def test_fomm_learns_a_pair():
         opt.step()
         losses.append(loss.item())
     assert max(losses[-3:]) < 0.85 * losses[0], losses
+
+
+def test_model_factory():
+    from vfa.animation import factory
+    from vfa.animation.config import ModelConfig
+    from vfa.animation.model import RGBDAnimator
+
+    names = factory.preset_names()
+    assert {"tiny-64", "fomm-64", "osfv-64", "dagan-64"} <= set(names)
+    cfg = factory.config_for_preset("tiny-64", {"depth_dict_size": 0})
+    assert isinstance(cfg, ModelConfig) and cfg.depth_dict_size == 0
+    assert isinstance(factory.build_model(cfg), RGBDAnimator)
+    for arch in ARCH_NAMES:
+        c = factory.config_for_preset(f"{arch}-64", {"num_kp": 3})
+        assert factory.arch_of_config(c) == arch and c.num_kp == 3
+        m = factory.build_model(c)
+        assert factory.arch_of(m) == arch and factory.is_model(m)
+        assert factory.config_from_dict(arch, c.to_dict()) == c
+    assert factory.config_from_dict("vfa", cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown model preset 'lia-64'; expected one of"):
+        factory.config_for_preset("lia-64")
+    with pytest.raises(TypeError, match="not an animation model"):
+        factory.arch_of(torch.nn.Linear(1, 1))
+    assert not factory.is_model(torch.nn.Linear(1, 1))
