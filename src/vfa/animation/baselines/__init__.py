@@ -22,7 +22,7 @@ from .fomm import FOMM, FOMMConfig
 from .osfv import OSFV, OSFVConfig
 
 __all__ = ["ARCHS", "PRESETS", "BaselineConfig", "FOMM", "FOMMConfig", "OSFV", "OSFVConfig", "DaGAN",
-           "DaGANConfig", "build", "config_from_dict", "preset", "arch_of"]
+           "DaGANConfig", "build", "config_from_dict", "preset"]
 
 ARCHS: dict[str, tuple[type[BaselineConfig], type[nn.Module]]] = {
     FOMMConfig.arch: (FOMMConfig, FOMM),
@@ -79,11 +79,3 @@ def build(arch_or_preset: str, config: BaselineConfig | dict | None = None) -> n
         elif not isinstance(config, ARCHS[arch][0]):
             raise TypeError(f"arch {arch!r} needs a {ARCHS[arch][0].__name__}, got {type(config).__name__}")
     return ARCHS[arch][1](config)
-
-
-def arch_of(model: nn.Module) -> str:
-    """The registry name of a model (``"vfa"`` for :class:`~vfa.animation.model.RGBDAnimator`)."""
-    for arch, (_, cls) in ARCHS.items():
-        if type(model) is cls:
-            return arch
-    return "vfa"
