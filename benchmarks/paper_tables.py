@@ -51,15 +51,18 @@ MODELS: dict[str, tuple[str, dict, bool]] = {
     "vfa-beta-warped": ("tiny-64", dict(WIDE_64, depth_beta_input="warped"), False),
 }
 
+# the paper's numbers as printed (strings keep their digits)
 PAPER_T1 = {  # MMFace4D columns of Table 1: L1, LPIPS, AKD, AED, CSIM, depth L1, L_sm
-    "FOMM": (10.61, 0.123, 2.822, 0.537, 0.839, 0.040, 0.019),
-    "OSFV": (9.32, 0.121, 2.612, 0.528, 0.842, 0.037, 0.017),
-    "DaGAN": (8.13, 0.104, 2.502, 0.529, 0.844, 0.036, 0.015),
-    "VFA": (8.04, 0.104, 2.312, 0.440, 0.844, 0.030, 0.015),
+    "FOMM": ("10.61", "0.123", "2.822", "0.537", "0.839", "0.040", "0.019"),
+    "OSFV": ("9.32", "0.121", "2.612", "0.528", "0.842", "0.037", "0.017"),
+    "DaGAN": ("8.13", "0.104", "2.502", "0.529", "0.844", "0.036", "0.015"),
+    "VFA": ("8.04", "0.104", "2.312", "0.440", "0.844", "0.030", "0.015"),
 }
-PAPER_T2 = {"FOMM": (46.86, 42.55, 42.29), "OSFV": (45.18, 42.81, 42.18), "DaGAN": (46.02, 42.01, 41.18),
-            "VFA": (44.47, 40.87, 40.69)}
-PAPER_T3 = {0: (8.64, 0.118, 0.043), 5: (8.04, 0.104, 0.030), 10: (8.71, 0.116, 0.036), 20: (8.73, 0.119, 0.035)}
+PAPER_T2 = {"FOMM": ("46.86", "42.55", "42.29"), "OSFV": ("45.18", "42.81", "42.18"),
+            "DaGAN": ("46.02", "42.01", "41.18"), "VFA": ("44.47", "40.87", "40.69")}
+PAPER_T3 = {0: ("8.64", "0.118", "0.043"), 5: ("8.04", "0.104", "0.030"), 10: ("8.71", "0.116", "0.036"),
+            20: ("8.73", "0.119", "0.035")}
+LABELS = {"fomm": "FOMM", "osfv": "OSFV", "dagan": "DaGAN", "vfa": "VFA"}
 
 
 def _log(msg):
@@ -238,7 +241,10 @@ def cmd_tables(a):
     p = lines.append
     first = next(iter(results.values()))
     p(f"Synthetic world {a.data}: {first['clips']} held-out clips, {first['pairs']} pairs "
-      f"(source = frame 0, driving = every {a.stride}th frame). Ours | paper (MMFace4D).")
+      f"(source = frame 0, driving = every {a.stride}th frame). Ours beside the paper's MMFace4D "
+      f"columns. L1 in 0..255 levels; our depth L1 and L_sm in the network's normalised depth "
+      f"([-1,1] per clip), the paper's in its own normalisation: compare orderings, not values. "
+      f"n/m: not measured.")
     p("")
     p("Table 1. Same-identity reconstruction (lower is better but CSIM)")
     p("| Method | L1 | LPIPS | AKD | AED | CSIM | Depth L1 | L_sm | paper L1 | paper Depth L1 | paper L_sm |")
@@ -287,7 +293,8 @@ def cmd_tables(a):
     for key in ("fomm", "osfv", "dagan"):
         r = results.get(key)
         if r:
-            p(f"| {key.upper()}'s own flow | | | {_f(r.get('own_flow_epe_px'), '.2f')} | {r['own_warp_l1']:.2f} |")
+            p(f"| {LABELS[key]}'s own flow (for comparison) | | | {_f(r.get('own_flow_epe_px'), '.2f')} | "
+              f"{r['own_warp_l1']:.2f} |")
     p("")
     if cost:
         total = sum(c["minutes"] for c in cost.values())
