@@ -172,7 +172,7 @@ def evaluate(model, data: str, split: str = "test", stride: int = 4) -> dict:
 
 
 @torch.no_grad()
-def sample_strip(models: dict, data: str, path: Path, split: str = "test", frames=(8, 16, 24, 31)) -> Path:
+def sample_strip(models: dict, data: str, path: Path, split: str = "test", frames=(12, 28)) -> Path:
     """A picture: per driving frame of the first test clip, a colour row and a depth row of
     source | driving | each model's output (in ``models`` order); written to ``path`` (PNG)."""
     from PIL import Image
