@@ -28,8 +28,9 @@ def _pos_float(text: str) -> float:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="training config (.json / .yaml); defaults when omitted")
-    p.add_argument("--data", help="training data: dataset root (DESIGN layout), RGBD folders or "
-                                  "RGB videos (overrides the config's 'data')")
+    p.add_argument("--data", nargs="+", help="training data: dataset roots (DESIGN layout, e.g. vfa synth "
+                                             "or vfa prepare output), RGBD folders or RGB videos; several "
+                                             "folders train on their clips together (overrides the config's 'data')")
     p.add_argument("--out", default="runs", help="parent of the numbered run directories "
                                                  "(default runs/)")
     p.add_argument("--resume", help="checkpoint file or run directory to continue exactly")
@@ -42,8 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=_pos_float, help="Adam learning rate")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
                    help="auto: fp32 on CPU, bf16 (else fp16) on GPU")
-    p.add_argument("--depth-scale", type=_pos_float,
-                   help="RGBD folders: depth PNG units per metre (1000 = mm, TUM: 5000)")
+    p.add_argument("--depth-scale-m", type=_pos_float,
+                   help="RGBD folders: metres per depth unit (default: the folder's meta.json, "
+                        "TUM's 1/5000, else 0.001 = mm), as vfa animate reads them")
     p.add_argument("--device", help="cpu, cuda, cuda:N (default: the local GPU, else CPU)")
     p.add_argument("--ckpt-every", type=_pos_int, help="steps between checkpoints")
     p.add_argument("--workers", type=int, help="DataLoader worker processes")
@@ -71,13 +73,12 @@ def run(args: argparse.Namespace) -> int:
         cfg = TrainConfig.from_dict(load_checkpoint(resolve_resume(args.resume))["train_config"])
     else:
         cfg = TrainConfig()
-    over = {"data": args.data, "model": args.model, "stage": args.stage, "init": args.init,
+    data = args.data if not args.data or len(args.data) > 1 else args.data[0]
+    over = {"data": data, "model": args.model, "stage": args.stage, "init": args.init,
             "steps": args.steps, "batch_size": args.batch_size, "grad_accum": args.grad_accum,
-            "lr": args.lr, "precision": args.precision, "depth_scale": args.depth_scale,
+            "lr": args.lr, "precision": args.precision, "depth_scale_m": args.depth_scale_m,
             "ckpt_every": args.ckpt_every, "num_workers": args.workers, "seed": args.seed}
-    d = cfg.to_dict()
-    d.update({k: v for k, v in over.items() if v is not None})
-    cfg = TrainConfig.from_dict(d).apply_overrides(args.set)
+    cfg = cfg.replace(**{k: v for k, v in over.items() if v is not None}).apply_overrides(args.set)
     trainer = Trainer(cfg, out_dir=args.out, resume=args.resume, device=args.device)
     try:
         if args.dry_run:

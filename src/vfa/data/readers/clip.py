@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vfa.data.rgbd_io import RGBDStream
+from vfa.data.readers.base import RGBDStream
 from vfa.errors import InputError
 
 
@@ -38,7 +38,7 @@ class ClipStream(RGBDStream):
         self.ref = ref
         self.path = ref.color_path
         meta = read_meta(ref)
-        self.meta = meta
+        self.layout_meta = meta
         self.fps = float(meta["fps"])
         self.K = meta["K"]
         self.size = (int(meta["width"]), int(meta["height"]))
