@@ -87,7 +87,7 @@ def _train_one(a, name, stage="generator", init=None):
         _log(f"{name} {stage}: already trained ({done[-1]})")
         return done[-1], None
     steps = a.steps if stage == "generator" else a.flow_steps
-    cfg = TrainConfig(model=model, model_overrides=overrides, stage=stage, init=init, data=a.data, split="train",
+    cfg = TrainConfig.of(model=model, model_overrides=overrides, stage=stage, init=init, data=a.data, split="train",
                       batch_size=a.batch, steps=steps, lr=a.lr, ckpt_every=steps, log_every=25, image_every=0,
                       pairs_per_clip=16, seed=a.seed, keep_checkpoints=1, desc=f"{name}-{stage}",
                       max_minutes=a.max_minutes)

@@ -6,6 +6,12 @@
   driving frames cost: what ``vfa animate`` runs per batch.
 
 All tensors ``(B,C_img,H,W)`` in [-1,1] (RGB + normalised depth, DESIGN "Network tensors").
+
+The model may be VFA's :class:`~vfa.animation.model.RGBDAnimator` or a baseline of
+:mod:`vfa.animation.baselines` (FOMM, OSFV, DaGAN: their ``dense_flow`` per batch, the source's
+keypoints recomputed each time). ``flow``: which flow :meth:`AnimationSession.animate` returns
+for VFA: ``"dense"`` the distilled dense flow generator's (the paper's, default) or
+``"generator"`` the generator's own final-level flow (ablation, issue 16); a baseline has one flow.
 """
 
 from __future__ import annotations
@@ -20,7 +26,9 @@ from torch import Tensor
 from .model import RGBDAnimator, check_frames
 from .persist import load_pretrained
 
-__all__ = ["Animator", "AnimationSession", "torch_threads"]
+__all__ = ["Animator", "AnimationSession", "torch_threads", "FLOW_SOURCES"]
+
+FLOW_SOURCES = ("dense", "generator")
 
 
 class Animator:
@@ -29,9 +37,13 @@ class Animator:
     ``Animator.from_pretrained(path).animate(source, driving, driving_ref) -> (rgbd, flow)``.
     """
 
-    def __init__(self, model: RGBDAnimator, device: torch.device | str | None = None, batch_size: int = 8):
+    def __init__(self, model: RGBDAnimator, device: torch.device | str | None = None, batch_size: int = 8,
+                 flow: str = "dense"):
         if batch_size < 1:
             raise ValueError(f"batch_size should be >= 1, got {batch_size}")
+        if flow not in FLOW_SOURCES:
+            raise ValueError(f"flow should be one of {FLOW_SOURCES}, got {flow!r}")
+        self.flow = flow
         if device is not None:
             model = model.to(device)
         self.model = model.eval()
@@ -40,11 +52,11 @@ class Animator:
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, device: torch.device | str | None = None,
-                        batch_size: int = 8) -> "Animator":
+                        batch_size: int = 8, flow: str = "dense") -> "Animator":
         """Load any checkpoint :func:`vfa.animation.persist.load_pretrained` reads: a
         :func:`~vfa.animation.persist.save_model` file or directory, a trainer checkpoint, a LIA
         checkpoint. Raises :class:`vfa.errors.InputError` for what it cannot read."""
-        return cls(load_pretrained(path, map_location="cpu"), device=device, batch_size=batch_size)
+        return cls(load_pretrained(path, map_location="cpu"), device=device, batch_size=batch_size, flow=flow)
 
     @property
     def device(self) -> torch.device:
@@ -149,7 +161,10 @@ class AnimationSession:
         m = animator.model
         self.animator, self.driving_ref = animator, driving_ref
         self.src = animator._prep("source", source)
-        self.z_s, self.feats, self.alpha_s = m.encode(self.src)
+        self.keypoint_model = not isinstance(m, RGBDAnimator)  # a baseline: dense_flow per batch
+        self.ref = None
+        if not self.keypoint_model:
+            self.z_s, self.feats, self.alpha_s = m.encode(self.src)
         self.alpha_r = None
         if isinstance(driving_ref, str):
             if driving_ref != "first":
@@ -158,7 +173,9 @@ class AnimationSession:
             ref = animator._prep("driving_ref", driving_ref)
             if ref.shape[0] != 1:
                 raise ValueError(f"driving_ref should be one frame, got {ref.shape[0]}")
-            self.alpha_r = m.encode(ref)[2]
+            self.ref = ref
+            if not self.keypoint_model:
+                self.alpha_r = m.encode(ref)[2]
 
     @torch.no_grad()
     def animate(self, driving: Tensor) -> tuple[Tensor, Tensor]:
@@ -167,12 +184,19 @@ class AnimationSession:
         d = self.animator._prep("driving", driving)
         if self.src.shape[0] not in (1, d.shape[0]):
             raise ValueError(f"source has batch {self.src.shape[0]}; expected 1 or {d.shape[0]} (driving)")
+        if self.keypoint_model:
+            if self.driving_ref == "first" and self.ref is None:
+                self.ref = d[:1]
+            out = m.dense_flow(self.src, d, driving_ref=self.ref)
+            return out["rgbd"].clamp(-1, 1), out["flow"]
         alpha_d = m.encode(d)[2]
         if self.driving_ref == "first" and self.alpha_r is None:
             self.alpha_r = alpha_d[:1]
         relative = self.alpha_r is not None
         latent = m.compose_latent(self.z_s, alpha_d, self.alpha_r, self.alpha_s if relative else None)
         out = m.decode(self.src, self.feats, latent)
+        if self.animator.flow == "generator":  # ablation: the generator's own final-level flow
+            return out["rgbd"].clamp(-1, 1), out["flow"]
         df = m.flow_generator(out["source"], out["flow_logits"], latent)
         return out["rgbd"].clamp(-1, 1), df["flow"]
 

@@ -7,6 +7,10 @@
   - ``<name>.safetensors``: one file, config in the safetensors metadata (key ``vfa_config``);
   - a directory: ``config.json`` + ``model.safetensors`` (diffusers-style), config in both.
 
+  The architecture is the metadata key ``vfa_arch`` (``vfa``, ``fomm``, ``osfv``, ``dagan``; absent
+  in files from before the baselines: ``vfa``), and in a trainer checkpoint the key ``model_arch``;
+  :mod:`vfa.animation.factory` rebuilds the right class from it and the config.
+
 * :func:`load_pretrained`: **the** loader behind ``Animator.from_pretrained``, ``vfa animate
   --checkpoint`` and ``vfa train --init``: a :func:`save_model` file or directory, a trainer
   checkpoint (``step-*.pt``, format :data:`TRAIN_CHECKPOINT_FORMAT`), or a LIA checkpoint.
@@ -43,6 +47,7 @@ from torch import Tensor, nn
 
 from ..errors import InputError, atomic_path
 from .config import ModelConfig
+from .factory import VFA_ARCH, arch_of, arch_of_config, build_model, config_from_dict, is_model
 from .model import RGBDAnimator
 
 __all__ = [
@@ -64,13 +69,15 @@ _WEIGHTS = "model.safetensors"
 _CONFIG = "config.json"
 
 
-def unwrap_model(model: nn.Module) -> RGBDAnimator:
-    """The :class:`RGBDAnimator` inside ``torch.compile`` (``_orig_mod``) / DDP (``module``) wrappers."""
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The :class:`RGBDAnimator` (or baseline, :mod:`vfa.animation.baselines`) inside
+    ``torch.compile`` (``_orig_mod``) / DDP (``module``) wrappers."""
     seen = 0
-    while not isinstance(model, RGBDAnimator):
+    while not is_model(model):
         inner = getattr(model, "_orig_mod", None) or getattr(model, "module", None)
         if inner is None or seen > 4:
-            raise TypeError(f"expected an RGBDAnimator (possibly compiled or DDP-wrapped), got {type(model).__name__}")
+            raise TypeError(f"expected an RGBDAnimator or a baseline (possibly compiled or DDP-wrapped), "
+                            f"got {type(model).__name__}")
         model, seen = inner, seen + 1
     return model
 
@@ -79,7 +86,7 @@ def save_model(model: nn.Module, path: str | os.PathLike, extra_metadata: Mappin
     """Save weights + config atomically.
 
     Args:
-        model: an :class:`RGBDAnimator` (compiled / DDP wrappers are removed first).
+        model: an :class:`RGBDAnimator` or a baseline (compiled / DDP wrappers are removed first).
         path: ``*.safetensors`` for a single file, anything else for a directory
             (``config.json`` + ``model.safetensors``).
         extra_metadata: more string entries for the safetensors metadata (e.g. training step).
@@ -93,7 +100,7 @@ def save_model(model: nn.Module, path: str | os.PathLike, extra_metadata: Mappin
     path = Path(path)
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     config_json = json.dumps(model.config.to_dict(), sort_keys=True)
-    metadata = {"format": FORMAT, "vfa_config": config_json}
+    metadata = {"format": FORMAT, "vfa_config": config_json, "vfa_arch": arch_of(model)}
     if extra_metadata:
         metadata.update({str(k): str(v) for k, v in extra_metadata.items()})
     if path.suffix == ".safetensors":
@@ -109,7 +116,7 @@ def save_model(model: nn.Module, path: str | os.PathLike, extra_metadata: Mappin
     return path
 
 
-def read_checkpoint(path: str | os.PathLike, map_location: torch.device | str = "cpu") -> tuple[ModelConfig, dict[str, Tensor], dict[str, str]]:
+def read_checkpoint(path: str | os.PathLike, map_location: torch.device | str = "cpu") -> tuple[Any, dict[str, Tensor], dict[str, str]]:
     """``(config, state_dict, metadata)`` of a file or directory written by :func:`save_model`."""
     from safetensors import SafetensorError, safe_open
 
@@ -135,7 +142,7 @@ def read_checkpoint(path: str | os.PathLike, map_location: torch.device | str = 
             cfg_dict = json.loads(metadata["vfa_config"])
         else:
             raise InputError("no model config (neither config.json nor 'vfa_config' metadata)", path)
-        config = ModelConfig.from_dict(cfg_dict)
+        config = config_from_dict(metadata.get("vfa_arch", VFA_ARCH), cfg_dict)
     except (ValueError, TypeError) as err:
         raise InputError(f"invalid model config: {err}", path) from None
     return config, state, metadata
@@ -158,13 +165,13 @@ def state_mismatch(model: nn.Module, state: dict) -> str | None:
     return "; ".join(parts) or None
 
 
-def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu") -> RGBDAnimator:
+def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu") -> nn.Module:
     """Rebuild the model saved at ``path`` (file or directory), weights bit-exact, on ``map_location``.
 
     The model gets the dtype of the saved weights. Returned in eval mode.
     """
     config, state, _ = read_checkpoint(path, map_location=map_location)
-    model = RGBDAnimator(config)
+    model = build_model(config)
     dtypes = {v.dtype for v in state.values() if v.is_floating_point()}
     if len(dtypes) == 1:
         model = model.to(dtypes.pop())
@@ -177,8 +184,9 @@ def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu"
 
 
 def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = None,
-                    map_location: torch.device | str = "cpu", log=None) -> RGBDAnimator:
-    """An :class:`RGBDAnimator` from any checkpoint VFA reads; the one loader of the project.
+                    map_location: torch.device | str = "cpu", log=None) -> nn.Module:
+    """An :class:`RGBDAnimator` (or a baseline, by the checkpoint's arch) from any checkpoint VFA
+    reads; the one loader of the project.
 
     Args:
         path: a file or directory written by :func:`save_model` (the trainer's
@@ -201,6 +209,9 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
     if path.is_file() and not is_safetensors(path) and looks_like_torch_file(path):
         obj = load_torch_file(path)  # weights only: a pickle naming anything else is refused unread
         if isinstance(obj, dict) and "gen" in obj:  # LIA (vox.pt): the paper's warm start
+            if model_config is not None and not isinstance(model_config, ModelConfig):
+                raise InputError("a LIA checkpoint imports into VFA's network only, not into "
+                                 f"{arch_of_config(model_config)}", path)
             model, report = import_lia_checkpoint(obj, config=model_config)
             if log is not None:
                 log(f"LIA weights from {path}: {len(report['loaded'])} tensors loaded, "
@@ -209,11 +220,11 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
         if not (isinstance(obj, dict) and "model" in obj and "model_config" in obj):
             raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
                              "checkpoint (no 'model'/'model_config' or 'gen')", path)
-        try:
-            config = ModelConfig.from_dict(obj["model_config"])
+        try:  # the arch: key 'model_arch' (absent in checkpoints from before the baselines: VFA)
+            config = config_from_dict(obj.get("model_arch", VFA_ARCH), obj["model_config"])
         except (ValueError, TypeError) as err:
             raise InputError(f"invalid model config: {err}", path) from None
-        model = _config_checked(RGBDAnimator(config), model_config, path)
+        model = _config_checked(build_model(config), model_config, path)
         problem = state_mismatch(model, obj["model"])
         if problem:
             raise InputError(f"the weights do not fit the checkpoint's model config ({problem})", path)
@@ -222,7 +233,7 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
     return _config_checked(load_model(path, map_location=map_location), model_config, path)
 
 
-def _config_checked(model: RGBDAnimator, want: ModelConfig | None, path) -> RGBDAnimator:
+def _config_checked(model: nn.Module, want, path) -> nn.Module:
     if want is not None and model.config != want:
         raise InputError(f"the checkpoint's model config {model.config} differs from the "
                          f"configured {want}", path)

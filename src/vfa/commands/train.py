@@ -34,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs", help="parent of the numbered run directories "
                                                  "(default runs/)")
     p.add_argument("--resume", help="checkpoint file or run directory to continue exactly")
-    p.add_argument("--model", help="model preset: tiny-64, small-128, paper-256")
+    p.add_argument("--model", help="model preset: tiny-64, small-128, paper-256 (VFA), or a baseline: "
+                                   "fomm-64, fomm-128, osfv-64, osfv-128, dagan-64, dagan-128")
     p.add_argument("--stage", choices=["generator", "flow"], help="what to train")
     p.add_argument("--init", help="start weights (stage 'flow': the trained generator)")
     p.add_argument("--steps", type=_pos_int, help="total optimizer steps")

@@ -207,7 +207,16 @@ class TrainConfig:
             need(value > 0, f"{name} should be > 0, got {value}")
         need(lo.lambda_motion == 0 or r.stage == "generator", "lambda_motion trains the encoder: stage 'generator' only")
         need(r.stage != "flow" or self.model.init, "stage 'flow' needs init: a trained generator checkpoint to distil from")
-        self.model_config()
+        mc = self.model_config()
+        from vfa.animation.factory import arch_of_config
+
+        arch = arch_of_config(mc)
+        if arch != "vfa":  # a baseline: one stage, no motion dictionary, no encoder of VFA's
+            p = self.model.preset
+            need(r.stage == "generator", f"model {p} ({arch}) trains in stage 'generator' only (its flow "
+                                         f"is its own; no dense flow generator to distil)")
+            need(lo.lambda_motion == 0, f"lambda_motion reads VFA's motion magnitudes; model {p} ({arch}) has none")
+            need(o.encoder_lr_mul == 1.0, f"encoder_lr_mul applies to VFA's encoder; model {p} ({arch}) has none")
         return self
 
     def lr_at(self, step: int) -> float:
@@ -225,11 +234,12 @@ class TrainConfig:
         return lo + (o.lr - lo) * 0.5 * (1 + math.cos(math.pi * t))
 
     def model_config(self):
-        """The resolved :class:`vfa.animation.config.ModelConfig`."""
-        from vfa.animation.config import ModelConfig
+        """The resolved model config: a :class:`vfa.animation.config.ModelConfig` for VFA's presets,
+        a baseline's config (:mod:`vfa.animation.baselines`) for ``fomm-64``, ``osfv-128``, ..."""
+        from vfa.animation.factory import config_for_preset
 
         try:
-            return ModelConfig.preset(self.model.preset).replace(**self.model.overrides)
+            return config_for_preset(self.model.preset, self.model.overrides)
         except (ValueError, TypeError) as err:
             raise InputError(f"config: model: {err}") from None
 

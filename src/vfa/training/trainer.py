@@ -39,6 +39,7 @@ import torch.distributed as dist
 import torch.nn as nn
 
 from vfa.animation.persist import TRAIN_CHECKPOINT_FORMAT as CKPT_FORMAT
+from vfa.animation.factory import arch_of_config
 from vfa.errors import InputError, atomic_path
 from vfa.training.config import TrainConfig
 from vfa.training.stages import make_stage
@@ -249,15 +250,15 @@ class Trainer:
                            motion_targets=cfg.loss.lambda_motion > 0)
 
     def _build_model(self):
-        from vfa.animation.model import RGBDAnimator
+        from vfa.animation.factory import build_model
         from vfa.animation.persist import load_pretrained
 
         cfg = self.cfg
         torch.manual_seed(cfg.run.seed)
         if cfg.model.init:
             model = load_pretrained(cfg.model.init, self.model_config, log=_log)
-        else:
-            model = RGBDAnimator(self.model_config)
+        else:  # VFA's RGBDAnimator or a baseline (FOMM, OSFV, DaGAN), by the config's arch
+            model = build_model(self.model_config)
         train_params = self.stage.trained(model)
         ids = {id(p) for p in train_params}
         for p in model.parameters():
@@ -313,7 +314,8 @@ class Trainer:
             self.ddp = DDP(self.stage.ddp_target(self.model), device_ids=ids)
         n_train = sum(p.numel() for p in self.train_params)
         summary = {
-            "stage": cfg.stage, "model": cfg.model.preset, "model_config": self.model_config.to_dict(),
+            "stage": cfg.stage, "model": cfg.model.preset, "model_arch": arch_of_config(self.model_config),
+            "model_config": self.model_config.to_dict(),
             "parameters_trained": n_train,
             "parameters_total": sum(p.numel() for p in self.model.parameters()),
             "device": str(self.device), "precision": self.precision, "world_size": self.world,
@@ -352,9 +354,11 @@ class Trainer:
         if stage != self.cfg.stage:
             raise InputError(f"checkpoint is from stage {stage!r}, "
                              f"this run is stage {self.cfg.stage!r}", self.resume_path)
-        from vfa.animation.config import ModelConfig
+        from vfa.animation.factory import config_from_dict
 
-        if ModelConfig.from_dict(ckpt["model_config"]) != self.model_config:
+        arch = ckpt.get("model_arch", "vfa")  # checkpoints from before the baselines: VFA
+        if arch != arch_of_config(self.model_config) or \
+                config_from_dict(arch, ckpt["model_config"]) != self.model_config:
             raise InputError("checkpoint model config differs from the configured model",
                              self.resume_path)
         load_state_checked(self.model, ckpt["model"], self.resume_path)
@@ -391,6 +395,7 @@ class Trainer:
         ckpt = {
             "format": CKPT_FORMAT, "version": CKPT_VERSION, "step": self.step,
             "micro_batches": self.micro_done, "world_size": self.world,
+            "model_arch": arch_of_config(self.model_config),
             "model_config": self.model_config.to_dict(), "train_config": self.cfg.to_dict(),
             "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
             "motion_probe": self.motion_probe.state_dict() if self.motion_probe is not None else None,
