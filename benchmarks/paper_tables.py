@@ -16,11 +16,11 @@ the reconstruction metrics: the baselines' own flow needs none). ``train`` skips
 already has its ``model.safetensors``.
 
 Evaluation (same-identity reconstruction, as the paper): per test clip, source = frame 0, driving
-= every ``--stride``-th later frame. L1 in 0..255 over RGB, depth L1 in the network's normalised
-units ([-1,1], all pixels), L_sm (:func:`vfa.training.losses.smooth_loss` on depth); for the flow
-ablation, the end-point error in pixels against the synthetic world's exact flow and the L1 of the
-source warped by that flow. LPIPS, AKD, AED, CSIM and video FID print "n/m" (not measured): they
-need networks this script does not have (``vfa evaluate``, issue 16 item 1).
+= every ``--stride``-th later frame, by ``vfa evaluate`` (L1 in 0..255, LPIPS, AKD, AED, CSIM,
+depth L1 in the network's normalised depth, L_sm; LPIPS and FID only with their networks' weights,
+"n/m" otherwise) into ``<out>/evaluate/``, plus, here, the flow ablation: the end-point error in
+pixels of each flow against the synthetic world's exact flow and the L1 of the source warped by it
+(VFA: the generator's own final flow and the distilled dense flow).
 
 Cost is printed: wall time and steps per model; results land in ``<out>/results.json``.
 """
@@ -223,6 +223,15 @@ def cmd_eval(a):
                              parameters=sum(p.numel() for p in model.parameters()))
         _log(f"{name}: evaluated in {time.time() - t:.0f} s: l1 {results[name]['l1']:.2f}")
         res_path.write_text(json.dumps(results, indent=1))
+    # the project's evaluation (vfa evaluate: LPIPS, AKD, AED, CSIM, FID where their networks are given)
+    ckpts = [(name, results[name]["model"]) for name in MODELS if name in results]
+    cmd = [sys.executable, "-m", "vfa.cli", "evaluate", "--data", a.data, "--split", a.split, "--frame-step",
+           str(a.stride), "--still", "--out", str(Path(a.out) / "evaluate"), "--no-progress"]
+    for name, path in ckpts:
+        cmd += ["--checkpoint", path, "--name", name]
+    t = time.time()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    _log(f"vfa evaluate of {len(ckpts)} models in {time.time() - t:.0f} s -> {Path(a.out) / 'evaluate'}")
     if loaded:
         order = {k: loaded[k] for k in ("fomm", "osfv", "dagan", "vfa") if k in loaded}
         p = sample_strip(order, a.data, Path(a.out) / "samples.png", a.split)
@@ -233,8 +242,18 @@ def _f(v, fmt):
     return "n/m" if v is None else format(v, fmt)
 
 
+def _evaluate_rows(out: Path) -> tuple[dict, dict]:
+    """``vfa evaluate``'s rows by model name and its not-measured reasons ({} when it did not run)."""
+    path = out / "evaluate" / "evaluation.json"
+    if not path.is_file():
+        return {}, {}
+    rep = json.loads(path.read_text())
+    return {r["model"]: r for r in rep["rows"]}, rep.get("not_measured", {})
+
+
 def cmd_tables(a):
     results = json.loads((Path(a.out) / "results.json").read_text())
+    ev, not_measured = _evaluate_rows(Path(a.out))
     cost_path = Path(a.out) / "cost.json"
     cost = json.loads(cost_path.read_text()) if cost_path.is_file() else {}
     lines = []
@@ -247,18 +266,21 @@ def cmd_tables(a):
       f"n/m: not measured.")
     p("")
     p("Table 1. Same-identity reconstruction (lower is better but CSIM)")
-    p("| Method | L1 | LPIPS | AKD | AED | CSIM | Depth L1 | L_sm | paper L1 | paper Depth L1 | paper L_sm |")
-    p("|---|---|---|---|---|---|---|---|---|---|---|")
-    for label, key in (("FOMM", "fomm"), ("OSFV", "osfv"), ("DaGAN", "dagan"), ("VFA (ours)", "vfa")):
-        r = results.get(key)
-        pp = PAPER_T1[label.split()[0]]
-        if r is None:
-            p(f"| {label} | not run | | | | | | | {pp[0]} | {pp[5]} | {pp[6]} |")
-            continue
-        p(f"| {label} | {r['l1']:.2f} | n/m | n/m | n/m | n/m | {r['depth_l1']:.4f} | {r['l_sm']:.4f} | "
-          f"{pp[0]} | {pp[5]} | {pp[6]} |")
-    r = results.get("vfa") or first
-    p(f"| no motion (output = source) | {r['base_l1']:.2f} | | | | | {r['base_depth_l1']:.4f} | | | | |")
+    p("| Method | L1 | LPIPS | AKD | AED | CSIM | Depth L1 | L_sm | paper: L1 | LPIPS | AKD | AED | CSIM | Depth L1 | L_sm |")
+    p("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for label, key in (("FOMM", "fomm"), ("OSFV", "osfv"), ("DaGAN", "dagan"), ("VFA (ours)", "vfa"),
+                       ("no motion (output = source)", "still")):
+        pp = " | ".join(PAPER_T1.get(label.split()[0], ("",) * 7))
+        r = ev.get(key)
+        if r is None:  # our own figures when vfa evaluate has not run
+            o = results.get(key)
+            if o is None:
+                p(f"| {label} | not run | | | | | | | {pp} |")
+                continue
+            r = {"l1": o["l1"], "depth_l1": o["depth_l1"], "l_sm": o["l_sm"]}
+        p(f"| {label} | {_f(r.get('l1'), '.2f')} | {_f(r.get('lpips'), '.3f')} | {_f(r.get('akd'), '.3f')} | "
+          f"{_f(r.get('aed'), '.3f')} | {_f(r.get('csim'), '.3f')} | {_f(r.get('depth_l1'), '.4f')} | "
+          f"{_f(r.get('l_sm'), '.4f')} | {pp} |")
     p("")
     p("Table 2. Cross-identity motion retargeting, video FID (Vox2->Vox2, MM->Vox2, MM->MM)")
     p("| Method | ours | paper |")
@@ -270,8 +292,8 @@ def cmd_tables(a):
     p("| M | L1 | LPIPS | Depth L1 | paper L1 | paper LPIPS | paper Depth L1 |")
     p("|---|---|---|---|---|---|---|")
     for m, key in ((0, "vfa-m0"), (5, "vfa"), (10, "vfa-m10"), (20, "vfa-m20")):
-        r, pp = results.get(key), PAPER_T3[m]
-        ours = f"{r['l1']:.2f} | n/m | {r['depth_l1']:.4f}" if r else "not run | | "
+        r, pp = ev.get(key) or results.get(key), PAPER_T3[m]
+        ours = f"{r['l1']:.2f} | {_f(r.get('lpips'), '.3f')} | {r['depth_l1']:.4f}" if r else "not run | | "
         p(f"| {m} | {ours} | {pp[0]} | {pp[1]} | {pp[2]} |")
     p("")
     p("Ablations beyond the paper (VFA, M = 5)")
@@ -295,11 +317,13 @@ def cmd_tables(a):
         if r:
             p(f"| {LABELS[key]}'s own flow (for comparison) | | | {_f(r.get('own_flow_epe_px'), '.2f')} | "
               f"{r['own_warp_l1']:.2f} |")
+    for k, why in not_measured.items():
+        p(f"n/m {k}: {why}")
     p("")
     if cost:
         total = sum(c["minutes"] for c in cost.values())
         p("Cost: " + ", ".join(f"{k} {c['steps']} steps {c['minutes']:.1f} min" for k, c in cost.items())
-          + f"; {total:.1f} min of training in all (1 CPU thread).")
+          + f"; {total:.1f} min of training in all (wall clock, 1 CPU thread).")
     print("\n".join(lines))
 
 
