@@ -13,7 +13,7 @@ from typing import Any
 
 from torch import nn
 
-from . import baselines
+import vfa.animation.baselines as baselines
 from .config import PRESETS as VFA_PRESETS
 from .config import ModelConfig
 from .model import RGBDAnimator
