@@ -6,6 +6,7 @@ trainer at one budget, evaluated on the held-out identities.
     python benchmarks/paper_tables.py eval   --data runs/synth64 --out runs/paper_tables
     python benchmarks/paper_tables.py tables --out runs/paper_tables          # print from results.json
     python benchmarks/paper_tables.py all    ...                             # the three in a row
+    python benchmarks/paper_tables.py eval   ... --real runs/real64           # + real captures (vfa prepare)
 
 Models (``MODELS``): VFA (``tiny-64`` widened to 24 channels at its two finest levels so that
 M = 20 fits; M = 5, beta from the decoder feature), FOMM, OSFV and DaGAN (``<arch>-64``), and the
@@ -20,7 +21,9 @@ Evaluation (same-identity reconstruction, as the paper): per test clip, source =
 depth L1 in the network's normalised depth, L_sm; LPIPS and FID only with their networks' weights,
 "n/m" otherwise) into ``<out>/evaluate/``, plus, here, the flow ablation: the end-point error in
 pixels of each flow against the synthetic world's exact flow and the L1 of the source warped by it
-(VFA: the generator's own final flow and the distilled dense flow).
+(VFA: the generator's own final flow and the distilled dense flow). ``--real DIR``: the same
+metrics on real captures prepared by ``vfa prepare --size 64 --split test`` (depth estimated for
+RGB videos; no ground truth, so no flow figures), into ``<out>/evaluate-real/``.
 
 Cost is printed: wall time and steps per model; results land in ``<out>/results.json``.
 """
@@ -232,6 +235,14 @@ def cmd_eval(a):
     t = time.time()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     _log(f"vfa evaluate of {len(ckpts)} models in {time.time() - t:.0f} s -> {Path(a.out) / 'evaluate'}")
+    if a.real:  # the metrics that need no ground truth, on real captures (vfa prepare clips)
+        real = [sys.executable, "-m", "vfa.cli", "evaluate", "--data", a.real, "--split", a.real_split,
+                "--frame-step", str(a.stride), "--still", "--out", str(Path(a.out) / "evaluate-real"),
+                "--no-progress"] + cmd[cmd.index("--checkpoint"):] if ckpts else []
+        if real:
+            t = time.time()
+            subprocess.run(real, check=True, stdout=subprocess.DEVNULL)
+            _log(f"vfa evaluate on real clips {a.real} in {time.time() - t:.0f} s -> {Path(a.out) / 'evaluate-real'}")
     if loaded:
         order = {k: loaded[k] for k in ("fomm", "osfv", "dagan", "vfa") if k in loaded}
         p = sample_strip(order, a.data, Path(a.out) / "samples.png", a.split)
@@ -242,9 +253,9 @@ def _f(v, fmt):
     return "n/m" if v is None else format(v, fmt)
 
 
-def _evaluate_rows(out: Path) -> tuple[dict, dict]:
+def _evaluate_rows(out: Path, folder: str = "evaluate") -> tuple[dict, dict]:
     """``vfa evaluate``'s rows by model name and its not-measured reasons ({} when it did not run)."""
-    path = out / "evaluate" / "evaluation.json"
+    path = out / folder / "evaluation.json"
     if not path.is_file():
         return {}, {}
     rep = json.loads(path.read_text())
@@ -281,12 +292,27 @@ def cmd_tables(a):
         p(f"| {label} | {_f(r.get('l1'), '.2f')} | {_f(r.get('lpips'), '.3f')} | {_f(r.get('akd'), '.3f')} | "
           f"{_f(r.get('aed'), '.3f')} | {_f(r.get('csim'), '.3f')} | {_f(r.get('depth_l1'), '.4f')} | "
           f"{_f(r.get('l_sm'), '.4f')} | {pp} |")
+    real, _ = _evaluate_rows(Path(a.out), "evaluate-real")
+    if real:
+        clips = json.loads((Path(a.out) / "evaluate-real" / "evaluation.json").read_text()).get("clips", [])
+        p("")
+        p(f"Table 1, real captures ({len(clips)} clips prepared by vfa prepare, depth estimated from "
+          f"MediaPipe's face mesh; no ground truth, so no flow error)")
+        p("| Method | L1 | LPIPS | AKD | AED | CSIM | Depth L1 | L_sm |")
+        p("|---|---|---|---|---|---|---|---|")
+        for label, key in (("FOMM", "fomm"), ("OSFV", "osfv"), ("DaGAN", "dagan"), ("VFA (ours)", "vfa"),
+                           ("no motion (output = source)", "still")):
+            r = real.get(key)
+            if r is not None:
+                p(f"| {label} | {_f(r.get('l1'), '.2f')} | {_f(r.get('lpips'), '.3f')} | {_f(r.get('akd'), '.3f')} | "
+                  f"{_f(r.get('aed'), '.3f')} | {_f(r.get('csim'), '.3f')} | {_f(r.get('depth_l1'), '.4f')} | "
+                  f"{_f(r.get('l_sm'), '.4f')} |")
     p("")
     p("Table 2. Cross-identity motion retargeting, video FID (Vox2->Vox2, MM->Vox2, MM->MM)")
     p("| Method | ours | paper |")
     p("|---|---|---|")
     for label in ("FOMM", "OSFV", "DaGAN", "VFA"):
-        p(f"| {label} | n/m (needs the video-FID network's weights) | {' / '.join(map(str, PAPER_T2[label]))} |")
+        p(f"| {label} | n/m (not built: needs a cross-identity evaluation and the video-FID network's weights) | {' / '.join(map(str, PAPER_T2[label]))} |")
     p("")
     p("Table 3. Depth motion dictionary size M (VFA)")
     p("| M | L1 | LPIPS | Depth L1 | paper L1 | paper LPIPS | paper Depth L1 |")
@@ -343,6 +369,9 @@ def main(argv=None):
         s.add_argument("--max-minutes", type=float, default=0.0, help="wall-clock cap per run (0: none)")
         s.add_argument("--seed", type=int, default=0)
         s.add_argument("--stride", type=int, default=4)
+        s.add_argument("--real", default=None, help="eval: also score real captures, a dataset root "
+                                                    "written by vfa prepare at the models' size")
+        s.add_argument("--real-split", default="test", help="the split of --real (default test)")
         s.add_argument("--split", default="test")
         s.add_argument("--threads", type=int, default=1)
         s.add_argument("--size", type=int, default=64)
