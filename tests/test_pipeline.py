@@ -97,6 +97,33 @@ def test_eyes_option(world, tmp_path):
     assert proc.returncode == 2 and "--eyes" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_flow_option(world, tmp_path):
+    """--flow generator (the ablation) retargets through the generator's own final flow: the same
+    clip, other positions than the distilled dense flow's (default); anything else is refused."""
+    from vfa.animation.persist import load_model, save_model
+    from vfa.errors import InputError
+    from vfa.pipeline import AnimateOptions, animate
+
+    model = load_model(world["ckpt"])  # fresh flow heads start at zero: both flows would be identity
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for q in model.parameters():
+            q.add_(0.05 * torch.randn_like(q))
+    ckpt = save_model(model, tmp_path / "perturbed.vfa")
+    pos = {}
+    for flow in ("dense", "generator"):
+        s = animate(world["avatar"], world["clip"], tmp_path / flow,
+                    AnimateOptions(checkpoint=str(ckpt), flow=flow, preview=False), progress=False)
+        assert s["options"]["flow"] == flow and s["frames_network"] == 6
+        pos[flow] = np.load(tmp_path / flow / "animation.npz")["positions"]
+    assert np.abs(pos["dense"] - pos["generator"]).max() > 1e-6
+    with pytest.raises(InputError, match="--flow must be"):
+        animate(world["avatar"], world["clip"], tmp_path / "bad", AnimateOptions(flow="teacher"), progress=False)
+    proc = _vfa("animate", "--avatar", world["avatar"], "--driving", world["clip"], "--out", tmp_path / "cli",
+                "--flow", "teacher")
+    assert proc.returncode == 2 and "--flow" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_head_option(world, tmp_path):
     """--head depth (default) moves the avatar rigidly as the driving depth says: over the clip's
     head motion its face centroid follows the ground-truth pose to a few mm, which the untrained

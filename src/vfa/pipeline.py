@@ -23,7 +23,8 @@ from vfa.errors import InputError, atomic_path
 
 DEFAULT_CHECKPOINT = "default-small-128"
 ANIMATE_OUTPUTS = ("animation.glb", "animation.pc2", "animation.npz", "preview.mp4", "summary.json")
-_CHOICES = {"motion": ("vfa", "landmarks"), "eyes": ("landmarks", "network"), "head": ("depth", "network")}
+_CHOICES = {"motion": ("vfa", "landmarks"), "eyes": ("landmarks", "network"), "head": ("depth", "network"),
+            "flow": ("dense", "generator")}
 
 
 @dataclass
@@ -34,6 +35,7 @@ class AnimateOptions:
     motion: str = "vfa"  # 'vfa' (network flow + depth) or 'landmarks' (baseline)
     eyes: str = "landmarks"  # --motion vfa: eyelids also from MediaPipe ('landmarks') or the flow alone ('network')
     head: str = "depth"  # --motion vfa: rigid head motion from the driving depth ('depth') or the network's ('network')
+    flow: str = "dense"  # --motion vfa: the distilled dense flow ('dense', the paper's) or the generator's own
     weights: str = "geodesic"  # or 'euclidean' (the paper's ablation)
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
     yaw_deg: float = 0.0
@@ -97,7 +99,7 @@ def load_animator(opts: AnimateOptions):
     if not Path(ckpt).exists():
         raise InputError("no such checkpoint", ckpt)
     try:  # a save_model file/directory, a trainer checkpoint step-*.pt, or LIA's vox.pt
-        return Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size)
+        return Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size, flow=opts.flow)
     except InputError:
         raise
     except Exception as err:  # a broken or foreign file

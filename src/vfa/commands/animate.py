@@ -60,6 +60,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
                         "network's output for the first driving frame (the reference pose)")
     p.add_argument("--no-crop", action="store_true",
                    help="driving frames are already face crops (default: crop, except dataset clips)")
+    p.add_argument("--flow", choices=["dense", "generator"], default="dense",
+                   help="--motion vfa: the flow the avatar follows: the distilled dense flow generator's "
+                        "(default, the paper's) or the generator's own final-level flow (ablation)")
     p.add_argument("--crop-scale", type=float_range(1.0, 4.0), default=None, metavar="S",
                    help="face crop side over MediaPipe's face box (default 1.34: the framing of the "
                         "training clips)")
@@ -69,6 +72,7 @@ def options_from(args):
     from vfa.pipeline import AnimateOptions
 
     return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, head=args.head,
+                          flow=args.flow,
                           weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
                           front=args.front, up=args.up, units=args.units, max_frames=args.max_frames,
