@@ -240,9 +240,10 @@ def read_clip_frames(clip: Clip, indices):
 
 
 def clip_preprocessor(clip: Clip, size: int, crop_face: bool | None = None,
-                      remove_bg: bool | None = None) -> ClipPreprocessor:
+                      remove_bg: bool | None = None, first=None) -> ClipPreprocessor:
     """``clip``'s preprocessing (:meth:`ClipPreprocessor.for_clip`, the rule ``vfa animate``
-    follows too), fitted on its frame 0; a layout clip with its depth map needs no fit."""
+    follows too), fitted on its frame 0; a layout clip with its depth map needs no fit.
+    ``first``: frame 0 as ``(color, depth)`` when the caller has read it already."""
     meta = None
     if clip.kind == "layout":
         from vfa.data import layout
@@ -253,7 +254,7 @@ def clip_preprocessor(clip: Clip, size: int, crop_face: bool | None = None,
     if clip.kind == "layout" and not prep.crop_face and not prep.remove_bg and prep.depth_norm is not None:
         prep.fitted = True  # nothing to look at: crops already, map stored in the meta
         return prep
-    (color, depth), = read_clip_frames(clip, [0])
+    color, depth = first if first is not None else read_clip_frames(clip, [0])[0]
     return prep.fit(color, depth)
 
 

@@ -257,3 +257,16 @@ class ClipPreprocessor:
         """One frame -> network tensor ``(4, S, S)`` float32 in [-1, 1]."""
         c, d, _ = self(color, depth)
         return to_tensor(c, d, self.depth_norm if d is not None else None)
+
+
+def dlib_models_dir():
+    """``face_recognition_models``' folder of dlib model files (shape predictors, the 128-d face
+    embedding), found without importing the package (its ``__init__`` needs ``pkg_resources``)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.find_spec("face_recognition_models")
+    if spec is None or not spec.submodule_search_locations:
+        raise ModuleNotFoundError("face_recognition_models is not installed (pip install "
+                                  "face_recognition_models)")
+    return Path(spec.submodule_search_locations[0]) / "models"

@@ -28,9 +28,6 @@ LPIPS lives in :mod:`vfa.evaluation.lpips` (it needs its network's weights).
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -122,16 +119,6 @@ class FaceResult:
         self.embedding = embedding
 
 
-def _face_models_dir() -> Path:
-    """``face_recognition_models``' model folder, found without importing it (its ``__init__``
-    needs ``pkg_resources``)."""
-    spec = importlib.util.find_spec("face_recognition_models")
-    if spec is None or not spec.submodule_search_locations:
-        raise ModuleNotFoundError("face_recognition_models is not installed (pip install "
-                                  "face_recognition_models)")
-    return Path(spec.submodule_search_locations[0]) / "models"
-
-
 class DlibFaces:
     """dlib's HOG face detector, 68-point shape predictor and 128-d ResNet face embedding.
 
@@ -148,7 +135,9 @@ class DlibFaces:
 
         if landmarks not in ("dlib", "mediapipe"):
             raise ValueError(f"landmarks should be 'dlib' or 'mediapipe', got {landmarks!r}")
-        models = _face_models_dir()
+        from vfa.data.preprocess import dlib_models_dir
+
+        models = dlib_models_dir()
         self.landmarks = landmarks
         self._detector = dlib.get_frontal_face_detector()
         self._shape = dlib.shape_predictor(str(models / "shape_predictor_68_face_landmarks.dat"))

@@ -109,7 +109,7 @@ def _preprocessor(clip, size: int):
     from vfa.data.datasets import clip_preprocessor, read_clip_frames
 
     (color, depth), = read_clip_frames(clip, [0])
-    return clip_preprocessor(clip, size), color, depth
+    return clip_preprocessor(clip, size, first=(color, depth)), color, depth
 
 
 def _clip_flows(clip, size: int):

@@ -112,16 +112,12 @@ def holdout_rank(path) -> float:
 
 
 def _dlib_models():
-    """dlib's 5-point shape predictor and face-embedding network from ``face_recognition_models``
-    (found without importing it: its ``__init__`` needs ``pkg_resources``)."""
-    import importlib.util
-
+    """dlib's 5-point shape predictor and face-embedding network from ``face_recognition_models``."""
     import dlib
 
-    spec = importlib.util.find_spec("face_recognition_models")
-    if spec is None or not spec.submodule_search_locations:
-        raise ModuleNotFoundError("face_recognition_models is not installed")
-    models = Path(spec.submodule_search_locations[0]) / "models"
+    from vfa.data.preprocess import dlib_models_dir
+
+    models = dlib_models_dir()
     return (dlib.shape_predictor(str(models / "shape_predictor_5_face_landmarks.dat")),
             dlib.face_recognition_model_v1(str(models / "dlib_face_recognition_resnet_model_v1.dat")))
 
