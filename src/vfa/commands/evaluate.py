@@ -9,6 +9,14 @@ package's ``weights/v0.1/alex.pth`` or ``vgg.pth``) with ``--lpips-backbone`` (t
 ``alexnet-owt-7be5be79.pth`` or ``vgg16-397923af.pth``), ``--fid-weights`` (pytorch-fid's
 ``pt_inception-2015-12-05-6726825d.pth``), or the environment variables ``VFA_LPIPS_WEIGHTS``,
 ``VFA_LPIPS_BACKBONE``, ``VFA_FID_WEIGHTS``. Without them both are reported as not measured.
+
+``vfa evaluate --cross ...``: cross-identity motion retargeting instead (the paper's Table 2): each
+source clip's frame 0 driven by clips of other identities (:mod:`vfa.evaluation.cross_identity`),
+one row per checkpoint with video FID (only with ``--video-fid-weights``: kenshohara's
+``resnext-101-kinetics.pth``, or ``VFA_VIDEO_FID_WEIGHTS``), identity kept (CSIM to the source) and
+motion transferred (pose / expression agreement with the driving frame); ``--still`` adds the rows
+``still`` (source frame) and ``driving`` (driving frame). Writes ``cross_identity.md/.csv/.json/.png``
+into ``--out`` (Table 1's files there are left alone).
 """
 
 from __future__ import annotations
@@ -19,9 +27,11 @@ from pathlib import Path
 
 from vfa.commands._args import float_range, int_range
 
-HELP = "score checkpoints on held-out clips: same-identity reconstruction (L1, LPIPS, AKD, AED, CSIM, depth, FID)"
+HELP = ("score checkpoints on held-out clips: same-identity reconstruction (L1, LPIPS, AKD, AED, CSIM, "
+        "depth, FID) or, with --cross, cross-identity retargeting (video FID, identity, motion)")
 
 OUTPUT_NAMES = ("evaluation.md", "evaluation.csv", "evaluation.json", "evaluation.png")
+CROSS_OUTPUT_NAMES = ("cross_identity.md", "cross_identity.csv", "cross_identity.json", "cross_identity.png")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", help="dataset-layout split (default test)")
     p.add_argument("--out", default="runs/evaluate",
                    help="folder for evaluation.md/.csv/.json/.png (default runs/evaluate)")
-    p.add_argument("--max-clips", type=int_range(1), help="evaluate the first N clips only")
+    p.add_argument("--max-clips", type=int_range(1),
+                   help="evaluate the first N clips only (--cross: the first N as sources)")
     p.add_argument("--max-frames", type=int_range(1),
                    help="driving frames per clip at most (after the source frame 0)")
     p.add_argument("--frame-step", type=int_range(1), default=1,
@@ -63,6 +74,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="landmarks of AKD: dlib's 68 points (default; FAN's layout, as the paper) "
                         "or MediaPipe FaceMesh's 468")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("cross-identity retargeting (--cross; the paper's Table 2)")
+    g.add_argument("--cross", action="store_true",
+                   help="drive each source clip's frame 0 with clips of OTHER identities (person "
+                        "folders of the dataset layout; other formats: each clip its own) instead of "
+                        "reconstructing its own clip; --max-clips caps the source clips; LPIPS and "
+                        "image FID do not apply (no ground truth) and their weights are not read")
+    g.add_argument("--pairs-per-source", type=int_range(1), default=1,
+                   help="driving clips per source clip, drawn from the other identities (default 1)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the pairing (default 0)")
+    g.add_argument("--video-fid-weights", default=os.environ.get("VFA_VIDEO_FID_WEIGHTS"),
+                   help="video FID's 3D ResNeXt-101: kenshohara/3D-ResNets-PyTorch's "
+                        "resnext-101-kinetics.pth (or safetensors in its key layout); env "
+                        "VFA_VIDEO_FID_WEIGHTS; without it video FID is not measured")
+    g.add_argument("--video-frames", type=int_range(16), default=32,
+                   help="frames of each video for video FID, its middle ones (default 32, the paper)")
 
 
 def load_model(path):
@@ -81,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     from vfa.outputs import OutputSet, check_out_dir
 
     check_out_dir(args.out)  # before any work
+    if args.cross:
+        return run_cross(args)
     if not args.checkpoint and not args.still:
         raise InputError("nothing to evaluate: give --checkpoint (repeatable) and/or --still")
     if args.name and len(args.name) != len(args.checkpoint):
@@ -90,9 +118,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("LPIPS needs both --lpips-weights (linear layers) and --lpips-backbone "
                          "(AlexNet/VGG16)", given)
     find_eval_clips(args.data, args.split, args.depth_scale_m)  # bad data: the error before loading anything
-    names = args.name or [str(c) for c in args.checkpoint]
-    if len(set(names)) != len(names):
-        raise InputError("two rows would have the same name; give --name for each --checkpoint")
+    names = _names(args)
     models = {n: load_model(c) for n, c in zip(names, args.checkpoint)}
     if args.still:
         from vfa.evaluation.reconstruction import StillModel
@@ -134,4 +160,72 @@ def run(args: argparse.Namespace) -> int:
         o.commit()
     print(text)
     print(f"\nwritten: {', '.join(str(Path(args.out) / n) for n in OUTPUT_NAMES)}")
+    return 0
+
+
+def _names(args) -> list[str]:
+    """Row names of the ``--checkpoint``s (``--name`` or the paths), checked to differ."""
+    from vfa.errors import InputError
+
+    names = args.name or [str(c) for c in args.checkpoint]
+    if len(set(names)) != len(names):
+        raise InputError("two rows would have the same name; give --name for each --checkpoint")
+    return names
+
+
+def run_cross(args: argparse.Namespace) -> int:
+    """``vfa evaluate --cross``: the cross-identity table (module docstring)."""
+    import json
+
+    from vfa.errors import InputError
+    from vfa.evaluation.cross_identity import (CrossOptions, DrivingCopy, StillModel, clip_identity,
+                                               csv_text, evaluate_cross, make_pairs, table)
+    from vfa.evaluation.reconstruction import find_eval_clips, preview_image
+    from vfa.outputs import OutputSet
+
+    if not args.checkpoint and not args.still:
+        raise InputError("nothing to evaluate: give --checkpoint (repeatable) and/or --still")
+    if args.name and len(args.name) != len(args.checkpoint):
+        raise InputError(f"{len(args.name)} --name for {len(args.checkpoint)} --checkpoint")
+    # bad data and a single identity: the error before loading anything
+    clips, _ = find_eval_clips(args.data, args.split, args.depth_scale_m)
+    make_pairs([clip_identity(c) for c in clips], args.pairs_per_source, args.seed, args.max_clips,
+               args.data)
+    names = _names(args)
+    fid = None
+    if args.video_fid_weights:
+        from vfa.evaluation.video_fid import load_video_fid
+
+        fid = load_video_fid(args.video_fid_weights)
+    models = {n: load_model(c) for n, c in zip(names, args.checkpoint)}
+    if args.still:
+        for extra in ("still", "driving"):
+            if extra in models:
+                raise InputError(f"--still adds rows named 'still' and 'driving'; give the checkpoint "
+                                 f"another --name")
+        first = next(iter(models.values()), None)
+        size = args.size or (first.config.size if first is not None else 128)
+        models["still"] = StillModel(size)
+        models["driving"] = DrivingCopy(size)
+    opts = CrossOptions(split=args.split, pairs_per_source=args.pairs_per_source, seed=args.seed,
+                        max_sources=args.max_clips, max_frames=args.max_frames,
+                        frame_step=args.frame_step, batch_size=args.batch_size,
+                        video_frames=args.video_frames, depth_scale_m=args.depth_scale_m,
+                        faces=not args.no_faces, device=args.device or "cpu")
+    preview: dict = {}
+    report = evaluate_cross(models, args.data, opts, video_fid=fid, progress=not args.no_progress,
+                            preview=preview)
+    report["checkpoints"] = dict(zip(names, map(str, args.checkpoint)))
+    text = table(report)
+    with OutputSet(args.out, CROSS_OUTPUT_NAMES) as o:
+        (o.dir / "cross_identity.md").write_text(text + "\n")
+        (o.dir / "cross_identity.csv").write_text(csv_text(report))
+        (o.dir / "cross_identity.json").write_text(json.dumps(report, indent=1))
+        if preview:
+            from PIL import Image
+
+            Image.fromarray(preview_image(preview)).save(o.dir / "cross_identity.png")
+        o.commit()
+    print(text)
+    print(f"\nwritten: {', '.join(str(Path(args.out) / n) for n in CROSS_OUTPUT_NAMES)}")
     return 0
