@@ -15,7 +15,7 @@ source clip's frame 0 driven by clips of other identities (:mod:`vfa.evaluation.
 one row per checkpoint with video FID (only with ``--video-fid-weights``: kenshohara's
 ``resnext-101-kinetics.pth``, or ``VFA_VIDEO_FID_WEIGHTS``), identity kept (CSIM to the source) and
 motion transferred (pose / expression agreement with the driving frame); ``--still`` adds the rows
-``still`` (source frame) and ``driving`` (driving frame). Writes ``cross_identity.md/.csv/.json/.png``
+``still`` (source frame) and ``driving copy`` (driving frame). Writes ``cross_identity.md/.csv/.json/.png``
 into ``--out`` (Table 1's files there are left alone).
 """
 
@@ -45,7 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="row label of each --checkpoint, in order (default: its path)")
     p.add_argument("--still", action="store_true",
                    help="add the row 'still': the source frame itself as every reconstruction (no "
-                        "motion, the floor)")
+                        "motion, the floor); with --cross also 'driving copy' (the driving frame: "
+                        "all motion, none of the source's identity)")
     p.add_argument("--size", type=int_range(8), default=None,
                    help="frame size of the 'still' row without --checkpoint (default 128)")
     p.add_argument("--split", default="test", help="dataset-layout split (default test)")
@@ -199,14 +200,14 @@ def run_cross(args: argparse.Namespace) -> int:
         fid = load_video_fid(args.video_fid_weights)
     models = {n: load_model(c) for n, c in zip(names, args.checkpoint)}
     if args.still:
-        for extra in ("still", "driving"):
+        for extra in ("still", "driving copy"):
             if extra in models:
-                raise InputError(f"--still adds rows named 'still' and 'driving'; give the checkpoint "
-                                 f"another --name")
+                raise InputError("--still adds rows named 'still' and 'driving copy'; give the "
+                                 "checkpoint another --name")
         first = next(iter(models.values()), None)
         size = args.size or (first.config.size if first is not None else 128)
         models["still"] = StillModel(size)
-        models["driving"] = DrivingCopy(size)
+        models["driving copy"] = DrivingCopy(size)
     opts = CrossOptions(split=args.split, pairs_per_source=args.pairs_per_source, seed=args.seed,
                         max_sources=args.max_clips, max_frames=args.max_frames,
                         frame_step=args.frame_step, batch_size=args.batch_size,

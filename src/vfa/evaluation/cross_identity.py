@@ -32,7 +32,7 @@ is. ``out = model(source (1,4,S,S), driving (B,4,S,S))``, ``out["rgbd"] (B,4,S,S
 
 Faces dlib does not find are counted (``no_face_source`` pairs, ``no_face_driving`` and
 ``no_face_output`` frames), never silently dropped. The ``still`` row (:class:`StillModel`: the source
-frame as every output) keeps the identity perfectly and transfers no motion; the ``driving`` row
+frame as every output) keeps the identity perfectly and transfers no motion; the ``driving copy`` row
 (:class:`DrivingCopy`: the driving frame itself) transfers all motion and keeps none of the source's
 identity: the two ends every model lies between.
 """
@@ -266,7 +266,7 @@ def evaluate_cross(models: dict, data, opts: CrossOptions = CrossOptions(), vide
                         bar.update(len(chunk))
                     out = torch.cat(outs)
                     if preview is not None and name in preview.get("_take", ()):
-                        preview[name] = out.clone()
+                        preview[name if name not in ("source", "driving") else f"{name} (model)"] = out.clone()
                         preview["_take"].discard(name)
                     r.pairs += 1
                     r.frames += len(out)
