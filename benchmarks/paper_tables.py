@@ -4,8 +4,9 @@ trainer at one budget, evaluated on the held-out identities.
     python benchmarks/paper_tables.py gen    --data runs/synth64 --size 64     # vfa synth
     python benchmarks/paper_tables.py train  --data runs/synth64 --out runs/paper_tables --steps 300
     python benchmarks/paper_tables.py eval   --data runs/synth64 --out runs/paper_tables
+    python benchmarks/paper_tables.py cross  --data runs/synth64 --out runs/paper_tables  # Table 2
     python benchmarks/paper_tables.py tables --out runs/paper_tables          # print from results.json
-    python benchmarks/paper_tables.py all    ...                             # the three in a row
+    python benchmarks/paper_tables.py all    ...                             # train, eval, cross, tables
     python benchmarks/paper_tables.py eval   ... --real runs/real64           # + real captures (vfa prepare)
 
 Models (``MODELS``): VFA (``tiny-64`` widened to 24 channels at its two finest levels so that
@@ -25,6 +26,13 @@ pixels of each flow against the synthetic world's exact flow and the L1 of the s
 metrics on real captures prepared by ``vfa prepare --size 64 --split test`` (depth estimated for
 RGB videos; no ground truth, so no flow figures), into ``<out>/evaluate-real/``.
 
+Cross-identity retargeting (Table 2; ``cross``): ``vfa evaluate --cross`` with FOMM, OSFV, DaGAN
+and VFA (and the rows ``still`` and ``driving copy``) on the test clips, each source clip's frame 0
+driven by ``--pairs`` clips of other identities (seed ``--seed``), every ``--stride``-th frame, into
+``<out>/cross/`` (``--real DIR``: also ``<out>/cross-real/``): video FID only with the 3D
+ResNeXt-101's weights (``--video-fid-weights`` or ``VFA_VIDEO_FID_WEIGHTS``), CSIM to the source and
+pose / expression agreement with the driving frames without any.
+
 Cost is printed: wall time and steps per model; results land in ``<out>/results.json``.
 """
 
@@ -32,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -249,6 +258,88 @@ def cmd_eval(a):
         _log(f"samples (source | driving | {' | '.join(order)}; colour above depth): {p}")
 
 
+TABLE2_MODELS = ("fomm", "osfv", "dagan", "vfa")
+
+
+def _trained(a, name):
+    """The newest ``model.safetensors`` of ``name``'s last stage under ``--out``, or None."""
+    stage = "flow" if MODELS[name][2] else "generator"
+    paths = sorted((Path(a.out) / name / stage).glob("*/model.safetensors"))
+    return paths[-1] if paths else None
+
+
+def cmd_cross(a):
+    """Table 2's evaluation: ``vfa evaluate --cross`` on ``--data`` (and ``--real``)."""
+    ckpts = [(n, _trained(a, n)) for n in TABLE2_MODELS]
+    for n, p in ckpts:
+        if p is None:
+            _log(f"{n}: not trained, left out of Table 2")
+    ckpts = [(n, p) for n, p in ckpts if p is not None]
+    cost_path = Path(a.out) / "cost.json"
+    cost = json.loads(cost_path.read_text()) if cost_path.is_file() else {}
+    for data, split, folder in ((a.data, a.split, "cross"), (a.real, a.real_split, "cross-real")):
+        if not data:
+            continue
+        cmd = [sys.executable, "-m", "vfa.cli", "evaluate", "--cross", "--data", data, "--split", split,
+               "--frame-step", str(a.stride), "--pairs-per-source", str(a.pairs), "--seed", str(a.seed),
+               "--still", "--out", str(Path(a.out) / folder), "--no-progress"]
+        if a.video_fid_weights:
+            cmd += ["--video-fid-weights", a.video_fid_weights]
+        for n, p in ckpts:
+            cmd += ["--checkpoint", str(p), "--name", n]
+        t = time.time()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        sec = time.time() - t
+        cost[f"evaluate-{folder}"] = {"minutes": round(sec / 60, 2)}
+        _log(f"vfa evaluate --cross on {data} in {sec:.0f} s -> {Path(a.out) / folder}")
+    cost_path.parent.mkdir(parents=True, exist_ok=True)
+    cost_path.write_text(json.dumps(cost, indent=1))
+
+
+def _cross_report(out: Path, folder: str) -> dict | None:
+    path = out / folder / "cross_identity.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _table2(p, out: Path) -> None:
+    """Table 2: the paper's video FID beside ours, then the measures that need no weights."""
+    reps = [(f, _cross_report(out, f)) for f in ("cross", "cross-real")]
+    reps = [(f, r) for f, r in reps if r is not None]
+    p("Table 2. Cross-identity motion retargeting (video FID: lower is better)")
+    heads = " | ".join(f"ours: video FID, {'synthetic' if f == 'cross' else 'real'}" for f, _ in reps)
+    p("| Method | paper: Vox2->Vox2 | MM->Vox2 | MM->MM |" + (f" {heads} |" if reps else " ours |"))
+    p("|---|---|---|---|" + "---|" * max(len(reps), 1))
+    for label in ("FOMM", "OSFV", "DaGAN", "VFA"):
+        key = label.lower()
+        cells = []
+        for f, r in reps:
+            row = next((x for x in r["rows"] if x["model"] == key), None)
+            cells.append("not run" if row is None else _f(row["video_fid"], ".2f"))
+        p(f"| {label} | {' | '.join(PAPER_T2[label])} | " + (" | ".join(cells) if cells else "not run")
+          + " |")
+    for f, r in reps:
+        if "video_fid" in r["not_measured"]:
+            p(f"n/m ({f}): {r['not_measured']['video_fid']}")
+    for f, r in reps:
+        p("")
+        p(f"Table 2, the measures that need no downloaded weights ({'synthetic test clips' if f == 'cross' else 'real captures'} "
+          f"{r['data']}: {len(r['pairs'])} pairs of {r['clips']} clips, {r['identities']} identities, "
+          f"every {r['options']['frame_step']}th driving frame)")
+        p("| Method | CSIM to source (identity kept, higher) | pose err (lower) | pose corr (higher) | "
+          "expr err (lower) | expr corr (higher) | frames with faces |")
+        p("|---|---|---|---|---|---|---|")
+        rows = {x["model"]: x for x in r["rows"]}
+        for label, key in (("FOMM", "fomm"), ("OSFV", "osfv"), ("DaGAN", "dagan"), ("VFA (ours)", "vfa"),
+                           ("no motion (output = source)", "still"),
+                           ("driving frame (all motion, no identity)", "driving copy")):
+            x = rows.get(key)
+            if x is None:
+                continue
+            p(f"| {label} | {_f(x['csim_source'], '.3f')} | {_f(x['pose_err'], '.3f')} | "
+              f"{_f(x['pose_corr'], '.2f')} | {_f(x['expr_err'], '.3f')} | {_f(x['expr_corr'], '.2f')} | "
+              f"{x['face_frames']} of {x['frames']} |")
+
+
 def _f(v, fmt):
     return "n/m" if v is None else format(v, fmt)
 
@@ -308,11 +399,7 @@ def cmd_tables(a):
                   f"{_f(r.get('aed'), '.3f')} | {_f(r.get('csim'), '.3f')} | {_f(r.get('depth_l1'), '.4f')} | "
                   f"{_f(r.get('l_sm'), '.4f')} |")
     p("")
-    p("Table 2. Cross-identity motion retargeting, video FID (Vox2->Vox2, MM->Vox2, MM->MM)")
-    p("| Method | ours | paper |")
-    p("|---|---|---|")
-    for label in ("FOMM", "OSFV", "DaGAN", "VFA"):
-        p(f"| {label} | n/m (not built: needs a cross-identity evaluation and the video-FID network's weights) | {' / '.join(map(str, PAPER_T2[label]))} |")
+    _table2(p, Path(a.out))
     p("")
     p("Table 3. Depth motion dictionary size M (VFA)")
     p("| M | L1 | LPIPS | Depth L1 | paper L1 | paper LPIPS | paper Depth L1 |")
@@ -346,10 +433,14 @@ def cmd_tables(a):
     for k, why in not_measured.items():
         p(f"n/m {k}: {why}")
     p("")
-    if cost:
-        total = sum(c["minutes"] for c in cost.values())
-        p("Cost: " + ", ".join(f"{k} {c['steps']} steps {c['minutes']:.1f} min" for k, c in cost.items())
+    train = {k: c for k, c in cost.items() if "steps" in c}
+    if train:
+        total = sum(c["minutes"] for c in train.values())
+        p("Cost: " + ", ".join(f"{k} {c['steps']} steps {c['minutes']:.1f} min" for k, c in train.items())
           + f"; {total:.1f} min of training in all (wall clock, 1 CPU thread).")
+    ev = {k: c for k, c in cost.items() if "steps" not in c}
+    if ev:
+        p("Evaluation: " + ", ".join(f"{k} {c['minutes']:.1f} min" for k, c in ev.items()) + ".")
     print("\n".join(lines))
 
 
@@ -357,7 +448,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     cmds = {}
-    for name in ("gen", "train", "eval", "tables", "all"):
+    for name in ("gen", "train", "eval", "cross", "tables", "all"):
         s = sub.add_parser(name)
         s.add_argument("--data", default="runs/synth64")
         s.add_argument("--out", default="runs/paper_tables")
@@ -372,6 +463,9 @@ def main(argv=None):
         s.add_argument("--real", default=None, help="eval: also score real captures, a dataset root "
                                                     "written by vfa prepare at the models' size")
         s.add_argument("--real-split", default="test", help="the split of --real (default test)")
+        s.add_argument("--pairs", type=int, default=1, help="cross: driving clips per source clip")
+        s.add_argument("--video-fid-weights", default=os.environ.get("VFA_VIDEO_FID_WEIGHTS"),
+                       help="cross: kenshohara's resnext-101-kinetics.pth (video FID; else n/m)")
         s.add_argument("--split", default="test")
         s.add_argument("--threads", type=int, default=1)
         s.add_argument("--size", type=int, default=64)
@@ -384,9 +478,11 @@ def main(argv=None):
     if a.cmd == "all":
         cmd_train(a)
         cmd_eval(a)
+        cmd_cross(a)
         cmd_tables(a)
     else:
-        {"gen": cmd_gen, "train": cmd_train, "eval": cmd_eval, "tables": cmd_tables}[a.cmd](a)
+        {"gen": cmd_gen, "train": cmd_train, "eval": cmd_eval, "cross": cmd_cross,
+         "tables": cmd_tables}[a.cmd](a)
 
 
 if __name__ == "__main__":
