@@ -324,7 +324,7 @@ def _table2(p, out: Path) -> None:
         p("")
         p(f"Table 2, the measures that need no downloaded weights ({'synthetic test clips' if f == 'cross' else 'real captures'} "
           f"{r['data']}: {len(r['pairs'])} pairs of {r['clips']} clips, {r['identities']} identities, "
-          f"every {r['options']['frame_step']}th driving frame)")
+          f"driving frame step {r['options']['frame_step']})")
         p("| Method | CSIM to source (identity kept, higher) | pose err (lower) | pose corr (higher) | "
           "expr err (lower) | expr corr (higher) | frames with faces |")
         p("|---|---|---|---|---|---|---|")
