@@ -98,6 +98,16 @@ class LossOptions:
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)
     vgg_scales: tuple = (1.0, 0.5, 0.25, 0.125)
     vgg_layer_weights: tuple = (10.0, 10.0, 10.0, 10.0, 10.0)
+    # the keypoint baselines' own losses (vfa.training.keypoint_losses); None: the authors' weight
+    # for the model (FOMM, DaGAN: equivariance 10, jacobian 10; OSFV: equivariance 20, kp_prior 10,
+    # expression 5; VFA: 0, it has no keypoints)
+    lambda_equivariance: float | None = None  # |kp_D - W(kp_{D o W})| under a random TPS warp W
+    lambda_equivariance_jacobian: float | None = None  # the keypoint jacobians under the same warp
+    lambda_kp_prior: float | None = None  # OSFV: keypoints >= 0.1 apart, mean depth 0.33
+    lambda_expression: float | None = None  # OSFV: L1 of the expression deltas
+    equivariance_sigma_affine: float = 0.05  # the random warp (FOMM's transform_params)
+    equivariance_sigma_tps: float = 0.005
+    equivariance_points_tps: int = 5
 
     def __post_init__(self):
         self.vgg_scales = tuple(float(v) for v in self.vgg_scales)
@@ -217,7 +227,20 @@ class TrainConfig:
                                          f"is its own; no dense flow generator to distil)")
             need(lo.lambda_motion == 0, f"lambda_motion reads VFA's motion magnitudes; model {p} ({arch}) has none")
             need(o.encoder_lr_mul == 1.0, f"encoder_lr_mul applies to VFA's encoder; model {p} ({arch}) has none")
+        self.keypoint_loss_weights()
         return self
+
+    def keypoint_loss_weights(self):
+        """The keypoint baselines' loss weights this config trains with
+        (:func:`vfa.training.keypoint_losses.resolve_weights`; all 0 for VFA)."""
+        from vfa.animation.factory import arch_of_config
+        from vfa.training.keypoint_losses import resolve_weights
+
+        mc = self.model_config()
+        try:
+            return resolve_weights(arch_of_config(mc), mc, self.loss)
+        except ValueError as err:
+            raise InputError(f"config: {err}") from None
 
     def lr_at(self, step: int) -> float:
         """Learning rate of optimizer step ``step`` (0-based): warm-up, then constant or cosine."""

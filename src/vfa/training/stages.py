@@ -2,7 +2,10 @@
 
 * :class:`GeneratorStage` (``stage: generator``): encoder, motion dictionary and RGBD generator
   reconstruct the driving frame (:class:`vfa.training.losses.AnimatorLoss`), plus the motion-code
-  read-out (:class:`~vfa.training.losses.MotionCodeProbe`) when ``lambda_motion > 0``.
+  read-out (:class:`~vfa.training.losses.MotionCodeProbe`) when ``lambda_motion > 0``. A keypoint
+  baseline (FOMM, OSFV, DaGAN) trains in this stage too, with its authors' keypoint losses added
+  (:class:`vfa.training.keypoint_losses.KeypointLoss`; the module DDP wraps is then
+  :class:`~vfa.training.keypoint_losses.WithTransformedKeypoints`).
 * :class:`FlowStage` (``stage: flow``): everything but the dense flow generator is frozen and the
   dense flow generator is distilled against the frozen generator's frame
   (:func:`vfa.animation.flow.distillation_targets`, :class:`~vfa.training.losses.DistillLoss`).
@@ -65,11 +68,25 @@ class Stage:
 class GeneratorStage(Stage):
     name = "generator"
 
+    def __init__(self, cfg: TrainConfig):
+        super().__init__(cfg)
+        from vfa.training.keypoint_losses import KeypointLoss
+
+        weights = cfg.keypoint_loss_weights()
+        self.keypoint_loss = KeypointLoss(weights) if weights.active else None  # None: VFA, as before
+        self._wrapped: nn.Module | None = None
+
     def trained(self, model):
         return list(model.animation_parameters())
 
     def ddp_target(self, model):
-        return model
+        if self.keypoint_loss is None or not self.keypoint_loss.weights.needs_transform:
+            return model
+        if self._wrapped is None or self._wrapped.model is not model:
+            from vfa.training.keypoint_losses import WithTransformedKeypoints
+
+            self._wrapped = WithTransformedKeypoints(model)
+        return self._wrapped
 
     def perceptual_weight(self):
         return self.cfg.loss.lambda_vgg
@@ -114,8 +131,18 @@ class GeneratorStage(Stage):
 
     def forward_loss(self, model, net, loss_fn, batch, src, drv, gt):
         hd = batch["has_depth"].to(src.device)
-        out = net(src, drv)
+        tps = None
+        if self.keypoint_loss is None:
+            out = net(src, drv)
+        else:  # a baseline: the random warp of the driving frame goes through the same forward
+            tps = self.keypoint_loss.sample_transform(drv.shape[0], drv.device)
+            out = net(src, drv) if tps is None else net(src, drv, transformed=tps.transform_frame(drv.float()))
         loss, terms = loss_fn(out["rgbd"], drv, hd, warped=out["warped"], flows=out["flows"], **gt)
+        if self.keypoint_loss is not None:
+            kl, kterms = self.keypoint_loss(out, tps)
+            terms = dict(terms, **kterms)
+            terms["total"] = terms["total"] + kl.detach()
+            loss = loss + kl
         if self.motion_probe is not None:
             loss, terms = self._with_motion_loss(loss, terms, out, batch)
         return loss, terms, out["rgbd"]

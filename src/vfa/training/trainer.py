@@ -325,6 +325,8 @@ class Trainer:
             "batches_per_epoch": self.batches_per_epoch,
             "effective_batch": cfg.optim.batch_size * cfg.optim.grad_accum * self.world,
             "perceptual": "on" if self.vgg_active else "off",
+            "keypoint_losses": self.cfg.keypoint_loss_weights().to_dict() if getattr(
+                self.stage, "keypoint_loss", None) is not None else "off",
         }
         self.summary = summary
         if dry_run:
