@@ -18,8 +18,9 @@ Architecture as in the authors' code (harlanhong/CVPR2022-DaGAN, ``modules/model
 
 What is reduced (64 / 128 px defaults): the same widths and depths as :mod:`.fomm` (DaGAN's vox
 configuration is FOMM's: K = 15 there, 10 here); the attention runs at the bottleneck resolution
-(16 px at 64 px input; 64 px in DaGAN at 256). Trained by the project's losses, not DaGAN's
-equivariance / keypoint-distance / GAN losses.
+(16 px at 64 px input; 64 px in DaGAN at 256). Trained by the project's losses plus DaGAN's
+(FOMM's) two equivariance terms (:mod:`vfa.training.keypoint_losses`); not its GAN, nor its
+``kp_distance`` term (zero gradient).
 """
 
 from __future__ import annotations

@@ -28,7 +28,8 @@ What is reduced (64 / 128 px defaults): keypoints 10 vs 15; volume 8 channels x 
 widths 16 vs 64 (max 64-128 vs 512-1024); hourglass depths 3/2 vs 5; 2 vs 6 residual blocks in
 both the volume and the decoder; the head-pose / expression estimator is a small CNN, not a
 ResNet-50; no jacobians (the re-implementation's default too), no head-pose supervision
-by a pretrained HopeNet, no GAN/equivariance/keypoint-prior losses: the project's losses train it.
+by a pretrained HopeNet, no GAN: the project's losses train it, plus face-vid2vid's equivariance,
+keypoint-prior and expression losses (:mod:`vfa.training.keypoint_losses`).
 """
 
 from __future__ import annotations
