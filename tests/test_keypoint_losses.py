@@ -67,6 +67,8 @@ def test_tps_is_the_identity_at_zero_parameters():
     torch.testing.assert_close(tps.transform_frame(frame), frame, rtol=0, atol=1e-12)
     zero = RandomTPS.sample(3, 0.0, 0.0, 5)  # sigmas 0: the identity too
     torch.testing.assert_close(zero.warp_coordinates(pts[:1].float()), pts[:1].float().expand(3, 7, 2))
+    with pytest.raises(ValueError, match=r"theta should have shape \(B,2,3\)"):
+        RandomTPS(torch.eye(3)[None])
 
 
 def test_tps_known_points():

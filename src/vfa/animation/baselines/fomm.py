@@ -18,7 +18,8 @@ Architecture (as in the authors' ``modules/keypoint_detector.py``, ``dense_motio
 What is reduced (defaults for 64 / 128 px, CPU trainable): widths (hourglass 16 vs 32/64, max 128
 vs 1024, generator 16 vs 64), hourglass depth (3 and 2 blocks vs 5), bottleneck (2 vs 6 residual
 blocks). Training uses the project's losses (``L_vgg + 200 L_rec + 200 L_sm + 50 L_sp``) plus FOMM's
-equivariance losses (:mod:`vfa.training.keypoint_losses`), not its GAN (off in its vox-256 config); relative motion transfer leaves out FOMM's hull-area scale.
+equivariance losses (:mod:`vfa.training.keypoint_losses`), not its GAN (off in its vox-256
+config); relative motion transfer leaves out FOMM's hull-area scale.
 """
 
 from __future__ import annotations
