@@ -78,7 +78,9 @@ class OptimOptions:
 @dataclasses.dataclass
 class LossOptions:
     """Stage ``generator``'s loss ``vgg L_vgg + rec L_rec + sm L_sm + sp L_sp`` (paper weights
-    1/200/200/50) and the terms beyond the paper (off by default)."""
+    1/200/200/50), the terms beyond the paper (off by default) and the keypoint baselines' own
+    terms (``lambda_equivariance`` ...; ``None``: the authors' weight for the model's arch, 0 for
+    VFA; :mod:`vfa.training.keypoint_losses`)."""
 
     lambda_vgg: float = 1.0
     lambda_rec: float = 200.0
