@@ -303,3 +303,68 @@ def test_bad_input():
         s.knn([len(F)], [[1, 0, 0]])
     with pytest.raises(ValueError, match="finite"):
         s.knn([0], [[np.nan, 0, 0]])
+
+
+def _layout_reference(V, F):
+    """Slow reference of ``face_layout``: edge -> face corners by a dict, then ``_unfold``."""
+    corners = {}
+    for f, tri in enumerate(F.tolist()):
+        for k in range(3):
+            a, b = tri[(k + 1) % 3], tri[(k + 2) % 3]
+            corners.setdefault((min(a, b), max(a, b)), []).append((f, k))
+    nb = np.full((len(F), 3), -1)
+    far = np.full((len(F), 3), -1)
+    for pair in corners.values():
+        if len(pair) == 2:  # manifold edge: exactly two face corners
+            for (f, k), (g, _) in (pair, pair[::-1]):
+                nb[f, k] = g
+                off = [c for c in F[g] if c not in (F[f, (k + 1) % 3], F[f, (k + 2) % 3])]
+                far[f, k] = off[0] if off else F[g, 0]
+    P2 = np.zeros((len(F), 3, 2))
+    U = np.full((len(F), 3, 2), np.nan)
+    for f, (i0, i1, i2) in enumerate(F):
+        ex = (V[i1] - V[i0]) / max(np.linalg.norm(V[i1] - V[i0]), 1e-300)
+        cx = (V[i2] - V[i0]) @ ex
+        P2[f, 1, 0] = np.linalg.norm(V[i1] - V[i0])
+        P2[f, 2] = cx, np.linalg.norm(V[i2] - V[i0] - cx * ex)
+        for k in range(3):
+            if nb[f, k] >= 0:
+                a, b, p = F[f, (k + 1) % 3], F[f, (k + 2) % 3], far[f, k]
+                U[f, k] = _unfold(P2[f, [(k + 1) % 3]], P2[f, [(k + 2) % 3]], np.linalg.norm(V[p] - V[a])[None],
+                                  np.linalg.norm(V[p] - V[b])[None], P2[f, [k]])[0]
+    return nb, far, P2, U
+
+
+def test_compiled_graph_build_matches_slow_references():
+    """face_layout, the edge dedupe and the CSR rows (compiled) against dict/scipy references,
+    on a closed sphere with a fin (non-manifold edge), a duplicated face and a degenerate face."""
+    from scipy.sparse import csr_matrix
+
+    from vfa.geometry._kernels import strip_edges, symmetric_csr
+    from vfa.geometry.geodesic import build_surface_graph, face_layout
+
+    V, F = sphere_mesh(subdiv=2)
+    V = np.r_[V, [[2.0, 2.0, 2.0]]]
+    F = np.r_[F, [[F[0, 0], F[0, 1], len(V) - 1]], F[5:6], [[F[7, 0], F[7, 0], F[7, 1]]]]
+    nb, far, P2, U = face_layout(V, F)
+    rnb, rfar, rP2, rU = _layout_reference(V, F)
+    assert np.array_equal(nb, rnb) and np.array_equal(far, rfar)
+    assert (nb[0] == -1).sum() >= 1 and (nb == -1).any()  # the fin's edge is non-manifold
+    assert np.allclose(P2, rP2, rtol=0, atol=1e-14)
+    assert np.allclose(U, rU, rtol=0, atol=1e-12, equal_nan=True)
+    assert np.array_equal(np.isnan(U), np.isnan(rU))
+    i, j, w, _ = build_surface_graph(V, F, 4)
+    best = {}
+    si, sj, sw = strip_edges(V, F, nb, far, P2, U, 4)
+    mesh = [(F[f, c], F[f, (c + 1) % 3]) for f in range(len(F)) for c in range(3)]
+    for a, b, length in [(a, b, np.linalg.norm(V[a] - V[b])) for a, b in mesh] + list(zip(si, sj, sw)):
+        if a != b:
+            key = (min(a, b), max(a, b))
+            best[key] = min(best.get(key, np.inf), length)
+    keys = sorted(best)
+    assert np.array_equal(np.c_[i, j], np.array(keys))
+    assert np.allclose(w, [best[k] for k in keys], rtol=1e-15, atol=0)
+    indptr, indices, data = symmetric_csr(len(V), i, j, w)
+    ref = csr_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(len(V), len(V)))
+    assert np.array_equal(indptr, ref.indptr) and np.array_equal(indices, ref.indices)
+    assert np.array_equal(data, ref.data)

@@ -152,6 +152,191 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
 
 
 # ---------------------------------------------------------------------- surface graph edges
+@numba.njit(cache=True, nogil=True)
+def face_neighbours(F):
+    """For each face f and corner k of ``F (F,3)``: the face across the edge opposite corner k and
+    its far vertex (-1 where the edge is a boundary or non-manifold, i.e. not held by exactly two
+    face corners). Returns ``nb, far (F,3) int64``.
+
+    The half-edges are bucketed by their lower vertex (counting sort) and matched by their upper
+    one within a bucket: O(F), no global sort."""
+    m = len(F)
+    n = 0
+    for f in range(m):
+        for c in range(3):
+            n = max(n, F[f, c] + 1)
+    lo = np.empty(3 * m, np.int64)
+    hi = np.empty(3 * m, np.int64)
+    start = np.zeros(n + 1, np.int64)
+    for f in range(m):
+        for k in range(3):
+            a, b = F[f, (k + 1) % 3], F[f, (k + 2) % 3]
+            h = 3 * f + k
+            lo[h], hi[h] = min(a, b), max(a, b)
+            start[lo[h] + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:n].copy()
+    bucket = np.empty(3 * m, np.int64)
+    for h in range(3 * m):
+        bucket[fill[lo[h]]] = h
+        fill[lo[h]] += 1
+    nb = np.full((m, 3), -1, np.int64)
+    far = np.full((m, 3), -1, np.int64)
+    for v in range(n):
+        for x in range(start[v], start[v + 1]):
+            h = bucket[x]
+            other = -1
+            count = 0
+            for y in range(start[v], start[v + 1]):
+                g = bucket[y]
+                if hi[g] == hi[h]:
+                    count += 1
+                    if g != h:
+                        other = g
+            if count != 2:
+                continue
+            f, k = h // 3, h % 3
+            g = other // 3
+            nb[f, k] = g
+            ea, eb = F[f, (k + 1) % 3], F[f, (k + 2) % 3]
+            far[f, k] = F[g, 0]  # the first corner of g off the shared edge (corner 0 if none)
+            for c in range(3):
+                if F[g, c] != ea and F[g, c] != eb:
+                    far[f, k] = F[g, c]
+                    break
+    return nb, far
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _norm3(x, y, z):
+    return np.sqrt(x * x + y * y + z * z)
+
+
+@numba.njit(cache=True, nogil=True)
+def face_frames(V, F, nb, far):
+    """``P2 (F,3,2)``: each face laid out in 2D (corner 0 at the origin, corner 1 on +x);
+    ``U (F,3,2)``: the far vertex across each edge (``nb, far`` of :func:`face_neighbours`)
+    unfolded into that layout, on the other side of the edge from the face (NaN = no neighbour).
+    The arithmetic of ``vfa.geometry.geodesic._unfold``, in the same order."""
+    m = len(F)
+    P2 = np.zeros((m, 3, 2))
+    U = np.full((m, 3, 2), np.nan)
+    for f in range(m):
+        i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
+        e0, e1, e2 = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
+        l01 = _norm3(e0, e1, e2)
+        s = max(l01, 1e-300)
+        x0, x1, x2 = e0 / s, e1 / s, e2 / s
+        g0, g1, g2 = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
+        cx = g0 * x0 + g1 * x1 + g2 * x2
+        cy = _norm3(g0 - cx * x0, g1 - cx * x1, g2 - cx * x2)
+        P2[f, 1, 0] = l01
+        P2[f, 2, 0] = cx
+        P2[f, 2, 1] = cy
+        for k in range(3):
+            if nb[f, k] < 0:
+                continue
+            a, b = (k + 1) % 3, (k + 2) % 3
+            p, va, vb = far[f, k], F[f, a], F[f, b]
+            lx = _norm3(V[p, 0] - V[va, 0], V[p, 1] - V[va, 1], V[p, 2] - V[va, 2])
+            ly = _norm3(V[p, 0] - V[vb, 0], V[p, 1] - V[vb, 1], V[p, 2] - V[vb, 2])
+            X0, X1 = P2[f, a, 0], P2[f, a, 1]
+            d0, d1 = P2[f, b, 0] - X0, P2[f, b, 1] - X1
+            L = max(np.sqrt(d0 * d0 + d1 * d1), 1e-300)
+            al = (lx * lx - ly * ly + L * L) / (2 * L)
+            h = np.sqrt(max(lx * lx - al * al, 0.0))
+            u0, u1 = d0 / L, d1 / L
+            n0, n1 = -u1, u0
+            sd = (P2[f, k, 0] - X0) * n0 + (P2[f, k, 1] - X1) * n1
+            side = 1.0 if sd >= 0 else -1.0
+            if np.isnan(sd):
+                side = np.nan
+            U[f, k, 0] = X0 + al * u0 - (side * h) * n0
+            U[f, k, 1] = X1 + al * u1 - (side * h) * n1
+    return P2, U
+
+
+@numba.njit(cache=True, nogil=True)
+def unique_edges(n, V, F, I, J, W):
+    """The undirected edge set of the mesh edges of ``F`` (lengths from ``V``) and the extra
+    edges ``(I, J, W)``: ``(i, j, w)`` with ``i < j``, sorted by ``(i, j)``, each pair once with
+    its smallest length; self-loops dropped. Counting sort by ``i``, then a sort within each row."""
+    m = len(F)
+    E = 3 * m + len(I)
+    lo = np.empty(E, np.int64)
+    hi = np.empty(E, np.int64)
+    ww = np.empty(E)
+    for f in range(m):
+        for c in range(3):
+            a, b = F[f, c], F[f, (c + 1) % 3]
+            e = 3 * f + c
+            lo[e], hi[e] = min(a, b), max(a, b)
+            ww[e] = _norm3(V[a, 0] - V[b, 0], V[a, 1] - V[b, 1], V[a, 2] - V[b, 2])
+    for x in range(len(I)):
+        e = 3 * m + x
+        lo[e], hi[e], ww[e] = min(I[x], J[x]), max(I[x], J[x]), W[x]
+    start = np.zeros(n + 1, np.int64)
+    for e in range(E):
+        if lo[e] != hi[e]:
+            start[lo[e] + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:n].copy()
+    col = np.empty(start[n], np.int64)
+    val = np.empty(start[n])
+    for e in range(E):
+        if lo[e] != hi[e]:
+            col[fill[lo[e]]] = hi[e]
+            val[fill[lo[e]]] = ww[e]
+            fill[lo[e]] += 1
+    out_i = np.empty(start[n], np.int64)
+    out_j = np.empty(start[n], np.int64)
+    out_w = np.empty(start[n])
+    q = 0
+    for v in range(n):
+        r0, r1 = start[v], start[v + 1]
+        for x in range(r0 + 1, r1):  # insertion sort of the row by column
+            c, w = col[x], val[x]
+            y = x
+            while y > r0 and col[y - 1] > c:
+                col[y] = col[y - 1]
+                val[y] = val[y - 1]
+                y -= 1
+            col[y], val[y] = c, w
+        for x in range(r0, r1):
+            if q > 0 and out_i[q - 1] == v and out_j[q - 1] == col[x]:
+                out_w[q - 1] = min(out_w[q - 1], val[x])
+            else:
+                out_i[q], out_j[q], out_w[q] = v, col[x], val[x]
+                q += 1
+    return out_i[:q], out_j[:q], out_w[:q]
+
+
+@numba.njit(cache=True, nogil=True)
+def symmetric_csr(n, i, j, w):
+    """CSR rows ``(indptr, indices, data)`` (int64 indices) of the symmetric graph with the
+    undirected edges ``(i, j, w)`` (``i < j``, sorted by ``(i, j)``, no duplicates): each row's
+    columns ascending, as ``scipy.sparse.csr_matrix`` builds it from the COO entries."""
+    E = len(i)
+    indptr = np.zeros(n + 1, np.int64)
+    for e in range(E):
+        indptr[i[e] + 1] += 1
+        indptr[j[e] + 1] += 1
+    for v in range(n):
+        indptr[v + 1] += indptr[v]
+    fill = indptr[:n].copy()
+    indices = np.empty(2 * E, np.int64)
+    data = np.empty(2 * E)
+    for e in range(E):  # row r: first its neighbours i < r (edges (i, r)), then j > r
+        indices[fill[j[e]]] = i[e]
+        data[fill[j[e]]] = w[e]
+        fill[j[e]] += 1
+    for e in range(E):
+        indices[fill[i[e]]] = j[e]
+        data[fill[i[e]]] = w[e]
+        fill[i[e]] += 1
+    return indptr, indices, data
 @numba.njit(cache=True, nogil=True, inline="always")
 def _cross(px, py, qx, qy, ax, ay, bx, by):
     """Whether segment PQ crosses segment AB strictly inside AB (2D); as

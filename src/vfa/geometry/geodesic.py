@@ -133,102 +133,44 @@ def _segments_cross(P, Q, A, B, tol=1e-12):
     return ok & (s > 0) & (s < 1) & (r > 1e-9) & (r < 1 - 1e-9)
 
 
-def _face_neighbours(faces: np.ndarray):
-    """For each face f and corner k: the face across the edge opposite corner k and its far
-    vertex (-1 where the edge is a boundary or non-manifold). Returns ``nb, far`` ``(F,3)``."""
-    F = len(faces)
-    a = faces[:, [1, 2, 0]]
-    b = faces[:, [2, 0, 1]]
-    lo = np.minimum(a, b).ravel()
-    hi = np.maximum(a, b).ravel()
-    key = lo * (int(faces.max()) + 1) + hi
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    nb = np.full(3 * F, -1, dtype=np.int64)
-    same = ks[1:] == ks[:-1]
-    # manifold pairs: exactly two entries with the same key
-    first = np.nonzero(same)[0]
-    single_pair = np.ones(len(first), dtype=bool)
-    if len(first):
-        before = np.r_[False, same][first]  # key also equal to the previous one -> >2 faces
-        after = np.r_[same, False][first + 1]
-        single_pair = ~before & ~after
-    i0 = order[first[single_pair]]
-    i1 = order[first[single_pair] + 1]
-    nb[i0] = i1 // 3
-    nb[i1] = i0 // 3
-    nb = nb.reshape(F, 3)
-    # far vertex of the neighbour: the corner of nb not on the shared edge
-    far = np.full((F, 3), -1, dtype=np.int64)
-    has = nb >= 0
-    fi, ki = np.nonzero(has)
-    nf = faces[nb[fi, ki]]
-    shared = faces[fi, :]
-    ea, eb = shared[np.arange(len(fi)), (ki + 1) % 3], shared[np.arange(len(fi)), (ki + 2) % 3]
-    not_shared = (nf != ea[:, None]) & (nf != eb[:, None])
-    far[fi, ki] = nf[np.arange(len(fi)), np.argmax(not_shared, axis=1)]
-    return nb, far
-
-
 def face_layout(vertices: np.ndarray, faces: np.ndarray):
     """Per-face 2D layout for unfolding: ``nb, far (F,3)`` (face across the edge opposite each
-    corner and its far vertex, -1 = none), ``P2 (F,3,2)`` (corner 0 at the origin, corner 1 on
-    +x) and ``U (F,3,2)`` (the far vertex across each edge unfolded into the face's plane, NaN =
-    none)."""
-    V, Fc = vertices, faces
-    nb, far = _face_neighbours(Fc)
-    T = V[Fc]  # (F,3,3)
-    e01 = T[:, 1] - T[:, 0]
-    l01 = np.linalg.norm(e01, axis=1)
-    ex = e01 / np.maximum(l01, 1e-300)[:, None]
-    e02 = T[:, 2] - T[:, 0]
-    cx = (e02 * ex).sum(1)
-    cy = np.linalg.norm(e02 - cx[:, None] * ex, axis=1)
-    P2 = np.zeros((len(Fc), 3, 2))
-    P2[:, 1, 0] = l01
-    P2[:, 2, 0] = cx
-    P2[:, 2, 1] = cy
-    U = np.full((len(Fc), 3, 2), np.nan)
-    for k in range(3):
-        f = np.nonzero(nb[:, k] >= 0)[0]
-        a, b = (k + 1) % 3, (k + 2) % 3
-        p = far[f, k]
-        la = np.linalg.norm(V[p] - T[f, a], axis=1)
-        lb = np.linalg.norm(V[p] - T[f, b], axis=1)
-        U[f, k] = _unfold(P2[f, a], P2[f, b], la, lb, P2[f, k])
-    return nb, far, P2, U
+    corner and its far vertex, -1 = none: a boundary or non-manifold edge), ``P2 (F,3,2)``
+    (corner 0 at the origin, corner 1 on +x) and ``U (F,3,2)`` (the far vertex across each edge
+    unfolded into the face's plane, NaN = none). Compiled loops
+    (``vfa.geometry._kernels.face_neighbours``, ``face_frames``)."""
+    from vfa.geometry._kernels import face_frames, face_neighbours
+
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    Fc = np.ascontiguousarray(faces, dtype=np.int64)
+    if len(Fc) == 0:
+        return (np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64), np.zeros((0, 3, 2)),
+                np.zeros((0, 3, 2)))
+    nb, far = face_neighbours(Fc)
+    return (nb, far) + face_frames(V, Fc, nb, far)
 
 
 def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4):
-    """Symmetric edge list ``(i, j, w)`` of surface paths (see module docstring).
+    """Undirected edges ``(i, j, w)`` of surface paths (see module docstring): ``i < j``, sorted
+    by ``(i, j)``, each vertex pair once with its shortest path length.
 
     ``strips``: 1 = mesh edges only, 2 = + unfolded adjacent-triangle pairs, 3 = + unfolded
-    strips of three triangles, 4 = + strips of four (the strip tests are one compiled loop over
-    the faces, ``vfa.geometry._kernels.strip_edges``). Also returns the per-face layout
+    strips of three triangles, 4 = + strips of four (compiled loops over the faces,
+    ``vfa.geometry._kernels.strip_edges`` and ``unique_edges``). Also returns the per-face layout
     ``(nb, far, P2, U)`` (:func:`face_layout`) used to join sources to their surroundings, or
     None for ``strips=1``.
     """
-    V = np.asarray(vertices, dtype=np.float64)
-    Fc = np.asarray(faces, dtype=np.int64)
-    layout = None
-    I = [Fc[:, [0, 1, 2]].ravel()]
-    J = [Fc[:, [1, 2, 0]].ravel()]
-    W = [np.linalg.norm(V[I[0]] - V[J[0]], axis=1)]
-    if strips >= 2:
-        from vfa.geometry._kernels import strip_edges
+    from vfa.geometry._kernels import strip_edges, unique_edges
 
+    V = np.ascontiguousarray(vertices, dtype=np.float64)
+    Fc = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    layout = None
+    i = j = np.zeros(0, np.int64)
+    w = np.zeros(0)
+    if strips >= 2 and len(Fc):
         layout = face_layout(V, Fc)
         i, j, w = strip_edges(V, Fc, *layout, strips)
-        I.append(i)
-        J.append(j)
-        W.append(w)
-    I = np.concatenate(I)
-    J = np.concatenate(J)
-    W = np.concatenate(W)
-    keep = I != J
-    I, J, W = I[keep], J[keep], W[keep]
-    lo, hi = np.minimum(I, J), np.maximum(I, J)
-    return lo, hi, W, layout
+    return unique_edges(len(V), V, Fc, i, j, w) + (layout,)
 
 
 def surface_points(vertices: np.ndarray, faces: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -260,16 +202,10 @@ class GeodesicSolver:
             raise ValueError(f"strips must be 1, 2, 3 or 4, got {strips}")
         self.vertices, self.faces, self.strips = V, F, strips
         self.n = len(V)
-        lo, hi, w, self._layout = build_surface_graph(V, F, strips)
-        # dedupe (min length per vertex pair); csgraph treats 0 as "no edge": floor tiny lengths
-        key = lo * self.n + hi
-        order = np.argsort(key)
-        key = key[order]
-        first = np.nonzero(np.r_[True, key[1:] != key[:-1]])[0]
-        w = np.minimum.reduceat(w[order], first) if len(first) else w[:0]
-        key, w = key[first], np.maximum(w, 1e-12 * max(self._scale(), 1e-300))
-        self._i, self._j, self._w = key // self.n, key % self.n, w
-        self.n_edges = len(w)
+        i, j, w, self._layout = build_surface_graph(V, F, strips)
+        # csgraph treats 0 as "no edge": floor tiny lengths
+        self._i, self._j, self._w = i, j, np.maximum(w, 1e-12 * max(self._scale(), 1e-300))
+        self.n_edges = len(self._w)
         self._vgraph = None
         self._labels = None
 
@@ -410,10 +346,8 @@ class GeodesicSolver:
             raise ValueError(f"k must be at least 1, got {k}")
         k_eff = min(k, S)
         snode, nodes, sw, pts = self._source_edges(tri, bary)
-        if getattr(self, "_csr64", None) is None:
-            G = self._vertex_graph()
-            self._csr64 = (G.indptr.astype(np.int64), G.indices.astype(np.int64), G.data)
-        best_i, best_d = knn_labels(*self._csr64, nodes.astype(np.int64), snode.astype(np.int64), sw,
+        G = self._vertex_graph()
+        best_i, best_d = knn_labels(G.indptr, G.indices, G.data, nodes.astype(np.int64), snode.astype(np.int64), sw,
                                     self.n, k_eff)
         # components without any source: Euclidean
         fallback = ~np.isfinite(best_d[:, 0])
@@ -436,13 +370,17 @@ class GeodesicSolver:
         return self._labels
 
     def _vertex_graph(self):
+        """The symmetric surface graph as a scipy CSR matrix ``(V, V)`` (built by
+        ``vfa.geometry._kernels.symmetric_csr``, the layout scipy gives the same entries)."""
         if self._vgraph is None:
             from scipy.sparse import csr_matrix
 
-            n = self.n
-            self._vgraph = csr_matrix(
-                (np.r_[self._w, self._w], (np.r_[self._i, self._j], np.r_[self._j, self._i])), shape=(n, n)
-            )
+            from vfa.geometry._kernels import symmetric_csr
+
+            indptr, indices, data = symmetric_csr(self.n, self._i, self._j, self._w)
+            if len(indices) < 2**31 - 1:
+                indptr, indices = indptr.astype(np.int32), indices.astype(np.int32)
+            self._vgraph = csr_matrix((data, indices, indptr), shape=(self.n, self.n))
         return self._vgraph
 
 
