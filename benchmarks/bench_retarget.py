@@ -7,8 +7,9 @@ Prints, for each mesh size:
   * geodesic accuracy against exact distances over the pairs the weights use (each vertex's 10
     nearest controllers): the test mesh is a jittered icosphere cap (a face-sized 10 cm radius
     sphere), where exact geodesics are great-circle arcs;
-  * the authors' approach, one heat-method solve per vertex (potpourri3d), timed on the 10k mesh
-    over a sample of vertices and extrapolated to all vertices (said so in the output);
+  * the authors' approach, one heat-method solve per vertex (potpourri3d): the solver's setup and
+    the median CPU time of a sample of solves (200, or 20 above 20k vertices), measured on each
+    mesh size, times the number of vertices (``--authors-max`` sets the largest size it runs on);
   * per-frame deform (tracking + unprojection + blend) at 256x256 with an oracle-like smooth flow.
 
 Wall times scale with the machine's load (printed first); CPU times less so. The first run after
@@ -97,19 +98,20 @@ def bench_weights(V, F, K, authors: bool):
     if authors:
         import potpourri3d as pp3d
 
-        t0 = time.perf_counter()
+        c0 = time.process_time()
         hs = pp3d.MeshHeatMethodDistanceSolver(V, F)
-        t_setup = time.perf_counter() - t0
-        n = 200
+        c_setup = time.process_time() - c0
+        n = 200 if len(V) <= 20000 else 20
         verts = np.random.default_rng(3).choice(len(V), n, replace=False)
-        t0 = time.perf_counter()
+        per = []
         for v in verts:
+            c0 = time.process_time()
             hs.compute_distance(int(v))
-        per = (time.perf_counter() - t0) / n
-        print(f"    authors' approach (one heat solve per vertex, potpourri3d): setup {t_setup:.2f} s + "
-              f"{per * 1e3:.1f} ms/vertex, timed on {n} vertices, extrapolated to all {len(V):,}: "
-              f"{t_setup + per * len(V):.0f} s; at 100k vertices (x{100000 / len(V):.0f} vertices, "
-              f"each solve ~x{100000 / len(V):.0f} longer) ~{per * (100000 / len(V)) * 100000 / 3600:.1f} h")
+            per.append(time.process_time() - c0)
+        per = float(np.median(per))
+        print(f"    authors' approach (one heat solve per vertex, potpourri3d), CPU: setup {c_setup:.2f} s + "
+              f"{per * 1e3:.1f} ms per solve (median of {n} solves on this mesh), for all {len(V):,} vertices "
+              f"{c_setup + per * len(V):.0f} s = {(c_setup + per * len(V)) / 3600:.2f} h")
 
 
 def bench_deform(V, F, K, frames: int):
@@ -166,6 +168,8 @@ def main(argv=None):
     p.add_argument("--controllers", type=int, default=478)
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--no-authors", action="store_true", help="skip the per-vertex heat baseline")
+    p.add_argument("--authors-max", type=int, default=20000,
+                   help="largest mesh size the heat baseline runs on (default 20000; 100000 times it there)")
     p.add_argument("--deform-only", action="store_true", help="only the per-frame deform timings")
     a = p.parse_args(argv)
     import os
@@ -174,7 +178,7 @@ def main(argv=None):
     print("weights (geodesic k=10):")
     for n in ([] if a.deform_only else a.sizes):
         V, F = cap_mesh(n)
-        bench_weights(V, F, a.controllers, authors=(not a.no_authors and n <= 20000))
+        bench_weights(V, F, a.controllers, authors=(not a.no_authors and n <= a.authors_max))
     print("per-frame deform:")
     V, F = cap_mesh(max(a.sizes))
     bench_deform(V, F, a.controllers, a.frames)

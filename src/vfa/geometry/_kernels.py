@@ -2,8 +2,11 @@
 
 - :func:`knn_labels`: the ``k`` nearest sources of every vertex, behind
   :meth:`vfa.geometry.geodesic.GeodesicSolver.knn`;
-- :func:`strip_edges`: the unfolded-strip edges of the surface graph
-  (:func:`vfa.geometry.geodesic.build_surface_graph`);
+- :func:`face_neighbours`, :func:`face_frames`, :func:`strip_edges`, :func:`unique_edges`,
+  :func:`symmetric_csr`: the surface graph (:func:`vfa.geometry.geodesic.face_layout`,
+  :func:`vfa.geometry.geodesic.build_surface_graph`), with the arithmetic of the numpy versions
+  they replaced, so the graph is the same bit for bit (``tests/test_geodesic.py`` checks them
+  against slow references);
 - :func:`blend_translations`: the per-frame blend of controller translations with an optional
   rigid transform of the result (:func:`vfa.geometry.skinning.blend`).
 

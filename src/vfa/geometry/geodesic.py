@@ -187,8 +187,9 @@ class GeodesicSolver:
         faces: ``(F, 3)`` int.
         strips: graph richness (1 to 4; 4 = default, see the module docstring).
 
-    The graph (``O(F)`` edges) is built in the constructor; :meth:`knn` then costs one truncated
-    Dijkstra per source.
+    The graph (``O(F)`` edges, about 26 per vertex at ``strips=4``) is built in the constructor
+    (compiled loops, about 0.4 s CPU at 100k vertices); :meth:`knn` then costs one ``k``-label
+    Dijkstra over it.
     """
 
     def __init__(self, vertices, faces, strips: int = 4):
