@@ -146,13 +146,16 @@ def test_head_option(world, tmp_path):
     driver = build_head(sample_identity(3, "train", 0), n_vertices=2000)
     clip = write_driving_clip(tmp_path / "drv", driver, np.zeros((n, len(EXPRESSIONS))), pose, 128, "head")
     res = {}
-    for head in ("depth", "network"):
+    for head in ("depth", "depth-landmarks", "network"):
         out = tmp_path / head
         res[head] = animate(world["avatar"], clip, out,
                             AnimateOptions(checkpoint=str(world["ckpt"]), head=head, preview=False), progress=False)
         res[head]["positions"] = np.load(out / "animation.npz")["positions"].astype(np.float64)
     assert res["depth"]["head"]["frames"] == res["depth"]["frames_network"]
     assert res["network"]["head"] is None and res["network"]["options"]["head"] == "network"
+    # the default refines the landmark fit by ICP on the upper face's depth; depth-landmarks does not
+    assert res["depth"]["head"]["frames_icp"] == res["depth"]["frames_network"] - 1  # all but the reference
+    assert res["depth-landmarks"]["head"]["frames_icp"] == 0
     rest = res["depth"]["positions"][0]
     c = rest.mean(0)
     M0 = pose_matrix(pose[0])
@@ -166,6 +169,7 @@ def test_head_option(world, tmp_path):
         err[head] = float(np.mean(e))
     moved = np.linalg.norm(pose[1:, 3:] - pose[0, 3:], axis=1).mean()
     assert err["depth"] < 0.002 and err["depth"] < 0.2 * min(err["network"], moved), (err, moved)
+    assert err["depth-landmarks"] < 0.002, err
     with pytest.raises(InputError, match="--head must be"):
         animate(world["avatar"], world["clip"], tmp_path / "bad", AnimateOptions(head="neck"))
 

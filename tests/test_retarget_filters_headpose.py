@@ -119,9 +119,9 @@ def test_depth_head_pose_maps_the_driving_motion_into_the_avatar_world(monkeypat
         out = np.full((478, 3), np.nan)
         if not isinstance(X, str):  # "no-depth": every landmark without depth
             out[ids] = X
-        return out[hp._ids]
+        return out[hp.tracker.ids]
 
-    monkeypatch.setattr(hp, "_lift", lift)
+    monkeypatch.setattr(hp.tracker, "_lift", lift)
     R0, t0 = hp.observe(0, None, None)
     assert np.allclose(R0, np.eye(3)) and np.allclose(t0, 0)
     assert hp.scale == pytest.approx(2.0)

@@ -23,7 +23,7 @@ from vfa.errors import InputError, atomic_path
 
 DEFAULT_CHECKPOINT = "default-small-128"
 ANIMATE_OUTPUTS = ("animation.glb", "animation.pc2", "animation.npz", "preview.mp4", "summary.json")
-_CHOICES = {"motion": ("vfa", "landmarks"), "eyes": ("landmarks", "network"), "head": ("depth", "network"),
+_CHOICES = {"motion": ("vfa", "landmarks"), "eyes": ("landmarks", "network"), "head": ("depth", "depth-landmarks", "network"),
             "flow": ("dense", "generator")}
 
 
@@ -34,7 +34,8 @@ class AnimateOptions:
     checkpoint: str | None = None
     motion: str = "vfa"  # 'vfa' (network flow + depth) or 'landmarks' (baseline)
     eyes: str = "landmarks"  # --motion vfa: eyelids also from MediaPipe ('landmarks') or the flow alone ('network')
-    head: str = "depth"  # --motion vfa: rigid head motion from the driving depth ('depth') or the network's ('network')
+    head: str = "depth"  # --motion vfa: rigid head motion from the driving depth ('depth': landmarks + ICP;
+    # 'depth-landmarks': the landmark fit alone) or the network's ('network')
     flow: str = "dense"  # --motion vfa: the distilled dense flow ('dense', the paper's) or the generator's own
     weights: str = "geodesic"  # or 'euclidean' (the paper's ablation)
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
@@ -71,6 +72,7 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
     :class:`vfa.session.AnimatedFrame`. Returns the summary dict (also ``summary.json``)."""
     from vfa.animation.inference import torch_threads
     from vfa.data.rgbd_io import open_rgbd
+    from vfa.geometry.kernel_cache import announce_compile
     from vfa.outputs import OutputSet
 
     opts = AnimateOptions() if opts is None else opts
@@ -78,6 +80,8 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
         if getattr(opts, name) not in allowed:
             raise InputError(f"--{name} must be {' or '.join(map(repr, allowed))}, got {getattr(opts, name)!r}")
     with OutputSet(out_dir, ANIMATE_OUTPUTS) as out, torch_threads(opts.threads):
+        if progress:
+            announce_compile()
         stream = open_rgbd(driving)
         animator = load_animator(opts)
         setup = setup_avatar(avatar, PREVIEW_SIZE if animator is None else animator.config.size, opts)

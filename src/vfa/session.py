@@ -81,12 +81,13 @@ class DrivingSession:
         """``--head depth`` and ``--eyes landmarks`` (each off, with a warning, where the avatar
         cannot have it)."""
         detector = None
-        if self.opts.head == "depth":
+        if self.opts.head in ("depth", "depth-landmarks"):
             from vfa.retarget.headpose import DepthHeadPose, LastDetection
 
             detector = LastDetection()
             try:
-                self.head = DepthHeadPose(self.retargeter, detector)
+                self.head = DepthHeadPose(self.retargeter, detector,
+                                          refine="icp" if self.opts.head == "depth" else None)
             except ValueError as err:  # controllers from a file, or too few on the skull
                 warnings.warn(f"--head depth is off for this avatar ({err}); the network's head motion",
                               UserWarning)

@@ -24,9 +24,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="--motion vfa: landmarks (default) adds MediaPipe's eyelid motion, relative to "
                         "the eye corners, to the network's on the eyelid controllers (not in the paper: "
                         "the bundled network does not carry blinks); network: the flow alone")
-    p.add_argument("--head", choices=["depth", "network"], default="depth",
+    p.add_argument("--head", choices=["depth", "depth-landmarks", "network"], default="depth",
                    help="--motion vfa: the head's rigid motion from the driving depth (default; robust fit "
-                        "of depth-lifted MediaPipe landmarks on the skull, not in the paper) or from the "
+                        "of depth-lifted MediaPipe landmarks on the skull refined by ICP on the upper face's "
+                        "depth, not in the paper; depth-landmarks: the landmark fit alone) or from the "
                         "network's flow and depth alone")
     p.add_argument("--weights", choices=["geodesic", "euclidean"], default="geodesic",
                    help="controller weights (euclidean is the paper's ablation)")
