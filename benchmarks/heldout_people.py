@@ -35,12 +35,14 @@ def main(argv=None) -> int:
                    help="vfa animate --crop-scale for the wide and rgb views (default: the training framing)")
     p.add_argument("--flow", default="dense", choices=["dense", "generator"],
                    help="the network's flow: the distilled dense flow (paper, default) or the generator's own")
+    p.add_argument("--head", default="depth", choices=["depth", "depth-landmarks", "network"],
+                   help="the network's head motion (vfa animate --head; default depth)")
     p.add_argument("--out", default="runs/heldout")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     report = evaluate_heldout(a.checkpoint, a.photos_json, a.out, max_people=a.people, views=tuple(a.views),
                               poses=(False,) if a.no_pose else ((True,) if a.pose_only else (False, True)), methods=tuple(a.methods),
-                              crop_scale=a.crop_scale, flow=a.flow)
+                              crop_scale=a.crop_scale, flow=a.flow, head=a.head)
     md = table(report)
     print(md)
     from vfa.errors import atomic_path

@@ -137,3 +137,19 @@ def test_region_points_are_the_depth_pixels_inside_the_landmark_loops():
     want = [X[v, u] for v in range(2, 6) for u in range(2, 6) if (u, v) != (3, 3)]
     got = sorted(map(tuple, P))
     assert len(P) == len(want) and np.allclose(got, sorted(map(tuple, want)))
+
+
+def test_compiled_icp_equals_the_numpy_reference():
+    from vfa.geometry.icp import backproject, icp_point_to_plane, icp_point_to_plane_reference
+
+    R = Rotation.from_euler("yxz", (3.0, 2.0, -1.0), degrees=True).as_matrix()
+    d0, K = _depth(_bumpy_head())
+    d1, _ = _depth(_bumpy_head(R, np.array([0.002, 0.001, -0.004])))
+    d1[40:50, 60:70] = 0.0  # a hole
+    P = backproject(d0, K)[d0 > 0]
+    for iters in (1, 3, 30):
+        a = icp_point_to_plane(P, d1, K, np.eye(3), np.zeros(3), iters=iters)
+        b = icp_point_to_plane_reference(P, d1, K, np.eye(3), np.zeros(3), iters=iters)
+        assert a[2] == b[2]
+        assert np.allclose(a[0], b[0], atol=1e-10) and np.allclose(a[1], b[1], atol=1e-12)
+    assert icp_point_to_plane(P[:5], d1, K, np.eye(3), np.zeros(3)) is None

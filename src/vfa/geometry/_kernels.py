@@ -8,7 +8,9 @@
   they replaced, so the graph is the same bit for bit (``tests/test_geodesic.py`` checks them
   against slow references);
 - :func:`blend_translations`: the per-frame blend of controller translations with an optional
-  rigid transform of the result (:func:`vfa.geometry.skinning.blend`).
+  rigid transform of the result (:func:`vfa.geometry.skinning.blend`);
+- :func:`icp_point_to_plane`: the iterations of the head pose's ICP
+  (:func:`vfa.geometry.icp.icp_point_to_plane`; its numpy twin is the tests' reference).
 
 The first use after an install compiles them (a few seconds, once: ``cache=True`` keeps the
 machine code beside the module).
@@ -612,3 +614,96 @@ def tukey_irls(P, Q, wi, R, t, min_scale, iters):
         if done:
             break
     return R, t, w
+
+
+@numba.njit(cache=True, nogil=True)
+def icp_point_to_plane(P, X, Nrm, has_n, d, K, R, t, iters, max_dist, min_scale, min_points, tol):
+    """The iterations of :func:`vfa.geometry.icp.icp_point_to_plane` (same arithmetic, one pass per
+    iteration): ``P (N,3)``, the frame's point map ``X (H,W,3)``, normals ``Nrm (H,W,3)`` where
+    ``has_n (H,W)``, depth ``d (H,W)``, ``K (3,3)``, start ``R (3,3), t (3,)`` (updated in place).
+    Returns ``n_used`` (-1: fewer than ``min_points`` pairs)."""
+    H, W = d.shape
+    n = P.shape[0]
+    r = np.empty(n)
+    Y = np.empty((n, 3))
+    nv = np.empty((n, 3))
+    ok = np.zeros(n, dtype=np.bool_)
+    n_used = 0
+    for _ in range(iters):
+        m = 0
+        for i in range(n):
+            ok[i] = False
+            for a in range(3):
+                Y[i, a] = R[a, 0] * P[i, 0] + R[a, 1] * P[i, 1] + R[a, 2] * P[i, 2] + t[a]
+            if Y[i, 2] <= 1e-9:
+                continue
+            u = K[0, 0] * Y[i, 0] / Y[i, 2] + K[0, 2]
+            v = K[1, 1] * Y[i, 1] / Y[i, 2] + K[1, 2]
+            if not (u >= 0 and u < W - 1 and v >= 0 and v < H - 1):
+                continue
+            u0 = min(max(int(np.floor(u)), 0), W - 2)
+            v0 = min(max(int(np.floor(v)), 0), H - 2)
+            fu, fv = u - u0, v - v0
+            a00, a01, a10, a11 = d[v0, u0], d[v0, u0 + 1], d[v0 + 1, u0], d[v0 + 1, u0 + 1]
+            if not (a00 > 0 and a01 > 0 and a10 > 0 and a11 > 0):
+                continue
+            ui, vi = int(np.rint(u)), int(np.rint(v))
+            if not has_n[vi, ui]:
+                continue
+            z = (1 - fv) * ((1 - fu) * a00 + fu * a01) + fv * ((1 - fu) * a10 + fu * a11)
+            q0 = (u - K[0, 2]) * z / K[0, 0]
+            q1 = (v - K[1, 2]) * z / K[1, 1]
+            res = ((Y[i, 0] - q0) * Nrm[vi, ui, 0] + (Y[i, 1] - q1) * Nrm[vi, ui, 1]
+                   + (Y[i, 2] - z) * Nrm[vi, ui, 2])
+            if abs(res) >= max_dist:
+                continue
+            ok[i] = True
+            r[i] = res
+            for a in range(3):
+                nv[i, a] = Nrm[vi, ui, a]
+            m += 1
+        if m < min_points:
+            return -1
+        ro = np.empty(m)
+        j = 0
+        for i in range(n):
+            if ok[i]:
+                ro[j] = r[i]
+                j += 1
+        med = np.median(ro)
+        cut = 4.685 * max(1.4826 * np.median(np.abs(ro - med)), min_scale)
+        AtA = np.zeros((6, 6))
+        Atb = np.zeros(6)
+        n_used = 0
+        row = np.empty(6)
+        for i in range(n):
+            if not ok[i] or abs(r[i]) >= cut:
+                continue
+            w = (1 - (r[i] / cut) ** 2) ** 2
+            if w <= 0:
+                continue
+            n_used += 1
+            row[0] = Y[i, 1] * nv[i, 2] - Y[i, 2] * nv[i, 1]
+            row[1] = Y[i, 2] * nv[i, 0] - Y[i, 0] * nv[i, 2]
+            row[2] = Y[i, 0] * nv[i, 1] - Y[i, 1] * nv[i, 0]
+            row[3], row[4], row[5] = nv[i, 0], nv[i, 1], nv[i, 2]
+            for a in range(6):
+                Atb[a] -= w * row[a] * r[i]
+                for b in range(6):
+                    AtA[a, b] += w * row[a] * row[b]
+        if n_used < min_points:
+            return -1
+        for a in range(6):
+            AtA[a, a] += 1e-12
+        step = np.linalg.solve(AtA, Atb)
+        ang = np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2)
+        dR = np.eye(3)
+        if ang >= 1e-15:
+            k0, k1, k2 = step[0] / ang, step[1] / ang, step[2] / ang
+            Kx = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
+            dR = np.eye(3) + np.sin(ang) * Kx + (1 - np.cos(ang)) * (Kx @ Kx)
+        R[:, :] = dR @ R
+        t[:] = dR @ t + step[3:]
+        if np.sqrt((step ** 2).sum()) < tol:
+            break
+    return n_used

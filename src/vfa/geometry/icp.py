@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["backproject", "depth_normals", "icp_point_to_plane", "rotation_from_rotvec"]
+__all__ = ["backproject", "depth_normals", "icp_point_to_plane", "icp_point_to_plane_reference",
+           "rotation_from_rotvec"]
 
 
 def backproject(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -73,7 +74,7 @@ def _sample_points(d: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray):
 
 def icp_point_to_plane(P: np.ndarray, depth_m: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
                        iters: int = 15, max_dist: float = 0.01, min_scale: float = 2e-4,
-                       min_points: int = 30):
+                       min_points: int = 30, tol: float = 1e-7):
     """Align ``P (N,3)`` (camera-frame points of a reference frame) to ``depth_m (H,W)`` (metres,
     0 = none) seen through ``K (3,3)``, starting from the rigid motion ``(R (3,3), t (3,))``.
 
@@ -81,11 +82,31 @@ def icp_point_to_plane(P: np.ndarray, depth_m: np.ndarray, K: np.ndarray, R: np.
     (bilinear, back-projected) and the normal of the nearest pixel; pairs whose point-to-plane
     residual exceeds ``max_dist`` (metres), off the image or next to a hole are dropped; the rest are weighted by
     Tukey's biweight (cut-off ``4.685 x max(1.4826 x MAD, min_scale)``) and one linearised step
-    ``min sum w ((Y + w x Y + dt - Q) . n)^2`` is taken. Stops when a step is below 1e-7.
+    ``min sum w ((Y + w x Y + dt - Q) . n)^2`` is taken. Stops when a step (rotation vector and
+    translation together) is below ``tol``.
 
     Returns ``(R, t, n_used)`` (``n_used``: pairs with a positive weight at the last step), or None
-    when fewer than ``min_points`` pairs remain.
+    when fewer than ``min_points`` pairs remain. The iterations run compiled
+    (:func:`vfa.geometry._kernels.icp_point_to_plane`); :func:`icp_point_to_plane_reference` is
+    the same algorithm in numpy.
     """
+    from vfa.geometry._kernels import icp_point_to_plane as kernel
+
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    R = np.array(R, dtype=np.float64, order="C")
+    t = np.array(t, dtype=np.float64).reshape(3)
+    K = np.ascontiguousarray(K, dtype=np.float64)
+    d = np.ascontiguousarray(depth_m, dtype=np.float64)
+    X = backproject(d, K)
+    N, has_n = depth_normals(X, d > 0)
+    n_used = kernel(P, X, np.ascontiguousarray(N), np.ascontiguousarray(has_n), d, K, R, t, int(iters),
+                    float(max_dist), float(min_scale), int(min_points), float(tol))
+    return None if n_used < 0 else (R, t, int(n_used))
+
+
+def icp_point_to_plane_reference(P, depth_m, K, R, t, iters: int = 15, max_dist: float = 0.01,
+                                 min_scale: float = 2e-4, min_points: int = 30, tol: float = 1e-7):
+    """:func:`icp_point_to_plane` in numpy, one array operation at a time (the tests' reference)."""
     P = np.asarray(P, dtype=np.float64)
     R = np.asarray(R, dtype=np.float64).copy()
     t = np.asarray(t, dtype=np.float64).copy()
@@ -122,6 +143,6 @@ def icp_point_to_plane(P: np.ndarray, depth_m: np.ndarray, K: np.ndarray, R: np.
         step = np.linalg.solve(Aw.T @ A + 1e-12 * np.eye(6), -(Aw.T @ ro))
         dR = rotation_from_rotvec(step[:3])
         R, t = dR @ R, dR @ t + step[3:]
-        if np.linalg.norm(step) < 1e-7:
+        if np.linalg.norm(step) < tol:
             break
     return R, t, n_used
