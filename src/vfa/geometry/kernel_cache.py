@@ -29,9 +29,11 @@ def kernels_cached() -> bool:
 
 
 def announce_compile(stream=None) -> bool:
-    """Print one line on ``stream`` (stderr) when the kernels are not cached yet; returns whether it did."""
-    if kernels_cached():
+    """Print one line on ``stream`` (stderr) when the kernels are not cached yet and ``stream`` is a
+    terminal (a person is watching; logs and captured output keep errors to their one line);
+    returns whether it did."""
+    stream = stream or sys.stderr
+    if kernels_cached() or not getattr(stream, "isatty", lambda: False)():
         return False
-    print("vfa: compiling the geometry kernels (once after an install, about 30 s) ...",
-          file=stream or sys.stderr, flush=True)
+    print("vfa: compiling the geometry kernels (once after an install, about 30 s) ...", file=stream, flush=True)
     return True
