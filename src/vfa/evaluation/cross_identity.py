@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from vfa.errors import InputError
-from vfa.evaluation.reconstruction import StillModel, find_eval_clips
+from vfa.evaluation.reconstruction import StillModel, find_eval_clips, not_measured_lines
 
 __all__ = ["CrossOptions", "DrivingCopy", "StillModel", "clip_identity", "make_pairs", "evaluate_cross",
            "table", "csv_text", "COLUMNS", "MIN_VIDEO_FRAMES"]
@@ -356,11 +356,7 @@ def table(report: dict) -> str:
     for r in report["rows"]:
         lines.append(f"| {r['model']} | " + " | ".join(_cell(c, r[c]) for c in COLUMNS) +
                      f" | {r['pairs']} | {r['frames']} |")
-    reasons: dict[str, list[str]] = {}
-    for k, why in report["not_measured"].items():
-        reasons.setdefault(why, []).append(LABELS[k])
-    for why, keys in reasons.items():
-        lines.append(f"\nn/m (not measured): {', '.join(keys)}: {why}")
+    lines += not_measured_lines(report["not_measured"], LABELS)
     lines.append(f"\n{len(report['pairs'])} pairs of {report['clips']} clips, {report['identities']} "
                  f"identities (source frame 0 of one identity, driving frames of another)")
     if "csim_source" not in report["not_measured"]:

@@ -364,6 +364,15 @@ def _cell(key: str, value) -> str:
     return "n/m" if value is None else _FORMATS[key].format(value)
 
 
+def not_measured_lines(not_measured: dict, labels: dict) -> list[str]:
+    """One line per reason a metric was not measured (``{metric: reason}``), naming its metrics by
+    ``labels``; shared by the reconstruction and cross-identity tables."""
+    reasons: dict[str, list[str]] = {}
+    for k, why in not_measured.items():
+        reasons.setdefault(why, []).append(labels[k])
+    return [f"\nn/m (not measured): {', '.join(keys)}: {why}" for why, keys in reasons.items()]
+
+
 def table(report: dict) -> str:
     """The report as a markdown table laid out like the paper's Table 1 (then our extra columns),
     with a line per metric that was not measured and the face-detection counts."""
@@ -373,11 +382,7 @@ def table(report: dict) -> str:
     for r in report["rows"]:
         lines.append(f"| {r['model']} | " + " | ".join(_cell(c, r[c]) for c in cols) +
                      f" | {r['frames']} |")
-    reasons: dict[str, list[str]] = {}
-    for k, why in report["not_measured"].items():
-        reasons.setdefault(why, []).append(LABELS[k])
-    for why, keys in reasons.items():
-        lines.append(f"\nn/m (not measured): {', '.join(keys)}: {why}")
+    lines += not_measured_lines(report["not_measured"], LABELS)
     for r in report["rows"]:
         if "akd" not in report["not_measured"]:
             lines.append(f"\n{r['model']}: AKD/AED/CSIM over {r['face_frames']} of {r['frames']} frames "
