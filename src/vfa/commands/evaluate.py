@@ -101,19 +101,14 @@ def load_model(path):
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
     from vfa.errors import InputError
     from vfa.evaluation.reconstruction import EvalOptions, csv_text, evaluate_models, find_eval_clips, table
-    from vfa.outputs import OutputSet, check_out_dir
+    from vfa.outputs import check_out_dir
 
     check_out_dir(args.out)  # before any work
     if args.cross:
         return run_cross(args)
-    if not args.checkpoint and not args.still:
-        raise InputError("nothing to evaluate: give --checkpoint (repeatable) and/or --still")
-    if args.name and len(args.name) != len(args.checkpoint):
-        raise InputError(f"{len(args.name)} --name for {len(args.checkpoint)} --checkpoint")
+    _check_rows(args)
     if bool(args.lpips_weights) != bool(args.lpips_backbone):
         given = args.lpips_weights or args.lpips_backbone
         raise InputError("LPIPS needs both --lpips-weights (linear layers) and --lpips-backbone "
@@ -126,8 +121,7 @@ def run(args: argparse.Namespace) -> int:
 
         if "still" in models:
             raise InputError("--still adds a row named 'still'; give the checkpoint another --name")
-        first = next(iter(models.values()), None)
-        size = args.size or (first.config.size if first is not None else 128)
+        size = _still_size(args, models)
         models["still"] = StillModel(size)
     lpips = fid = None
     if args.lpips_weights:
@@ -147,20 +141,46 @@ def run(args: argparse.Namespace) -> int:
     report = evaluate_models(models, args.data, opts, lpips=lpips, fid=fid,
                              progress=not args.no_progress, preview=preview)
     report["checkpoints"] = dict(zip(names, map(str, args.checkpoint)))
-    text = table(report)
-    with OutputSet(args.out, OUTPUT_NAMES) as o:
-        (o.dir / "evaluation.md").write_text(text + "\n")
-        (o.dir / "evaluation.csv").write_text(csv_text(report))
-        (o.dir / "evaluation.json").write_text(json.dumps(report, indent=1))
+    return _write(args.out, OUTPUT_NAMES, table(report), csv_text(report), report, preview)
+
+
+def _check_rows(args) -> None:
+    """Something to evaluate, and one ``--name`` per ``--checkpoint`` when names are given."""
+    from vfa.errors import InputError
+
+    if not args.checkpoint and not args.still:
+        raise InputError("nothing to evaluate: give --checkpoint (repeatable) and/or --still")
+    if args.name and len(args.name) != len(args.checkpoint):
+        raise InputError(f"{len(args.name)} --name for {len(args.checkpoint)} --checkpoint")
+
+
+def _still_size(args, models: dict) -> int:
+    """Frame size of the rows ``--still`` adds: ``--size``, else the first checkpoint's, else 128."""
+    first = next(iter(models.values()), None)
+    return args.size or (first.config.size if first is not None else 128)
+
+
+def _write(out, names: tuple, text: str, csv: str, report: dict, preview: dict) -> int:
+    """The table as ``names`` (.md, .csv, .json, .png in that order) into ``out``, as one unit;
+    prints the table and where it went."""
+    import json
+
+    from vfa.outputs import OutputSet
+
+    md, csv_name, js, png = names
+    with OutputSet(out, names) as o:
+        (o.dir / md).write_text(text + "\n")
+        (o.dir / csv_name).write_text(csv)
+        (o.dir / js).write_text(json.dumps(report, indent=1))
         if preview:
             from PIL import Image
 
             from vfa.evaluation.reconstruction import preview_image
 
-            Image.fromarray(preview_image(preview)).save(o.dir / "evaluation.png")
+            Image.fromarray(preview_image(preview)).save(o.dir / png)
         o.commit()
     print(text)
-    print(f"\nwritten: {', '.join(str(Path(args.out) / n) for n in OUTPUT_NAMES)}")
+    print(f"\nwritten: {', '.join(str(Path(out) / n) for n in names)}")
     return 0
 
 
@@ -176,18 +196,12 @@ def _names(args) -> list[str]:
 
 def run_cross(args: argparse.Namespace) -> int:
     """``vfa evaluate --cross``: the cross-identity table (module docstring)."""
-    import json
-
     from vfa.errors import InputError
     from vfa.evaluation.cross_identity import (CrossOptions, DrivingCopy, StillModel, clip_identity,
                                                csv_text, evaluate_cross, make_pairs, table)
-    from vfa.evaluation.reconstruction import find_eval_clips, preview_image
-    from vfa.outputs import OutputSet
+    from vfa.evaluation.reconstruction import find_eval_clips
 
-    if not args.checkpoint and not args.still:
-        raise InputError("nothing to evaluate: give --checkpoint (repeatable) and/or --still")
-    if args.name and len(args.name) != len(args.checkpoint):
-        raise InputError(f"{len(args.name)} --name for {len(args.checkpoint)} --checkpoint")
+    _check_rows(args)
     # bad data and a single identity: the error before loading anything
     clips, _ = find_eval_clips(args.data, args.split, args.depth_scale_m)
     make_pairs([clip_identity(c) for c in clips], args.pairs_per_source, args.seed, args.max_clips,
@@ -204,8 +218,7 @@ def run_cross(args: argparse.Namespace) -> int:
             if extra in models:
                 raise InputError("--still adds rows named 'still' and 'driving copy'; give the "
                                  "checkpoint another --name")
-        first = next(iter(models.values()), None)
-        size = args.size or (first.config.size if first is not None else 128)
+        size = _still_size(args, models)
         models["still"] = StillModel(size)
         models["driving copy"] = DrivingCopy(size)
     opts = CrossOptions(split=args.split, pairs_per_source=args.pairs_per_source, seed=args.seed,
@@ -217,16 +230,4 @@ def run_cross(args: argparse.Namespace) -> int:
     report = evaluate_cross(models, args.data, opts, video_fid=fid, progress=not args.no_progress,
                             preview=preview)
     report["checkpoints"] = dict(zip(names, map(str, args.checkpoint)))
-    text = table(report)
-    with OutputSet(args.out, CROSS_OUTPUT_NAMES) as o:
-        (o.dir / "cross_identity.md").write_text(text + "\n")
-        (o.dir / "cross_identity.csv").write_text(csv_text(report))
-        (o.dir / "cross_identity.json").write_text(json.dumps(report, indent=1))
-        if preview:
-            from PIL import Image
-
-            Image.fromarray(preview_image(preview)).save(o.dir / "cross_identity.png")
-        o.commit()
-    print(text)
-    print(f"\nwritten: {', '.join(str(Path(args.out) / n) for n in CROSS_OUTPUT_NAMES)}")
-    return 0
+    return _write(args.out, CROSS_OUTPUT_NAMES, table(report), csv_text(report), report, preview)

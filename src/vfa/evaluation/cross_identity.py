@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from vfa.errors import InputError
-from vfa.evaluation.reconstruction import StillModel, find_eval_clips, not_measured_lines
+from vfa.evaluation.reconstruction import StillModel, find_eval_clips, not_measured_lines, prepare_models
 
 __all__ = ["CrossOptions", "DrivingCopy", "StillModel", "clip_identity", "make_pairs", "evaluate_cross",
            "table", "csv_text", "COLUMNS", "MIN_VIDEO_FRAMES"]
@@ -165,7 +165,7 @@ def evaluate_cross(models: dict, data, opts: CrossOptions = CrossOptions(), vide
     from vfa.evaluation import metrics as M
     from vfa.evaluation.metrics import FeatureMoments
     from vfa.evaluation.motion_transfer import face_features, track_agreement
-    from vfa.evaluation.reconstruction import _preprocessor
+    from vfa.evaluation.reconstruction import source_and_preprocessor
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if opts.frame_step < 1 or opts.batch_size < 1 or opts.video_frames < 1:
@@ -179,15 +179,7 @@ def evaluate_cross(models: dict, data, opts: CrossOptions = CrossOptions(), vide
     faces = M.DlibFaces(landmarks="dlib") if opts.faces else None
     if video_fid is not None:
         video_fid = video_fid.to(device)
-    sizes: dict[int, list[str]] = {}
-    for name, model in models.items():
-        size = getattr(getattr(model, "config", None), "size", None)
-        if not isinstance(size, int):
-            raise ValueError(f"model {name!r} has no config.size")
-        sizes.setdefault(size, []).append(name)
-        model.to(device).eval()
-    dtypes = {name: next((p.dtype for p in m.parameters() if p.is_floating_point()), torch.float32)
-              for name, m in models.items()}
+    sizes, dtypes = prepare_models(models, device)
     dim = video_fid.feature_dim if video_fid is not None else None
     rows = {name: _Row(dim) for name in models}
 
@@ -209,7 +201,7 @@ def evaluate_cross(models: dict, data, opts: CrossOptions = CrossOptions(), vide
                     return cache.get(k)
                 clip = clips[k]
                 try:
-                    prep, c0, d0 = _preprocessor(clip, size)
+                    prep, c0, d0 = source_and_preprocessor(clip, size)
                     idx = driving_indices(clip.n_frames)
                     frames = read_clip_frames(clip, idx)
                 except (InputError, ValueError, OSError) as err:

@@ -103,13 +103,29 @@ def find_eval_clips(data, split: str, depth_scale_m: float | None = None):
     return good, bad
 
 
-def _preprocessor(clip, size: int):
+def source_and_preprocessor(clip, size: int):
     """``(preprocessor, color, depth)``: the clip's preprocessing as training and ``vfa animate``
     do it (:func:`vfa.data.datasets.clip_preprocessor`) and its frame 0, the source."""
     from vfa.data.datasets import clip_preprocessor, read_clip_frames
 
     (color, depth), = read_clip_frames(clip, [0])
     return clip_preprocessor(clip, size, first=(color, depth)), color, depth
+
+
+def prepare_models(models: dict, device) -> tuple[dict, dict]:
+    """Move every model to ``device`` in eval mode; returns ``({size: [names]}, {name: dtype})``:
+    the models grouped by their ``config.size`` (frames are prepared once per size) and the dtype
+    of each one's saved weights (a model is fed that). A model without ``config.size`` is refused."""
+    sizes: dict[int, list[str]] = {}
+    for name, model in models.items():
+        size = getattr(getattr(model, "config", None), "size", None)
+        if not isinstance(size, int):
+            raise ValueError(f"model {name!r} has no config.size")
+        sizes.setdefault(size, []).append(name)
+        model.to(device).eval()
+    dtypes = {name: next((p.dtype for p in m.parameters() if p.is_floating_point()), torch.float32)
+              for name, m in models.items()}
+    return sizes, dtypes
 
 
 def _clip_flows(clip, size: int):
@@ -190,17 +206,8 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
         lpips = lpips.to(device)
     if fid is not None:
         fid = fid.to(device)
-    sizes: dict[int, list[str]] = {}
-    for name, model in models.items():
-        size = getattr(getattr(model, "config", None), "size", None)
-        if not isinstance(size, int):
-            raise ValueError(f"model {name!r} has no config.size")
-        sizes.setdefault(size, []).append(name)
-        model.to(device).eval()
+    sizes, dtypes = prepare_models(models, device)
     scores = {name: _Scores(2048 if fid is not None else None) for name in models}
-    # a model keeps the dtype of its saved weights: feed it that
-    dtypes = {name: next((p.dtype for p in m.parameters() if p.is_floating_point()), torch.float32)
-              for name, m in models.items()}
     real_fid = {size: FeatureMoments(2048) for size in sizes} if fid is not None else {}
 
     def driving_indices(n: int) -> list[int]:
@@ -216,7 +223,7 @@ def evaluate_models(models: dict, data, opts: EvalOptions = EvalOptions(), lpips
             for clip in clips:
                 idx = driving_indices(clip.n_frames)
                 try:
-                    prep, c0, d0 = _preprocessor(clip, size)
+                    prep, c0, d0 = source_and_preprocessor(clip, size)
                 except (InputError, ValueError, OSError) as err:
                     why = str(getattr(err, "problem", err))
                     bad_clips.append(([str(f) for f in clip.files], why))
