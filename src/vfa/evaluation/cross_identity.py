@@ -46,7 +46,8 @@ import numpy as np
 import torch
 
 from vfa.errors import InputError
-from vfa.evaluation.reconstruction import StillModel, find_eval_clips, not_measured_lines, prepare_models
+from vfa.evaluation.reconstruction import (StillModel, find_eval_clips, not_measured_lines, prepare_models,
+                                          rows_csv)
 
 __all__ = ["CrossOptions", "DrivingCopy", "StillModel", "clip_identity", "make_pairs", "evaluate_cross",
            "table", "csv_text", "COLUMNS", "MIN_VIDEO_FRAMES"]
@@ -361,16 +362,7 @@ def table(report: dict) -> str:
 
 def csv_text(report: dict) -> str:
     """One CSV row per model: the table's columns and the counts (empty = not measured)."""
-    import csv
-    import io
-
     cols = ("model",) + COLUMNS + ("pairs", "frames", "face_frames", "no_face_source", "no_face_driving",
                                    "no_face_output", "video_fid_videos", "video_fid_real_videos",
                                    "short_videos")
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(cols)
-    for r in report["rows"]:
-        w.writerow(["" if r[c] is None else (f"{r[c]:.6g}" if isinstance(r[c], float) else r[c])
-                    for c in cols])
-    return buf.getvalue()
+    return rows_csv(report["rows"], cols)

@@ -400,15 +400,20 @@ def table(report: dict) -> str:
 
 def csv_text(report: dict) -> str:
     """One CSV row per model: the table's columns and the frame counts (empty = not measured)."""
+    cols = ("model",) + PAPER_COLUMNS + EXTRA_COLUMNS + (
+        "frames", "depth_frames", "face_frames", "no_face_driving", "no_face_reconstruction")
+    return rows_csv(report["rows"], cols)
+
+
+def rows_csv(rows: list[dict], cols: tuple) -> str:
+    """``rows`` as CSV with the header ``cols``: floats to 6 significant digits, None empty."""
     import csv
     import io
 
-    cols = ("model",) + PAPER_COLUMNS + EXTRA_COLUMNS + (
-        "frames", "depth_frames", "face_frames", "no_face_driving", "no_face_reconstruction")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
-    for r in report["rows"]:
+    for r in rows:
         w.writerow(["" if r[c] is None else (f"{r[c]:.6g}" if isinstance(r[c], float) else r[c])
                     for c in cols])
     return buf.getvalue()
