@@ -52,6 +52,25 @@ def test_backproject_and_normals_against_a_pixel_loop():
                 assert np.allclose(N[v, u], n)
 
 
+def test_compiled_per_pixel_normal_equals_the_whole_frame_normals():
+    """The compiled ICP computes normals only at the pixels it pairs: the same as depth_normals."""
+    from vfa.geometry._kernels import _depth_normal
+    from vfa.geometry.icp import backproject, depth_normals
+
+    rng = np.random.default_rng(1)
+    d = rng.uniform(0.4, 0.6, size=(12, 15))
+    d[rng.random(d.shape) < 0.15] = 0.0  # holes
+    K = np.array([[200.0, 0, 7.3], [0, 190.0, 5.6], [0, 0, 1]])
+    N, ok = depth_normals(backproject(d, K), d > 0)
+    out = np.zeros(3)
+    assert 0 < ok.sum() < ok.size
+    for v in range(12):
+        for u in range(15):
+            assert _depth_normal(d, K, v, u, out) == ok[v, u]
+            if ok[v, u]:
+                assert np.allclose(out, N[v, u], atol=1e-14)
+
+
 def test_normals_of_a_plane_are_the_plane_normal():
     from vfa.geometry.icp import backproject, depth_normals
 

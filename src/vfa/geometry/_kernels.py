@@ -617,16 +617,46 @@ def tukey_irls(P, Q, wi, R, t, min_scale, iters):
 
 
 @numba.njit(cache=True, nogil=True)
-def icp_point_to_plane(P, X, Nrm, has_n, d, K, R, t, iters, max_dist, min_scale, min_points, tol):
+def _depth_normal(d, K, vi, ui, out):
+    """The normal of :func:`vfa.geometry.icp.depth_normals` at one pixel ``(vi, ui)`` of depth
+    ``d (H,W)``, from its four neighbours back-projected through ``K``; written to ``out (3,)``.
+    Returns False where that function has none (border, a hole among the five, a zero cross)."""
+    H, W = d.shape
+    if vi < 1 or ui < 1 or vi > H - 2 or ui > W - 2:
+        return False
+    dc, dl, dr, du_, dd = d[vi, ui], d[vi, ui - 1], d[vi, ui + 1], d[vi - 1, ui], d[vi + 1, ui]
+    if not (dc > 0 and dl > 0 and dr > 0 and du_ > 0 and dd > 0):
+        return False
+    # back-projection as backproject(): ((u - cx) d / fx, (v - cy) d / fy, d)
+    a0 = (ui + 1 - K[0, 2]) * dr / K[0, 0] - (ui - 1 - K[0, 2]) * dl / K[0, 0]
+    a1 = (vi - K[1, 2]) * dr / K[1, 1] - (vi - K[1, 2]) * dl / K[1, 1]
+    a2 = dr - dl
+    b0 = (ui - K[0, 2]) * dd / K[0, 0] - (ui - K[0, 2]) * du_ / K[0, 0]
+    b1 = (vi + 1 - K[1, 2]) * dd / K[1, 1] - (vi - 1 - K[1, 2]) * du_ / K[1, 1]
+    b2 = dd - du_
+    n0, n1, n2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    norm = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if not norm > 0:
+        return False
+    out[0], out[1], out[2] = n0 / norm, n1 / norm, n2 / norm
+    if out[2] > 0:
+        out[0], out[1], out[2] = -out[0], -out[1], -out[2]
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def icp_point_to_plane(P, d, K, R, t, iters, max_dist, min_scale, min_points, tol):
     """The iterations of :func:`vfa.geometry.icp.icp_point_to_plane` (same arithmetic, one pass per
-    iteration): ``P (N,3)``, the frame's point map ``X (H,W,3)``, normals ``Nrm (H,W,3)`` where
-    ``has_n (H,W)``, depth ``d (H,W)``, ``K (3,3)``, start ``R (3,3), t (3,)`` (updated in place).
-    Returns ``n_used`` (-1: fewer than ``min_points`` pairs)."""
+    iteration): ``P (N,3)``, depth ``d (H,W)``, ``K (3,3)``, start ``R (3,3), t (3,)`` (updated in
+    place). The normals of :func:`vfa.geometry.icp.depth_normals` are computed at the paired pixels
+    only (a few hundred, not the whole frame). Returns ``n_used`` (-1: fewer than ``min_points``
+    pairs)."""
     H, W = d.shape
     n = P.shape[0]
     r = np.empty(n)
     Y = np.empty((n, 3))
     nv = np.empty((n, 3))
+    nrm = np.empty(3)
     ok = np.zeros(n, dtype=np.bool_)
     n_used = 0
     for _ in range(iters):
@@ -648,19 +678,18 @@ def icp_point_to_plane(P, X, Nrm, has_n, d, K, R, t, iters, max_dist, min_scale,
             if not (a00 > 0 and a01 > 0 and a10 > 0 and a11 > 0):
                 continue
             ui, vi = int(np.rint(u)), int(np.rint(v))
-            if not has_n[vi, ui]:
+            if not _depth_normal(d, K, vi, ui, nrm):
                 continue
             z = (1 - fv) * ((1 - fu) * a00 + fu * a01) + fv * ((1 - fu) * a10 + fu * a11)
             q0 = (u - K[0, 2]) * z / K[0, 0]
             q1 = (v - K[1, 2]) * z / K[1, 1]
-            res = ((Y[i, 0] - q0) * Nrm[vi, ui, 0] + (Y[i, 1] - q1) * Nrm[vi, ui, 1]
-                   + (Y[i, 2] - z) * Nrm[vi, ui, 2])
+            res = (Y[i, 0] - q0) * nrm[0] + (Y[i, 1] - q1) * nrm[1] + (Y[i, 2] - z) * nrm[2]
             if abs(res) >= max_dist:
                 continue
             ok[i] = True
             r[i] = res
             for a in range(3):
-                nv[i, a] = Nrm[vi, ui, a]
+                nv[i, a] = nrm[a]
             m += 1
         if m < min_points:
             return -1

@@ -87,8 +87,9 @@ def icp_point_to_plane(P: np.ndarray, depth_m: np.ndarray, K: np.ndarray, R: np.
 
     Returns ``(R, t, n_used)`` (``n_used``: pairs with a positive weight at the last step), or None
     when fewer than ``min_points`` pairs remain. The iterations run compiled
-    (:func:`vfa.geometry._kernels.icp_point_to_plane`); :func:`icp_point_to_plane_reference` is
-    the same algorithm in numpy.
+    (:func:`vfa.geometry._kernels.icp_point_to_plane`, which computes the normals at the paired
+    pixels only, so a frame costs the same at any resolution); :func:`icp_point_to_plane_reference`
+    is the same algorithm in numpy.
     """
     from vfa.geometry._kernels import icp_point_to_plane as kernel
 
@@ -97,10 +98,8 @@ def icp_point_to_plane(P: np.ndarray, depth_m: np.ndarray, K: np.ndarray, R: np.
     t = np.array(t, dtype=np.float64).reshape(3)
     K = np.ascontiguousarray(K, dtype=np.float64)
     d = np.ascontiguousarray(depth_m, dtype=np.float64)
-    X = backproject(d, K)
-    N, has_n = depth_normals(X, d > 0)
-    n_used = kernel(P, X, np.ascontiguousarray(N), np.ascontiguousarray(has_n), d, K, R, t, int(iters),
-                    float(max_dist), float(min_scale), int(min_points), float(tol))
+    n_used = kernel(P, d, K, R, t, int(iters), float(max_dist), float(min_scale), int(min_points),
+                    float(tol))
     return None if n_used < 0 else (R, t, int(n_used))
 
 
