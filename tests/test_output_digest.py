@@ -9,8 +9,10 @@ A change that is *meant* to change the outputs (a new filter, another default) r
 
     VFA_UPDATE_DIGESTS=1 python -m pytest -q tests/test_output_digest.py
 
-and says so in its commit. Digests are of this machine's arithmetic: another CPU or BLAS may differ
-in the last bit, so the file records the torch version and the test skips elsewhere.
+and says so in its commit. Digests are of one machine's arithmetic: another CPU or BLAS may differ
+in the last bit (a new build machine did: the same commit's demo positions differed), so the file
+records the torch and numpy versions and the CPU (model and vector extensions) and the test skips
+with that reason elsewhere.
 """
 
 from __future__ import annotations
@@ -28,6 +30,26 @@ DIGESTS = Path(__file__).parent / "data" / "output_digests.json"
 UPDATE = os.environ.get("VFA_UPDATE_DIGESTS") == "1"
 # summary fields that measure time or name this machine's paths
 _VOLATILE = {"seconds", "frames_per_second", "timings_s", "avatar", "driving", "checkpoint", "options"}
+
+
+def _machine() -> dict:
+    """What the last bit of the outputs depends on besides the code: library versions, the CPU."""
+    import platform
+
+    cpu, flags = platform.processor(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                cpu = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    vector = sorted(f for f in flags if f.startswith(("avx", "amx", "fma", "sse4")))
+    return {"torch": torch.__version__, "numpy": np.__version__, "cpu": cpu, "cpu_vector": vector,
+            "machine": platform.machine()}
 
 
 def _sha(data: bytes) -> str:
@@ -93,16 +115,23 @@ def test_outputs_bit_for_bit(cases, name, tmp_path):
     animate(avatar, driving, tmp_path / name, opts, progress=False)
     got = output_digest(tmp_path / name)
     stored = json.loads(DIGESTS.read_text()) if DIGESTS.exists() else {}
+    here = _machine()
     if UPDATE:
+        if stored.get("machine") != here:
+            stored["cases"] = {}  # digests of another machine are not kept beside this one's
         stored.setdefault("cases", {})[name] = got
-        stored["torch"] = torch.__version__
+        stored["machine"] = here
+        stored.pop("torch", None)
         DIGESTS.parent.mkdir(exist_ok=True)
         DIGESTS.write_text(json.dumps(stored, indent=1, sort_keys=True) + "\n")
         return
     if name not in stored.get("cases", {}):
         pytest.fail(f"no stored digest for {name!r}: make them with VFA_UPDATE_DIGESTS=1")
-    if stored.get("torch") != torch.__version__:
-        pytest.skip(f"digests were made with torch {stored.get('torch')}, this is {torch.__version__}")
+    made = stored.get("machine", {})
+    other = {k: (made.get(k), v) for k, v in here.items() if made.get(k) != v}
+    if other:
+        pytest.skip("digests were made on another machine (" + "; ".join(
+            f"{k}: {a} there, {b} here" for k, (a, b) in other.items()) + ")")
     want = stored["cases"][name]
     differ = sorted(k for k in set(want) | set(got) if want.get(k) != got.get(k))
     assert not differ, f"{name}: outputs changed: {differ}"

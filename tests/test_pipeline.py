@@ -28,8 +28,28 @@ def world(tmp_path_factory):
     return {"root": root, "clip": clip, "avatar": avatar, "ckpt": ckpt}
 
 
-def _vfa(*args):
-    return subprocess.run([sys.executable, "-m", "vfa.cli", *map(str, args)], capture_output=True, text=True)
+def _vfa(*args, own_process=False):
+    """``vfa ARGS`` -> (returncode, stdout, stderr): through the CLI's ``main`` in this process (a
+    new process costs seconds of imports and model loading per call), or ``own_process=True`` as
+    the installed program (the demo test: the real entry point stays covered)."""
+    import contextlib
+    import io
+    import types
+
+    args = [str(a) for a in args]
+    if own_process:
+        return subprocess.run([sys.executable, "-m", "vfa.cli", *args], capture_output=True, text=True)
+    from vfa.cli import main
+
+    out, err, threads = io.StringIO(), io.StringIO(), torch.get_num_threads()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(args)
+        except SystemExit as e:  # argparse's usage errors
+            rc = e.code if isinstance(e.code, int) else 1
+        finally:
+            torch.set_num_threads(threads)  # --threads must not leak into the next test
+    return types.SimpleNamespace(returncode=rc, stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def test_animate_writes_every_output_in_user_order(world, tmp_path):
@@ -284,7 +304,7 @@ def test_demo_runs_on_the_bundled_data_and_checkpoint(tmp_path):
 
     assert bundled_checkpoint() is not None, "the package ships its default checkpoint"
     out = tmp_path / "demo"
-    proc = _vfa("demo", "--out", out, "--max-frames", "6", "--no-preview", "--threads", "1")
+    proc = _vfa("demo", "--out", out, "--max-frames", "6", "--no-preview", "--threads", "1", own_process=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 6 and summary["frames_network"] == 6
