@@ -70,6 +70,7 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
     extra = dict(animate_options or {})
     report["retarget_options"] = retarget_options or {}
     if retarget_options:  # MeshRetargeter keyword arguments for every rig this run builds
+        import vfa.avatar
         import vfa.retarget.retarget as rr
 
         base = rr.MeshRetargeter
@@ -78,7 +79,9 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
             def __init__(self, *a, **kw):
                 super().__init__(*a, **{**kw, **retarget_options})
 
-        rr.MeshRetargeter = Patched
+        # vfa.avatar builds the rigs with the name it imported: patch it there too (patching only
+        # the defining module left every --rt run of this benchmark with the default rig)
+        rr.MeshRetargeter = vfa.avatar.MeshRetargeter = Patched
     with tempfile.TemporaryDirectory(prefix="vfa-surface-") as tmp:
         obj = Path(tmp) / "avatar.obj"
         av.export(obj)
