@@ -192,8 +192,9 @@ def test_two_process_torchrun_gloo_matches_one_process(tmp_path, layout_data):
     a, b = _weights(run / "model.safetensors"), _weights(run1 / "model.safetensors")
     diffs = torch.cat([(a[k] - b[k]).abs().flatten() for k in a])
     # equal up to float rounding; Adam divides by sqrt(v), so a weight whose gradient is ~0 can
-    # take a rounding-sized gradient to a step of up to lr: bound the mean tightly, the max by lr
-    assert diffs.mean() < 1e-6 and diffs.max() < 1e-3, (diffs.mean(), diffs.max())
+    # take a rounding-sized gradient to a step of up to lr at every step: bound the mean tightly,
+    # the max by steps x lr (a bound of one lr failed on a loaded machine: 0.0019 after 3 steps)
+    assert diffs.mean() < 1e-6 and diffs.max() < 3 * 1e-3, (diffs.mean(), diffs.max())
 
 
 def test_stage_two_distils_only_the_dense_flow(tmp_path):
@@ -268,8 +269,9 @@ def test_gradient_accumulation_matches_a_larger_batch(tmp_path, layout_data):
     wa, wb = _weights(a["run_dir"] / "model.safetensors"), _weights(b["run_dir"] / "model.safetensors")
     diffs = torch.cat([(wa[k] - wb[k]).abs().flatten() for k in wa])
     # equal up to float rounding; Adam divides by sqrt(v), so a weight whose gradient is ~0 can
-    # take a rounding-sized gradient to a step of up to lr: bound the mean tightly, the max by lr
-    assert diffs.mean() < 1e-6 and diffs.max() < 1e-3, (diffs.mean(), diffs.max())
+    # take a rounding-sized gradient to a step of up to lr at every step: bound the mean tightly,
+    # the max by steps x lr (a bound of one lr failed on a loaded machine: 0.0019 after 3 steps)
+    assert diffs.mean() < 1e-6 and diffs.max() < 3 * 1e-3, (diffs.mean(), diffs.max())
     # one sample per step instead of two is visibly different: the check has teeth
     c = Trainer(tiny_cfg(batch_size=1, grad_accum=1, **common), out_dir=tmp_path / "c").run()
     wc = _weights(c["run_dir"] / "model.safetensors")
