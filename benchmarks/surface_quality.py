@@ -69,31 +69,18 @@ def run(frames: int, kind: str, methods, checkpoint, out: Path, seed: int = 11, 
               "animate_options": animate_options or {}, "methods": {}}
     extra = dict(animate_options or {})
     report["retarget_options"] = retarget_options or {}
-    if retarget_options:  # MeshRetargeter keyword arguments for every rig this run builds
-        import vfa.avatar
-        import vfa.retarget.retarget as rr
-
-        base = rr.MeshRetargeter
-
-        class Patched(base):
-            def __init__(self, *a, **kw):
-                super().__init__(*a, **{**kw, **retarget_options})
-
-        # vfa.avatar builds the rigs with the name it imported: patch it there too (patching only
-        # the defining module left every --rt run of this benchmark with the default rig)
-        rr.MeshRetargeter = vfa.avatar.MeshRetargeter = Patched
     with tempfile.TemporaryDirectory(prefix="vfa-surface-") as tmp:
         obj = Path(tmp) / "avatar.obj"
         av.export(obj)
         for method in methods:
             t = time.perf_counter()
             if method == "oracle":
-                setup = setup_avatar(obj, size, AnimateOptions(**{k: v for k, v in extra.items()
-                                                                  if k in ("weights",)}))
+                setup = setup_avatar(obj, size, AnimateOptions(rig=retarget_options, **{
+                    k: v for k, v in extra.items() if k in ("weights",)}))
                 P = oracle_through_setup(setup, gt)
             else:
                 opts = AnimateOptions(checkpoint=str(checkpoint), motion="vfa" if method == "network" else "landmarks",
-                                      preview=False,
+                                      preview=False, rig=retarget_options,
                                       **{k: v for k, v in extra.items() if k in AnimateOptions.__dataclass_fields__})
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")

@@ -10,16 +10,33 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import numpy as np
 
 
-def _frames(path: str) -> list[np.ndarray]:
+def _frame_count(path: str) -> int:
+    """Frames in the video: the container's count, or a decoding pass where it has none."""
     import av
 
     with av.open(path) as c:
-        return [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+        n = c.streams.video[0].frames
+        return n if n > 0 else sum(1 for _ in c.decode(video=0))
+
+
+def _frames(path: str, want: list[int]) -> list[np.ndarray]:
+    """Frames ``want`` (indices, in that order; those past the end left out), decoding once and
+    keeping only those (a 1000-frame preview is most of a gigabyte as arrays)."""
+    import av
+
+    keep = set(want)
+    got = {}
+    with av.open(path) as c:
+        for i, f in enumerate(c.decode(video=0)):
+            if i in keep:
+                got[i] = f.to_ndarray(format="rgb24")
+    return [got[i] for i in want if i in got]
 
 
 def main() -> None:
@@ -33,23 +50,23 @@ def main() -> None:
     if len(args.videos) < 2:
         ap.error("give at least one video and the output picture")
     *videos, out = args.videos
+    if args.at is not None and any(not 0 <= a <= 1 for a in args.at):
+        sys.exit(f"--at: fractions must lie in [0, 1], got {args.at}")
     from PIL import Image
 
     rows = []
     for path in videos:
         try:
-            frames = _frames(path)
+            n = _frame_count(path)
+            if args.at is not None:
+                want = [round(a * (n - 1)) for a in args.at]
+            else:
+                want = args.frames or [0, 15, 30, 45]
+            got = _frames(path, want)
         except Exception as e:  # noqa: BLE001 - one line for the user, whatever PyAV raised
             sys.exit(f"{path}: cannot read the video ({e})")
-        if args.at is not None:
-            if any(not 0 <= a <= 1 for a in args.at):
-                sys.exit(f"--at: fractions must lie in [0, 1], got {args.at}")
-            want = [round(a * (len(frames) - 1)) for a in args.at]
-        else:
-            want = args.frames or [0, 15, 30, 45]
-        got = [frames[i] for i in want if 0 <= i < len(frames)]
         if not got:
-            sys.exit(f"{path}: none of frames {want} exist ({len(frames)} frames)")
+            sys.exit(f"{path}: none of frames {want} exist ({n} frames)")
         rows += got
     if len({r.shape for r in rows}) > 1:
         sys.exit("the videos' frames differ in size: " + ", ".join(sorted({str(r.shape[:2]) for r in rows})))
@@ -57,8 +74,6 @@ def main() -> None:
     img = img.resize((int(img.width * args.scale), int(img.height * args.scale)), Image.LANCZOS)
     tmp = out + ".tmp.png"
     img.save(tmp)
-    import os
-
     os.replace(tmp, out)
     print(f"wrote {out} ({len(rows)} frames)")
 

@@ -46,7 +46,7 @@ def setup_avatar(mesh_path, net_size: int, opts) -> AvatarSetup:
     """Load, frame, render and rig the avatar at ``mesh_path`` for a network of ``net_size`` px.
 
     ``opts``: a :class:`vfa.pipeline.AnimateOptions` (``up``, ``front``, ``units``, ``yaw_deg``,
-    ``pitch_deg``, ``controllers``, ``weights``, ``motion``)."""
+    ``pitch_deg``, ``controllers``, ``weights``, ``motion``, ``rig``)."""
     from vfa.geometry.camera import frame_mesh
     from vfa.geometry.mesh import load_mesh
     from vfa.geometry.render import Renderer
@@ -66,8 +66,9 @@ def setup_avatar(mesh_path, net_size: int, opts) -> AvatarSetup:
     depth_norm = DepthNorm.from_reference(src.depth)
     t1 = time.perf_counter()
     controllers = _file_controllers(opts.controllers, file_mesh, frame)
+    rig = {**(NETWORK_FILTERS if opts.motion == "vfa" else {}), **(opts.rig or {})}
     retargeter = MeshRetargeter(mesh, camera, controllers=controllers, weights=opts.weights,
-                                depth_norm=depth_norm, **(NETWORK_FILTERS if opts.motion == "vfa" else {}))
+                                depth_norm=depth_norm, **rig)
     t2 = time.perf_counter()
     return AvatarSetup(mesh, camera, net_camera, src.color, src.depth, depth_norm, retargeter,
                        {"load_render_s": t1 - t0, "rig_s": t2 - t1}, frame, file_mesh)

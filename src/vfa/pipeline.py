@@ -54,6 +54,7 @@ class AnimateOptions:
     threads: int | None = None  # torch CPU threads for this run (None: torch's default)
     crop_face: bool | None = None  # None: off for dataset-layout clips (already crops), else on
     crop_scale: float | None = None  # crop side / face landmark box (None: preprocess.CROP_SCALE, as training)
+    rig: dict | None = None  # MeshRetargeter keywords over the defaults (benchmarks' ablations; no CLI flag)
 
 
 def bundled_checkpoint() -> Path | None:
