@@ -439,21 +439,13 @@ def strip_edges(V, F, nb, far, P2, U, strips):
 
 # ---------------------------------------------------------------------- per-frame blend
 @numba.njit(cache=True, nogil=True, inline="always")
-def _finish_row(out, v, rest, x, y, z, den, fallback, R, tr):
-    """Write ``R (rest[v] + (x, y, z) / den) + tr`` (or with ``fallback`` when ``den <= 1e-6``);
-    True for a fallback row."""
-    bad = not den > 1e-6
-    if bad:
-        x = rest[v, 0] + fallback[0]
-        y = rest[v, 1] + fallback[1]
-        z = rest[v, 2] + fallback[2]
-    else:
-        x = rest[v, 0] + x / den
-        y = rest[v, 1] + y / den
-        z = rest[v, 2] + z / den
-    for i in range(3):
-        out[v, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + tr[i]
-    return bad
+def _blended(x, y, z, den, rx, ry, rz, fx, fy, fz):
+    """The blended position ``rest + (x, y, z) / den`` of one row, or ``rest + fallback`` when
+    ``den <= 1e-6``, and whether it fell back. Scalars only: an inlined helper that takes arrays
+    pays their reference counting on every row (10x the blend's cost at 100k vertices)."""
+    if not den > 1e-6:
+        return rx + fx, ry + fy, rz + fz, True
+    return rx + x / den, ry + y / den, rz + z / den, False
 
 
 @numba.njit(cache=True, nogil=True)
@@ -464,6 +456,7 @@ def blend_translations(index, weight, rest, tm, fallback, R, tr, out):
     controller). Float64 throughout. Returns the number of fallback rows."""
     n_bad = 0
     V, n = index.shape
+    f0, f1, f2 = fallback[0], fallback[1], fallback[2]
     for v in range(V):
         den = 0.0
         x = 0.0
@@ -476,7 +469,10 @@ def blend_translations(index, weight, rest, tm, fallback, R, tr, out):
             y += w * tm[c, 1]
             z += w * tm[c, 2]
             den += w * tm[c, 3]
-        n_bad += _finish_row(out, v, rest, x, y, z, den, fallback, R, tr)
+        px, py, pz, bad = _blended(x, y, z, den, rest[v, 0], rest[v, 1], rest[v, 2], f0, f1, f2)
+        n_bad += bad
+        for i in range(3):
+            out[v, i] = R[i, 0] * px + R[i, 1] * py + R[i, 2] * pz + tr[i]
     return n_bad
 
 
@@ -485,6 +481,7 @@ def blend_translations_csr(indptr, indices, data, rest, tm, fallback, R, tr, out
     """:func:`blend_translations` over the CSR rows ``(indptr, indices, data)`` (rows of very
     different lengths: smoothed weights)."""
     n_bad = 0
+    f0, f1, f2 = fallback[0], fallback[1], fallback[2]
     for v in range(len(rest)):
         den = 0.0
         x = 0.0
@@ -497,7 +494,10 @@ def blend_translations_csr(indptr, indices, data, rest, tm, fallback, R, tr, out
             y += w * tm[c, 1]
             z += w * tm[c, 2]
             den += w * tm[c, 3]
-        n_bad += _finish_row(out, v, rest, x, y, z, den, fallback, R, tr)
+        px, py, pz, bad = _blended(x, y, z, den, rest[v, 0], rest[v, 1], rest[v, 2], f0, f1, f2)
+        n_bad += bad
+        for i in range(3):
+            out[v, i] = R[i, 0] * px + R[i, 1] * py + R[i, 2] * pz + tr[i]
     return n_bad
 
 
