@@ -161,6 +161,8 @@ def _plot(report: dict, path: Path) -> None:
 
 
 def main() -> None:
+    from vfa.commands._args import key_value
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--kind", default="remeshed")
@@ -169,24 +171,14 @@ def main() -> None:
     ap.add_argument("--out", default="runs/surface_quality")
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--window", type=int, default=50)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+    ap.add_argument("--set", action="append", default=[], type=key_value, metavar="KEY=VALUE",
                     help="an AnimateOptions field for the animate runs (e.g. head=network)")
     ap.add_argument("--save-positions", action="store_true", help="also write positions_<method>.npy (T, V, 3)")
-    ap.add_argument("--rt", action="append", default=[], metavar="KEY=VALUE",
+    ap.add_argument("--rt", action="append", default=[], type=key_value, metavar="KEY=VALUE",
                     help="a MeshRetargeter keyword (JSON value) for every rig, e.g. smooth_vertices=[0.6,5]")
     a = ap.parse_args()
 
-    def parse(items):
-        out = {}
-        for kv in items:
-            k, v = kv.split("=", 1)
-            try:
-                out[k] = json.loads(v)
-            except json.JSONDecodeError:
-                out[k] = v
-        return out
-
-    run(a.frames, a.kind, a.methods, a.checkpoint, Path(a.out), a.seed, a.window, parse(a.set), parse(a.rt),
+    run(a.frames, a.kind, a.methods, a.checkpoint, Path(a.out), a.seed, a.window, dict(a.set), dict(a.rt),
         a.save_positions)
     print(f"wrote {a.out}/report.json, {a.out}/curves.png")
 

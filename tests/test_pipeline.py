@@ -55,6 +55,7 @@ def _vfa(*args, own_process=False):
 def test_animate_writes_every_output_in_user_order(world, tmp_path):
     from vfa.export.pointcache import read_pc2
     from vfa.geometry.mesh import load_mesh
+    from vfa.pipeline import AnimateOptions
 
     out = tmp_path / "anim"
     proc = _vfa("animate", "--avatar", world["avatar"], "--driving", world["clip"], "--out", out,
@@ -62,6 +63,7 @@ def test_animate_writes_every_output_in_user_order(world, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 6 and summary["frames_network"] + summary["frames_without_face"] == 6
+    assert summary["options"]["smooth_frames"] == AnimateOptions().smooth_frames == 1.0  # the CLI's default
     mesh = load_mesh(world["avatar"])
     V_src = len(mesh.source_vertices)
     pc2, header = read_pc2(out / "animation.pc2")
@@ -194,6 +196,42 @@ def test_head_option(world, tmp_path):
         animate(world["avatar"], world["clip"], tmp_path / "bad", AnimateOptions(head="neck"))
 
 
+def test_smooth_frames_is_a_centred_filter_of_the_unsmoothed_animation(world, tmp_path):
+    """--smooth-frames SIGMA: every output (positions and the point cache) is the centred Gaussian
+    of the unsmoothed run's, the reference frame unchanged, nothing else about the run changed;
+    out-of-range values are one-line errors."""
+    from vfa.errors import InputError
+    from vfa.export.pointcache import read_pc2
+    from vfa.pipeline import AnimateOptions, animate
+    from vfa.retarget.filters import CenteredSmoother
+
+    runs = {}
+    for sigma in (0.0, 1.0):
+        out = tmp_path / f"s{sigma}"
+        summary = animate(world["avatar"], world["clip"], out, AnimateOptions(
+            checkpoint=str(world["ckpt"]), smooth_frames=sigma, preview=False), progress=False)
+        runs[sigma] = (summary, np.load(out / "animation.npz")["positions"].astype(np.float64),
+                       read_pc2(out / "animation.pc2")[0])
+    (raw_s, raw, raw_pc), (sm_s, sm, sm_pc) = runs[0.0], runs[1.0]
+    assert sm.shape == raw.shape and sm_s["frames"] == raw_s["frames"] == len(raw)
+    assert sm_s["options"]["smooth_frames"] == 1.0
+    f = CenteredSmoother(1.0)
+    want = np.stack([o for x in raw for o in f.push(x)] + f.flush())
+    np.testing.assert_allclose(sm, want, atol=2e-6)  # float32 files
+    np.testing.assert_array_equal(sm[0], raw[0])
+    assert np.abs(sm - raw).max() > 1e-5
+    f = CenteredSmoother(1.0)
+    want_pc = np.stack([o for x in raw_pc.astype(np.float64) for o in f.push(x)] + f.flush())
+    np.testing.assert_allclose(sm_pc, want_pc, atol=2e-6)
+    with pytest.raises(InputError, match="--smooth-frames must be between 0 and 10"):
+        animate(world["avatar"], world["clip"], tmp_path / "bad", AnimateOptions(smooth_frames=-1))
+    assert not (tmp_path / "bad").exists()
+    proc = _vfa("animate", "--avatar", world["avatar"], "--driving", world["clip"], "--out", tmp_path / "cli",
+                "--smooth-frames", "11")
+    assert proc.returncode == 2 and "--smooth-frames" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "cli").exists()
+
+
 def test_frames_without_face_hold_last_pose(world, tmp_path):
     """Frames 2-3 blacked out: counted, and their output equals the frame before."""
     from vfa.data.layout import ClipWriter, iter_clip, list_clips
@@ -208,7 +246,7 @@ def test_frames_without_face_hold_last_pose(world, tmp_path):
     clip = tmp_path / "holes" / "train" / "p" / "color" / "c.mp4"
     out = tmp_path / "anim"
     proc = _vfa("animate", "--avatar", world["avatar"], "--driving", clip, "--out", out,
-                "--checkpoint", world["ckpt"], "--no-preview")
+                "--checkpoint", world["ckpt"], "--no-preview", "--smooth-frames", "0")  # the raw stream
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_without_face"] == 2

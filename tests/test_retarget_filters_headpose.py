@@ -210,3 +210,56 @@ def test_head_pose_dead_band_is_a_backlash():
     assert np.allclose(d, [0.002, 0.0, 0.0])
     R, d = hp._backlash(rot(1.8), np.array([0.0025, 0.0, 0.0]))  # back inside the band: held
     assert np.isclose(np.degrees(Rotation.from_matrix(R).magnitude()), 1.5) and np.allclose(d, [0.002, 0, 0])
+
+
+def _centered_reference(X, sigma, pin_first=True):
+    """The slow, obvious centred Gaussian: every output from the whole sequence at once."""
+    import math
+
+    r = math.ceil(2 * sigma)
+    k = np.arange(-r, r + 1)
+    w = np.exp(-0.5 * (k / sigma) ** 2)
+    w /= w.sum()
+    out = np.empty_like(X, dtype=np.float64)
+    for t in range(len(X)):
+        out[t] = sum(wj * X[min(max(t + kj, 0), len(X) - 1)] for wj, kj in zip(w, k))
+    if pin_first:
+        out[0] = X[0]
+    return out
+
+
+@pytest.mark.parametrize("sigma,n", [(0.7, 9), (1.0, 1), (1.0, 3), (1.5, 12), (3.0, 5)])
+def test_centered_smoother_stream_equals_the_whole_sequence_filter(sigma, n):
+    from vfa.retarget.filters import CenteredSmoother
+
+    X = np.random.default_rng(int(10 * sigma) + n).normal(size=(n, 7, 3))
+    s = CenteredSmoother(sigma)
+    outs, ready_at = [], []
+    for t, x in enumerate(X):
+        got = s.push(x)
+        outs += got
+        ready_at += [t] * len(got)
+    assert all(t - i == s.r for i, t in enumerate(ready_at))  # each output r frames late
+    outs += s.flush()
+    assert len(outs) == n and s.flush() == []
+    np.testing.assert_allclose(np.stack(outs), _centered_reference(X, sigma), rtol=0, atol=1e-12)
+    assert len(s._xs) <= 2 * s.r + 1  # holds a window, not the stream
+
+
+def test_centered_smoother_keeps_constants_and_ramps_and_lowers_noise():
+    from vfa.retarget.filters import CenteredSmoother, centered_weights
+
+    w = centered_weights(1.0)
+    assert len(w) == 5 and abs(w.sum() - 1) < 1e-15 and np.allclose(w, w[::-1])
+    t = np.arange(40, dtype=np.float64)
+    ramp = np.stack([t, 2 * t + 1], 1)[:, None, :]  # (T, 1, 2): a linear motion has no lag
+    s = CenteredSmoother(1.0)
+    out = np.stack([o for x in ramp for o in s.push(x)] + s.flush())
+    np.testing.assert_allclose(out[3:-3], ramp[3:-3], atol=1e-12)
+    noise = np.random.default_rng(0).normal(size=(400, 50, 3))
+    s = CenteredSmoother(1.0)
+    sm = np.stack([o for x in noise for o in s.push(x)] + s.flush())
+    second = lambda a: np.abs(a[2:] - 2 * a[1:-1] + a[:-2]).mean()  # noqa: E731
+    assert second(sm) < 0.2 * second(noise)
+    with pytest.raises(ValueError, match="sigma must be positive"):
+        CenteredSmoother(0.0)

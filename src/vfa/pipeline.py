@@ -54,6 +54,7 @@ class AnimateOptions:
     threads: int | None = None  # torch CPU threads for this run (None: torch's default)
     crop_face: bool | None = None  # None: off for dataset-layout clips (already crops), else on
     crop_scale: float | None = None  # crop side / face landmark box (None: preprocess.CROP_SCALE, as training)
+    smooth_frames: float = 1.0  # --motion vfa: sigma (frames) of a centred Gaussian over time on the vertices (0 = off)
     rig: dict | None = None  # MeshRetargeter keywords over the defaults (benchmarks' ablations; no CLI flag)
 
 
@@ -80,6 +81,8 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
     for name, allowed in _CHOICES.items():
         if getattr(opts, name) not in allowed:
             raise InputError(f"--{name} must be {' or '.join(map(repr, allowed))}, got {getattr(opts, name)!r}")
+    if not (isinstance(opts.smooth_frames, (int, float)) and 0 <= opts.smooth_frames <= 10):
+        raise InputError(f"--smooth-frames must be between 0 and 10 frames, got {opts.smooth_frames!r}")
     with OutputSet(out_dir, ANIMATE_OUTPUTS) as out, torch_threads(opts.threads):
         if progress:
             announce_compile()

@@ -108,7 +108,32 @@ class DrivingSession:
         return cap if most is None else (most if cap is None else min(cap, most))
 
     def frames(self) -> Iterator[AnimatedFrame]:
-        """Every animated frame, in the driving clip's order (at most ``opts.max_frames``)."""
+        """Every animated frame, in the driving clip's order (at most ``opts.max_frames``); with
+        ``--motion vfa`` and ``opts.smooth_frames`` > 0 the vertex positions are smoothed over
+        time (:class:`vfa.retarget.filters.CenteredSmoother`; frames come out that many frames
+        late, the first one unchanged)."""
+        sigma = getattr(self.opts, "smooth_frames", 0.0)
+        if self.animator is None or not sigma:
+            yield from self._frames()
+            return
+        from dataclasses import replace
+
+        from vfa.retarget.filters import CenteredSmoother
+
+        smoother = CenteredSmoother(sigma)
+        waiting: list[AnimatedFrame] = []
+
+        def done(outputs):
+            for P in outputs:
+                yield replace(waiting.pop(0), positions=P, file_positions=self._file_positions(P))
+
+        for f in self._frames():
+            waiting.append(f)
+            yield from done(smoother.push(f.positions))
+        yield from done(smoother.flush())
+
+    def _frames(self) -> Iterator[AnimatedFrame]:
+        """:meth:`frames` before the temporal smoothing."""
         from vfa.data.preprocess import ClipPreprocessor, detect_face_landmarks, to_tensor
 
         setup, opts = self.setup, self.opts
@@ -156,12 +181,15 @@ class DrivingSession:
         return pre(frame.color, frame.depth, frame.K)
 
     def _frame(self, positions, driving, color, depth, flow, has_face: bool) -> AnimatedFrame:
-        mesh = self.setup.mesh
         self._last = positions
-        file_positions = self.setup.frame.to_file(mesh.to_source_order(positions)).astype(np.float32)
-        f = AnimatedFrame(self.counts["frames"], positions, file_positions, driving, color, depth, flow, has_face)
+        f = AnimatedFrame(self.counts["frames"], positions, self._file_positions(positions), driving, color, depth,
+                          flow, has_face)
         self.counts["frames"] += 1
         return f
+
+    def _file_positions(self, positions) -> np.ndarray:
+        """``(V, 3)`` internal positions -> ``(V_src, 3)`` float32 in the file's units, axes and order."""
+        return self.setup.frame.to_file(self.setup.mesh.to_source_order(positions)).astype(np.float32)
 
     def _held(self, color) -> AnimatedFrame:
         """A frame without a face: the last pose, beside the avatar's own source render."""

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import json
+from typing import Any
 
 
 def vec3(text: str) -> tuple[float, float, float]:
@@ -39,3 +41,15 @@ def float_range(lo: float, hi: float, unit: str = ""):
         return value
 
     return parse
+
+
+def key_value(text: str) -> tuple[str, Any]:
+    """``'key=value'`` as ``(key, value)``, the value parsed as JSON when it parses (``null``,
+    ``[0.6,5]``, ``false``), else kept as the string."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return key.strip(), value

@@ -64,6 +64,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flow", choices=["dense", "generator"], default="dense",
                    help="--motion vfa: the flow the avatar follows: the distilled dense flow generator's "
                         "(default, the paper's) or the generator's own final-level flow (ablation)")
+    p.add_argument("--smooth-frames", type=float_range(0.0, 10.0), default=None, metavar="SIGMA",
+                   help="--motion vfa: smooth the animated vertices over time with a centred Gaussian of "
+                        "SIGMA frames (not in the paper; default 1: the output is 2 frames late, its first "
+                        "frame unchanged; 0 = off)")
     p.add_argument("--crop-scale", type=float_range(1.0, 4.0), default=None, metavar="S",
                    help="face crop side over MediaPipe's face box (default 1.34: the framing of the "
                         "training clips)")
@@ -72,7 +76,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
 def options_from(args):
     from vfa.pipeline import AnimateOptions
 
-    return AnimateOptions(checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, head=args.head,
+    extra = {} if args.smooth_frames is None else {"smooth_frames": args.smooth_frames}
+    return AnimateOptions(**extra, checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, head=args.head,
                           flow=args.flow,
                           weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,

@@ -146,10 +146,12 @@ def _score_all(P: np.ndarray, gt: np.ndarray, face: np.ndarray, segments: dict) 
 
 def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool, view: str = "crop",
                     seed: int = 5, methods=METHODS, batch_size: int = 4, crop_scale: float | None = None,
-                    flow: str = "dense", head: str = "depth") -> dict:
+                    flow: str = "dense", head: str = "depth", network_options: dict | None = None) -> dict:
     """Scores of every method for one held-out ``photo`` (see the module docstring); ``flow``: the
     network's flow for the retarget (``vfa animate --flow``: ``"dense"`` the paper's distilled one,
-    ``"generator"`` the generator's own); ``head``: ``vfa animate --head``."""
+    ``"generator"`` the generator's own); ``head``: ``vfa animate --head``; ``network_options``: more
+    :class:`~vfa.pipeline.AnimateOptions` fields for the network alone (``rig``, ``smooth_frames``;
+    the baselines are cached without them)."""
     import tempfile
     import warnings
 
@@ -202,7 +204,8 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
                 continue
             motion = "vfa" if method == "network" else "landmarks"
             opts = AnimateOptions(checkpoint=str(checkpoint), motion=motion, eyes="network", preview=False,
-                                  batch_size=batch_size, crop_scale=crop_scale, flow=flow, head=head)
+                                  batch_size=batch_size, crop_scale=crop_scale, flow=flow, head=head,
+                                  **((network_options or {}) if method == "network" else {}))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 summary = animate(obj, driving, Path(tmp) / method, opts, progress=False)
@@ -218,7 +221,8 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
 
 def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people: int | None = 6,
                      views=("crop",), poses=(False, True), methods=METHODS, crop_scale: float | None = None,
-                     flow: str = "dense", head: str = "depth", log=print) -> dict:
+                     flow: str = "dense", head: str = "depth", network_options: dict | None = None,
+                     log=print) -> dict:
     """:func:`evaluate_person` for every held-out person, view and pose setting; writes
     ``out_dir/heldout.json`` and returns the report."""
     from vfa.evaluation.retarget_eval import checkpoint_info
@@ -227,7 +231,7 @@ def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people
     info = checkpoint_info(checkpoint)
     people = heldout_people(photos_json, max_people)
     report = {"checkpoint": info, "photos_json": str(photos_json), "people": people, "crop_scale": crop_scale,
-              "flow": flow, "head": head,
+              "flow": flow, "head": head, "network_options": network_options or {},
               "methods": list(methods), "results": {}}
     log(f"held-out people ({len(people)}): {', '.join(Path(p).name for p in people)}")
     for view in views:
@@ -236,7 +240,8 @@ def evaluate_heldout(checkpoint, photos_json, out_dir="runs/heldout", max_people
             report["results"][key] = {}
             for p in people:
                 r = evaluate_person(p, checkpoint, out_dir, info["size"], with_pose, view, methods=methods,
-                                    crop_scale=crop_scale, flow=flow, head=head)
+                                    crop_scale=crop_scale, flow=flow, head=head,
+                                    network_options=network_options)
                 report["results"][key][Path(p).name] = r
                 log(f"{key} {Path(p).name[:40]:40s} " + " | ".join(
                     f"{m} {100 * r[m]['all']['with_pose']:.0f}/{100 * r[m]['all']['expression']:.0f}/"

@@ -10,6 +10,9 @@
   a low-pass whose cut-off grows with the speed, so slow motion is steadied and fast motion
   (a jaw opening) keeps up. Rows not observed in a frame keep their state; a row seen again after a
   gap starts afresh.
+- :class:`CenteredSmoother`: a centred Gaussian over time on a stream of arrays, ``r = ceil(2
+  sigma)`` frames late: it sees the frames after a frame as well as those before, so it steadies
+  without the lag a causal filter (One-Euro) puts on fast motion.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ import math
 
 import numpy as np
 
-__all__ = ["smooth_on_graph", "smooth_vertices", "smoothed_weights", "OneEuro"]
+__all__ = ["smooth_on_graph", "smooth_vertices", "smoothed_weights", "OneEuro", "CenteredSmoother",
+           "centered_weights"]
 
 
 def smooth_on_graph(x: np.ndarray, neighbours: np.ndarray, valid: np.ndarray, lam: float = 0.6,
@@ -126,3 +130,68 @@ class OneEuro:
         self._dx[fresh] = 0.0
         self._seen = valid.copy()  # a row lost this frame starts afresh when seen again
         return out
+
+
+def centered_weights(sigma: float) -> np.ndarray:
+    """The ``2r + 1`` weights of a centred Gaussian of ``sigma`` frames, ``r = ceil(2 sigma)``,
+    summing to 1."""
+    if not sigma > 0:
+        raise ValueError(f"sigma must be positive, got {sigma}")
+    r = math.ceil(2 * sigma)
+    k = np.arange(-r, r + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (k / sigma) ** 2)
+    return w / w.sum()
+
+
+class CenteredSmoother:
+    """A centred Gaussian over a stream of same-shaped arrays, with the stream's ends held.
+
+    Output ``t`` is ``sum_k w_k x[clamp(t + k, 0, n - 1)]`` (:func:`centered_weights`, ``k`` in
+    ``-r..r``), so it is ready once input ``t + r`` has arrived (or at :meth:`flush`): a delay of
+    ``r`` frames. With ``pin_first`` the first output is the first input unchanged (the reference
+    pose stays the rest pose). :meth:`push` takes one input and returns the outputs now ready, in
+    order; :meth:`flush` returns the rest. Linear with weights summing to 1: rigid and affine maps of
+    the inputs commute with it.
+    """
+
+    def __init__(self, sigma: float, pin_first: bool = True):
+        self.w = centered_weights(sigma)
+        self.r = (len(self.w) - 1) // 2
+        self.pin_first = pin_first
+        self._xs: list[np.ndarray] = []  # inputs from index self._base on
+        self._base = 0
+        self._n = 0  # inputs seen
+        self._next = 0  # next output index
+
+    def _output(self, t: int) -> np.ndarray:
+        if t == 0 and self.pin_first:
+            return self._xs[0 - self._base].copy()
+        idx = np.clip(np.arange(t - self.r, t + self.r + 1), 0, self._n - 1) - self._base
+        out = self.w[0] * self._xs[idx[0]]
+        for w, i in zip(self.w[1:], idx[1:]):
+            out = out + w * self._xs[i]
+        return out
+
+    def _drop_old(self) -> None:
+        keep_from = max(self._next - self.r, 0)
+        if keep_from > self._base:
+            del self._xs[: keep_from - self._base]
+            self._base = keep_from
+
+    def push(self, x) -> list[np.ndarray]:
+        self._xs.append(np.asarray(x, dtype=np.float64))
+        self._n += 1
+        ready = []
+        while self._next + self.r < self._n:
+            ready.append(self._output(self._next))
+            self._next += 1
+        self._drop_old()
+        return ready
+
+    def flush(self) -> list[np.ndarray]:
+        ready = []
+        while self._next < self._n:
+            ready.append(self._output(self._next))
+            self._next += 1
+        self._drop_old()
+        return ready

@@ -29,10 +29,14 @@ from vfa.retarget.track import REASONS, track_controllers
 __all__ = ["MeshRetargeter", "to_numpy_frame", "NETWORK_FILTERS"]
 
 #: The filters ``vfa animate --motion vfa`` rigs with (not in the paper), chosen on the synthetic
-#: ground truth (``benchmarks/surface_quality.py``): each lowered the network path's error as
-#: well as its roughness or jitter. The exact flow needs none (temporal filters only add lag).
-NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "one_euro": (1.0, 50.0), "head_one_euro": (1.0, 5.0),
-                   "offsets_one_euro": (3.0, 500.0)}
+#: ground truth (``benchmarks/surface_quality.py``, ``benchmarks/heldout_people.py``): the
+#: displacement smoothing lowered the network path's error as well as its roughness. Its temporal
+#: filtering is not here but after the rig, on the vertices (``AnimateOptions.smooth_frames``, a
+#: centred filter without lag): the causal One-Euro filters this rig also has (``one_euro``,
+#: ``head_one_euro``, ``offsets_one_euro``) lowered the jitter as much only by delaying fast motion,
+#: which cost a sixth of the deforming vertices' motion on held-out people. The exact flow needs
+#: no filter.
+NETWORK_FILTERS = {"smooth_vertices": (0.6, 20)}
 
 
 def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:

@@ -325,15 +325,17 @@ class TrainConfig:
     def apply_overrides(self, pairs: list[str]) -> "TrainConfig":
         """``["lr=1e-3", "data.jitter=[0,0,0,0]"]`` -> a new config; values parsed as JSON when
         they parse, else kept as strings."""
+        import argparse
+
+        from vfa.commands._args import key_value
+
         options = {}
         for p in pairs:
-            if "=" not in p:
-                raise InputError(f"--set expects key=value, got {p!r}")
-            k, v = p.split("=", 1)
             try:
-                options[k.strip()] = json.loads(v)
-            except json.JSONDecodeError:
-                options[k.strip()] = v
+                k, v = key_value(p)
+            except argparse.ArgumentTypeError:
+                raise InputError(f"--set expects key=value, got {p!r}") from None
+            options[k] = v
         return self.replace(**options)
 
 
