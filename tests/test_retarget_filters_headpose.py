@@ -243,7 +243,7 @@ def test_centered_smoother_stream_equals_the_whole_sequence_filter(sigma, n):
     outs += s.flush()
     assert len(outs) == n and s.flush() == []
     np.testing.assert_allclose(np.stack(outs), _centered_reference(X, sigma), rtol=0, atol=1e-12)
-    assert len(s._xs) <= 2 * s.r + 1  # holds a window, not the stream
+    assert s._ring.shape == (2 * s.r + 1, 21)  # holds a window, not the stream
 
 
 def test_centered_smoother_keeps_constants_and_ramps_and_lowers_noise():

@@ -62,6 +62,7 @@ class DrivingSession:
         self.counts = {"frames": 0, "no_face": 0, "network_frames": 0}
         self.timings = {"network_s": 0.0, "retarget_s": 0.0, "read_s": 0.0}
         self.baseline = self.head = self.eyes = None
+        self._smoothing = False
         if animator is None:
             self._setup_baseline()
         else:
@@ -113,7 +114,8 @@ class DrivingSession:
         time (:class:`vfa.retarget.filters.CenteredSmoother`; frames come out that many frames
         late, the first one unchanged)."""
         sigma = getattr(self.opts, "smooth_frames", 0.0)
-        if self.animator is None or not sigma:
+        self._smoothing = self.animator is not None and bool(sigma)
+        if not self._smoothing:
             yield from self._frames()
             return
         from dataclasses import replace
@@ -182,8 +184,8 @@ class DrivingSession:
 
     def _frame(self, positions, driving, color, depth, flow, has_face: bool) -> AnimatedFrame:
         self._last = positions
-        f = AnimatedFrame(self.counts["frames"], positions, self._file_positions(positions), driving, color, depth,
-                          flow, has_face)
+        file_positions = None if self._smoothing else self._file_positions(positions)  # set once smoothed
+        f = AnimatedFrame(self.counts["frames"], positions, file_positions, driving, color, depth, flow, has_face)
         self.counts["frames"] += 1
         return f
 

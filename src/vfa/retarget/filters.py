@@ -150,42 +150,42 @@ class CenteredSmoother:
     ``-r..r``), so it is ready once input ``t + r`` has arrived (or at :meth:`flush`): a delay of
     ``r`` frames. With ``pin_first`` the first output is the first input unchanged (the reference
     pose stays the rest pose). :meth:`push` takes one input and returns the outputs now ready, in
-    order; :meth:`flush` returns the rest. Linear with weights summing to 1: rigid and affine maps of
-    the inputs commute with it.
+    order; :meth:`flush` returns the rest. It holds the last ``2r + 1`` inputs (a ring) and makes
+    each output in one pass over them. Linear with weights summing to 1: affine maps of the inputs
+    commute with it.
     """
 
     def __init__(self, sigma: float, pin_first: bool = True):
         self.w = centered_weights(sigma)
         self.r = (len(self.w) - 1) // 2
         self.pin_first = pin_first
-        self._xs: list[np.ndarray] = []  # inputs from index self._base on
-        self._base = 0
+        self._ring = None  # (2r + 1, N) float64: input i in row i % (2r + 1)
+        self._first = None
         self._n = 0  # inputs seen
         self._next = 0  # next output index
 
     def _output(self, t: int) -> np.ndarray:
         if t == 0 and self.pin_first:
-            return self._xs[0 - self._base].copy()
-        idx = np.clip(np.arange(t - self.r, t + self.r + 1), 0, self._n - 1) - self._base
-        out = self.w[0] * self._xs[idx[0]]
-        for w, i in zip(self.w[1:], idx[1:]):
-            out = out + w * self._xs[i]
-        return out
-
-    def _drop_old(self) -> None:
-        keep_from = max(self._next - self.r, 0)
-        if keep_from > self._base:
-            del self._xs[: keep_from - self._base]
-            self._base = keep_from
+            return self._first.copy()
+        m = len(self.w)
+        coef = np.zeros(m)
+        np.add.at(coef, np.clip(np.arange(t - self.r, t + self.r + 1), 0, self._n - 1) % m, self.w)
+        return (coef @ self._ring).reshape(self._shape)  # one pass over the window (BLAS)
 
     def push(self, x) -> list[np.ndarray]:
-        self._xs.append(np.asarray(x, dtype=np.float64))
+        x = np.asarray(x, dtype=np.float64)
+        if self._ring is None:
+            self._shape = x.shape
+            self._ring = np.zeros((len(self.w), x.size))  # unwritten rows get weight 0: must not be NaN
+            self._first = x.copy()
+        elif x.shape != self._shape:
+            raise ValueError(f"CenteredSmoother: input of shape {x.shape} after {self._shape}")
+        self._ring[self._n % len(self.w)] = x.reshape(-1)
         self._n += 1
         ready = []
         while self._next + self.r < self._n:
             ready.append(self._output(self._next))
             self._next += 1
-        self._drop_old()
         return ready
 
     def flush(self) -> list[np.ndarray]:
@@ -193,5 +193,4 @@ class CenteredSmoother:
         while self._next < self._n:
             ready.append(self._output(self._next))
             self._next += 1
-        self._drop_old()
         return ready
