@@ -1,6 +1,6 @@
 """Mesh retarget benchmarks: weight precompute and per-frame deform (figures, not asserts).
 
-    python benchmarks/bench_retarget.py [--sizes 10000 100000] [--controllers 478] [--frames 30]
+    python benchmarks/bench_retarget.py [--sizes 10000 100000] [--controllers 478] [--frames 30] [--strips 4]
 
 Prints, for each mesh size:
   * geodesic solver build (graph) and k=10 weight time for K controllers, cold and from cache;
@@ -54,16 +54,16 @@ def controllers_on(V, F, K, seed=1, zmin=0.5):
     return tri, rng.dirichlet([1, 1, 1], K)
 
 
-def bench_weights(V, F, K, authors: bool):
+def bench_weights(V, F, K, authors: bool, strips: int = 4):
     from vfa.geometry.geodesic import GeodesicSolver, surface_points
 
     tri, bary = controllers_on(V, F, K)
     with tempfile.TemporaryDirectory() as cache:
         t0, c0 = time.perf_counter(), time.process_time()
-        s = GeodesicSolver.cached(V, F, cache_dir=cache)
+        s = GeodesicSolver.cached(V, F, strips=strips, cache_dir=cache)
         t_build, c_build = time.perf_counter() - t0, time.process_time() - c0
         t0 = time.perf_counter()
-        s2 = GeodesicSolver.cached(V, F, cache_dir=cache)
+        s2 = GeodesicSolver.cached(V, F, strips=strips, cache_dir=cache)
         t_load = time.perf_counter() - t0
     s.knn(tri, bary, k=10)  # warm-up: imports, compiled-code cache
     times, cpu = [], []
@@ -168,6 +168,8 @@ def main(argv=None):
     p.add_argument("--controllers", type=int, default=478)
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--no-authors", action="store_true", help="skip the per-vertex heat baseline")
+    p.add_argument("--strips", type=int, default=4, choices=[1, 2, 3, 4],
+                   help="surface graph richness (vfa.geometry.geodesic; the retargeter uses 4)")
     p.add_argument("--authors-max", type=int, default=20000,
                    help="largest mesh size the heat baseline runs on (default 20000; 100000 times it there)")
     p.add_argument("--deform-only", action="store_true", help="only the per-frame deform timings")
@@ -178,7 +180,7 @@ def main(argv=None):
     print("weights (geodesic k=10):")
     for n in ([] if a.deform_only else a.sizes):
         V, F = cap_mesh(n)
-        bench_weights(V, F, a.controllers, authors=(not a.no_authors and n <= a.authors_max))
+        bench_weights(V, F, a.controllers, authors=(not a.no_authors and n <= a.authors_max), strips=a.strips)
     print("per-frame deform:")
     V, F = cap_mesh(max(a.sizes))
     bench_deform(V, F, a.controllers, a.frames)

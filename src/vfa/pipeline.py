@@ -81,8 +81,6 @@ def animate(avatar, driving, out_dir, opts: AnimateOptions | None = None, progre
     for name, allowed in _CHOICES.items():
         if getattr(opts, name) not in allowed:
             raise InputError(f"--{name} must be {' or '.join(map(repr, allowed))}, got {getattr(opts, name)!r}")
-    if not (isinstance(opts.smooth_frames, (int, float)) and 0 <= opts.smooth_frames <= 10):
-        raise InputError(f"--smooth-frames must be between 0 and 10 frames, got {opts.smooth_frames!r}")
     with OutputSet(out_dir, ANIMATE_OUTPUTS) as out, torch_threads(opts.threads):
         if progress:
             announce_compile()

@@ -57,6 +57,9 @@ class DrivingSession:
     def __init__(self, setup: AvatarSetup, stream, animator, opts, avatar, driving):
         self.setup, self.stream, self.animator, self.opts = setup, stream, animator, opts
         self.avatar, self.driving = avatar, driving
+        sigma = opts.smooth_frames
+        if not (isinstance(sigma, (int, float)) and 0 <= sigma <= 10):
+            raise InputError(f"--smooth-frames must be between 0 and 10 frames, got {sigma!r}")
         self.retargeter = setup.retargeter
         self.retargeter.fps = float(stream.fps)
         self.counts = {"frames": 0, "no_face": 0, "network_frames": 0}
@@ -111,9 +114,10 @@ class DrivingSession:
     def frames(self) -> Iterator[AnimatedFrame]:
         """Every animated frame, in the driving clip's order (at most ``opts.max_frames``); with
         ``--motion vfa`` and ``opts.smooth_frames`` > 0 the vertex positions are smoothed over
-        time (:class:`vfa.retarget.filters.CenteredSmoother`; frames come out that many frames
-        late, the first one unchanged)."""
-        sigma = getattr(self.opts, "smooth_frames", 0.0)
+        time (:class:`vfa.retarget.filters.CenteredSmoother`: frames come out ``ceil(2 sigma)``
+        frames late, the first one unchanged; a held frame without a face is smoothed like the
+        others)."""
+        sigma = self.opts.smooth_frames
         self._smoothing = self.animator is not None and bool(sigma)
         if not self._smoothing:
             yield from self._frames()
