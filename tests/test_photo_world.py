@@ -306,3 +306,18 @@ def test_shards_write_the_world_between_them(tmp_path):
     assert synthesize(tmp_path, **kw) == {"written": 0, "skipped": 3, "clips": 3}
     with pytest.raises(ValueError, match="shard"):
         synthesize(tmp_path, shard=(2, 2), **kw)
+
+
+def test_heldout_network_options_reach_the_network_run_alone():
+    """``heldout_people.py --set/--rt``: the network's run takes them over the benchmark's own
+    fields (``--set flow=generator`` too); the landmark baseline's cached run never sees them."""
+    from vfa.evaluation.heldout import animate_options
+
+    extra = {"flow": "generator", "smooth_frames": 0.0, "rig": {"one_euro": [1.0, 50.0]}}
+    net = animate_options("network", "ck.safetensors", network_options=extra, flow="dense", head="depth",
+                          batch_size=4, crop_scale=None)
+    assert (net.motion, net.eyes, net.flow, net.head, net.smooth_frames) == ("vfa", "network", "generator", "depth", 0.0)
+    assert net.rig == {"one_euro": [1.0, 50.0]} and net.checkpoint == "ck.safetensors" and not net.preview
+    lm = animate_options("landmarks", "ck.safetensors", network_options=extra, flow="dense", head="depth",
+                         batch_size=4, crop_scale=None)
+    assert (lm.motion, lm.flow, lm.rig, lm.smooth_frames) == ("landmarks", "dense", None, 1.0)

@@ -144,6 +144,18 @@ def _score_all(P: np.ndarray, gt: np.ndarray, face: np.ndarray, segments: dict) 
     return out
 
 
+def animate_options(method: str, checkpoint, network_options: dict | None = None, **fields):
+    """The :class:`~vfa.pipeline.AnimateOptions` of one method's ``vfa animate`` run: ``"network"``
+    (``--motion vfa``) with ``network_options`` over ``fields``, or the landmark baseline with
+    ``fields`` alone (its results are cached without the network's options); ``--eyes network``,
+    no preview."""
+    from vfa.pipeline import AnimateOptions
+
+    base = dict(checkpoint=str(checkpoint), motion="vfa" if method == "network" else "landmarks", eyes="network",
+                preview=False, **fields)
+    return AnimateOptions(**{**base, **((network_options or {}) if method == "network" else {})})
+
+
 def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool, view: str = "crop",
                     seed: int = 5, methods=METHODS, batch_size: int = 4, crop_scale: float | None = None,
                     flow: str = "dense", head: str = "depth", network_options: dict | None = None) -> dict:
@@ -202,10 +214,8 @@ def evaluate_person(photo: str, checkpoint, out_dir, size: int, with_pose: bool,
             if method != "network" and method in cached:
                 res[method] = cached[method]
                 continue
-            motion = "vfa" if method == "network" else "landmarks"
-            opts = AnimateOptions(checkpoint=str(checkpoint), motion=motion, eyes="network", preview=False,
-                                  batch_size=batch_size, crop_scale=crop_scale, flow=flow, head=head,
-                                  **((network_options or {}) if method == "network" else {}))
+            opts = animate_options(method, checkpoint, batch_size=batch_size, crop_scale=crop_scale, flow=flow,
+                                   head=head, network_options=network_options)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 summary = animate(obj, driving, Path(tmp) / method, opts, progress=False)
