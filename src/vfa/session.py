@@ -65,7 +65,7 @@ class DrivingSession:
         self.counts = {"frames": 0, "no_face": 0, "network_frames": 0}
         self.timings = {"network_s": 0.0, "retarget_s": 0.0, "read_s": 0.0}
         self.baseline = self.head = self.eyes = None
-        self._smoothing = False
+        self._smoothing = animator is not None and bool(sigma)  # frames() smooths over time
         if animator is None:
             self._setup_baseline()
         else:
@@ -117,8 +117,6 @@ class DrivingSession:
         time (:class:`vfa.retarget.filters.CenteredSmoother`: frames come out ``ceil(2 sigma)``
         frames late, the first one unchanged; a held frame without a face is smoothed like the
         others)."""
-        sigma = self.opts.smooth_frames
-        self._smoothing = self.animator is not None and bool(sigma)
         if not self._smoothing:
             yield from self._frames()
             return
@@ -126,7 +124,7 @@ class DrivingSession:
 
         from vfa.retarget.filters import CenteredSmoother
 
-        smoother = CenteredSmoother(sigma)
+        smoother = CenteredSmoother(self.opts.smooth_frames)
         waiting: list[AnimatedFrame] = []
 
         def done(outputs):

@@ -160,13 +160,12 @@ class CenteredSmoother:
         self.r = (len(self.w) - 1) // 2
         self.pin_first = pin_first
         self._ring = None  # (2r + 1, N) float64: input i in row i % (2r + 1)
-        self._first = None
         self._n = 0  # inputs seen
         self._next = 0  # next output index
 
     def _output(self, t: int) -> np.ndarray:
-        if t == 0 and self.pin_first:
-            return self._first.copy()
+        if t == 0 and self.pin_first:  # output 0 is due before input 2r + 1 overwrites row 0
+            return self._ring[0].reshape(self._shape).copy()
         m = len(self.w)
         coef = np.zeros(m)
         np.add.at(coef, np.clip(np.arange(t - self.r, t + self.r + 1), 0, self._n - 1) % m, self.w)
@@ -177,7 +176,6 @@ class CenteredSmoother:
         if self._ring is None:
             self._shape = x.shape
             self._ring = np.zeros((len(self.w), x.size))  # unwritten rows get weight 0: must not be NaN
-            self._first = x.copy()
         elif x.shape != self._shape:
             raise ValueError(f"CenteredSmoother: input of shape {x.shape} after {self._shape}")
         self._ring[self._n % len(self.w)] = x.reshape(-1)
