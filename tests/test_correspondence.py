@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vfa.data.correspondence import correspondence_flow, downsample_flow, flip_flow
+from vfa.data.correspondence import correspondence_flow, downsample_flow, expression_motion, flip_flow
 from vfa.geometry.camera import Camera, grid_to_pixel, look_at, pixel_to_grid
 from vfa.training.losses import flow_loss
 
@@ -289,3 +289,134 @@ def test_flow_loss_motion_weight_matches_weighted_loop():
     err[0, :4] += 0.1
     full = torch.ones(1, H, W, dtype=torch.bool)
     assert flow_loss(err, still, full, motion_weight=3.0) < flow_loss(err, still, full)
+
+
+def _reference_expression_motion(Vs, Vd, pose_s, pose_d, faces, cam):
+    """Pixel by pixel with trimesh's ray caster and 4x4 pose matrices: the obviously-right version."""
+    import trimesh
+
+    from vfa.synthetic.expressions import pose_matrix
+
+    md = trimesh.Trimesh(Vd, faces, process=False)
+    origins, dirs = cam.rays()
+    moved = pose_matrix(pose_d) @ np.linalg.inv(pose_matrix(pose_s))
+    out = np.zeros(cam.height * cam.width)
+    for p in range(len(out)):
+        loc, _, tri = md.ray.intersects_location(origins[p:p + 1], dirs[p:p + 1], multiple_hits=False)
+        if len(tri) == 0:
+            continue
+        b = trimesh.triangles.points_to_barycentric(Vd[faces[tri]], loc)[0]
+        Xs = moved @ np.append(b @ Vs[faces[tri[0]]], 1.0)
+        out[p] = np.linalg.norm(cam.project(loc[0])[:2] - cam.project(Xs[:3])[:2])
+    return out.reshape(cam.height, cam.width)
+
+
+def test_expression_motion_matches_pixel_loop_and_ignores_the_head():
+    from vfa.synthetic.expressions import apply_pose
+
+    V, faces = _sphere()
+    cam = _camera(size=20)
+    bump = V.copy()
+    bump[:, 2] += 0.04 * np.exp(-((V[:, 0] - 0.1) ** 2 + V[:, 1] ** 2) / 0.01)  # an "expression"
+    bump[:, 1] += 0.03 * (V[:, 0] > 0)
+    ps, pd = np.array([5.0, -3.0, 2.0, 0.01, 0.0, -0.02]), np.array([-8.0, 4.0, -1.0, -0.02, 0.01, 0.03])
+    Vs, Vd = apply_pose(V, ps), apply_pose(bump, pd)
+    got = expression_motion(Vs, Vd, ps, pd, faces, cam)
+    ref = _reference_expression_motion(Vs, Vd, ps, pd, faces, cam)
+    assert got.shape == (20, 20) and got.dtype == np.float32
+    hit = ref > 0
+    assert hit.sum() > 100 and np.array_equal(got > 0, hit)
+    np.testing.assert_allclose(got[hit], ref[hit], atol=1e-4)
+    assert got.max() > 1.0  # the bump moves points by pixels
+    # head motion alone is no expression motion, though the flow moves by pixels
+    still = expression_motion(Vs, apply_pose(V, pd), ps, pd, faces, cam)
+    flow, valid = correspondence_flow(Vs, apply_pose(V, pd), faces, cam)
+    shift = np.linalg.norm(grid_to_pixel(flow, 20, 20) - np.stack(np.mgrid[0:20, 0:20][::-1], -1), axis=-1)
+    assert shift[valid].mean() > 1.0 and still.max() < 1e-4
+    # with one pose throughout, it is the flow's own displacement where the flow is defined
+    Vs0, Vd0 = apply_pose(V, ps), apply_pose(bump, ps)
+    flow, valid = correspondence_flow(Vs0, Vd0, faces, cam)
+    shift = np.linalg.norm(grid_to_pixel(flow, 20, 20) - np.stack(np.mgrid[0:20, 0:20][::-1], -1), axis=-1)
+    np.testing.assert_allclose(expression_motion(Vs0, Vd0, ps, ps, faces, cam)[valid], shift[valid], atol=1e-3)
+
+
+def test_flow_loss_expression_weight_matches_weighted_loop():
+    from vfa.animation.layers import identity_grid
+
+    H = W = 8
+    g = torch.Generator().manual_seed(4)
+    gt = identity_grid(H, W) + torch.randn(1, H, W, 2, generator=g) * 0.2
+    pred = gt + torch.randn(1, H, W, 2, generator=g) * 0.1
+    expr = torch.rand(1, H, W, generator=g) * 5
+    m = torch.ones(1, H, W, dtype=torch.bool)
+    num = den = 0.0
+    for i in range(H):
+        for j in range(W):
+            w = 1 + 2.0 * float(expr[0, i, j])
+            num += w * float(((pred[0, i, j] - gt[0, i, j]) * W / 2).norm())
+            den += w
+    assert flow_loss(pred, gt, m, expression=expr, expression_weight=2.0).item() == pytest.approx(num / den, rel=1e-5)
+    # at a coarse level the motion is block-averaged like the flow
+    coarse_gt, _ = downsample_flow(gt, m, 4)
+    coarse = coarse_gt + 0.05
+    e4 = F.avg_pool2d(expr[:, None], 2)[:, 0]
+    epe = ((coarse - coarse_gt) * W / 2).norm(dim=-1)
+    want = ((epe * (1 + 2.0 * e4)).sum() / (1 + 2.0 * e4).sum()).item()
+    assert flow_loss([coarse], gt, m, expression=expr, expression_weight=2.0).item() == pytest.approx(want, rel=1e-5)
+    # both weights add; the weight needs the motion
+    both = flow_loss(pred, gt, m, motion_weight=1.0, expression=expr, expression_weight=2.0)
+    assert both.item() != pytest.approx(flow_loss(pred, gt, m, expression=expr, expression_weight=2.0).item())
+    with pytest.raises(ValueError, match="expression motion"):
+        flow_loss(pred, gt, m, expression_weight=1.0)
+
+
+def test_dataset_expression_motion_targets(tiny_world, tmp_path):
+    """Each pair's expression motion: where the face is, below the full motion, mirrored with a flip."""
+    import shutil
+
+    from vfa.data.correspondence import ClipFlows
+    from vfa.data.datasets import PairDataset
+
+    items = {}
+    for flip_p in (0.0, 1.0):
+        ds = PairDataset(tiny_world, 64, pairs_per_clip=6, flow_targets=True, flip_p=flip_p,
+                         jitter=(0, 0, 0, 0), seed=1)
+        items[flip_p] = [ds[k] for k in range(len(ds))]
+    for a, b in zip(items[0.0], items[1.0]):
+        e = a["flow_expression"]
+        assert e.shape == (64, 64) and e.dtype == torch.float32
+        assert torch.equal(b["flow_expression"], e.flip(-1))
+        assert (e[~a["flow_valid"]] >= 0).all()
+    moving = [it for it in items[0.0] if it["flow_expression"].max() > 0.2]
+    assert moving  # the talking clip's mouth moves
+    # the face's expression motion is a part of its motion: the head turns and moves in this clip
+    gt = next(tiny_world.glob("*/*/gt/*.npz"))
+    flows = ClipFlows(gt, (64, 64), 64)
+    flow, valid = flows(0, 7)
+    shift = np.linalg.norm(grid_to_pixel(flow, 64, 64) - np.stack(np.mgrid[0:64, 0:64][::-1], -1), axis=-1)
+    assert flows.expression(0, 7)[valid].mean() < 0.5 * shift[valid].mean()
+    # without a pose in the ground truth: zeros, no error
+    root = tmp_path / "nopose"
+    shutil.copytree(tiny_world, root)
+    for p in root.glob("*/*/gt/*.npz"):
+        with np.load(p) as g:
+            kept = {k: g[k] for k in g.files if k != "pose"}
+        np.savez(p, **kept)
+    item = PairDataset(root, 64, pairs_per_clip=1, flow_targets=True)[0]
+    assert item["flow_valid"].any() and not item["flow_expression"].any()
+
+
+def test_trainer_flow_expression_weight(tmp_path, tiny_world):
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    for stage in ("generator",):
+        cfg = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=1, batch_size=2, lambda_flow=2.0,
+                             flow_expression_weight=3.0, lambda_vgg=0.0, log_every=1, image_every=0,
+                             pairs_per_clip=4, stage=stage)
+        res = Trainer(cfg, out_dir=tmp_path / "runs").run()
+        logged = [l for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines() if "loss/flow" in l]
+        assert logged and float(json.loads(logged[-1])["loss/flow"]) > 0
+    with pytest.raises(InputError, match="flow_expression_weight"):
+        TrainConfig.of(flow_expression_weight=-1.0).validate()

@@ -17,13 +17,17 @@ Pixels that miss the driving mesh are not valid (background: no correspondence t
 Used by :class:`vfa.data.datasets.PairDataset` (``flow_targets=True``) for the optional
 supervised flow term ``lambda_flow`` (not in the paper; needs ground truth, so only synthetic
 data has it). :func:`flip_flow` mirrors a flow with its images.
+
+:func:`expression_motion` splits off the part of that motion the head pose does not explain: per
+driving pixel, how far (in pixels) the surface point has moved by the *expression* alone, for the
+flow term's ``flow_expression_weight`` (the motion of lips and lids next to the head's).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["correspondence_flow", "frame_hits", "ClipFlows", "flip_flow", "downsample_flow"]
+__all__ = ["correspondence_flow", "expression_motion", "frame_hits", "ClipFlows", "flip_flow", "downsample_flow"]
 
 
 def frame_hits(vertices: np.ndarray, faces: np.ndarray, camera):
@@ -82,12 +86,53 @@ def correspondence_flow(vertices_source: np.ndarray, vertices_driving: np.ndarra
     return flow, valid.reshape(H, W)
 
 
+def expression_motion(vertices_source: np.ndarray, vertices_driving: np.ndarray, pose_source,
+                      pose_driving, faces: np.ndarray, camera, hits_driving=None) -> np.ndarray:
+    """Image motion of each driving pixel's surface point caused by the expression alone.
+
+    A pixel that hits the driving mesh at ``(triangle, b)`` sees the point ``X_d``; the same
+    point on the source mesh, ``X_s``, is taken into the head frame with the source's pose and
+    back out with the driving's, ``X_s' = P_d P_s^-1 X_s``: where the point would be had only the
+    head moved. The result is ``|project(X_d) - project(X_s')|`` in pixels.
+
+    Args:
+        vertices_source, vertices_driving: ``(V, 3)`` world positions (posed), same ``faces``.
+        pose_source, pose_driving: ``(6,)`` head poses of the two frames
+            (:func:`vfa.synthetic.expressions.pose_matrix`: degrees, metres).
+        faces: ``(F, 3)`` int vertex indices.
+        camera: the :class:`vfa.geometry.camera.Camera` of the frames (``H x W``).
+        hits_driving: the driving frame's ray cast if already made (:func:`frame_hits`).
+
+    Returns ``(H, W) float32`` pixels, 0 where the driving pixel misses the mesh.
+    """
+    from vfa.synthetic.expressions import pose_matrix
+
+    faces = np.asarray(faces, dtype=np.int64)
+    H, W = camera.height, camera.width
+    tri, bary, _ = hits_driving or frame_hits(vertices_driving, faces, camera)
+    idx = np.nonzero(tri >= 0)[0]
+    out = np.zeros(H * W, np.float32)
+    if len(idx) == 0:
+        return out.reshape(H, W)
+    corners = faces[tri[idx]]
+    Xd = np.einsum("nk,nkd->nd", bary[idx], np.asarray(vertices_driving, np.float64)[corners])
+    Xs = np.einsum("nk,nkd->nd", bary[idx], np.asarray(vertices_source, np.float64)[corners])
+    Ps, Pd = pose_matrix(pose_source), pose_matrix(pose_driving)
+    head = (Xs - Ps[:3, 3]) @ Ps[:3, :3]  # P_s^-1 X_s (rows: x R = R^T x)
+    Xs_moved = head @ Pd[:3, :3].T + Pd[:3, 3]
+    d = camera.project(Xd)[:, :2] - camera.project(Xs_moved)[:, :2]
+    out[idx] = np.sqrt((d * d).sum(-1))
+    return out.reshape(H, W)
+
+
 class ClipFlows:
     """Ground-truth flows between frames of one synthetic clip (``gt/<clip>.npz``), at ``size``.
 
     ``ClipFlows(gt_path, native_size, size)(i, j) -> (flow (S,S,2) float32, valid (S,S) bool)``:
     driving frame ``j``, source frame ``i``. Ray casts are cached per frame (about 330 kB per
     frame at 128 px), so after the first epoch a pair costs two small numpy passes.
+    :meth:`expression` is the pair's :func:`expression_motion` (zeros when the ground truth has
+    no ``pose``).
     """
 
     def __init__(self, gt_path, native_size: tuple[int, int], size: int, depth_tol_m: float = 0.003,
@@ -99,6 +144,7 @@ class ClipFlows:
             if missing:
                 raise ValueError(f"{gt_path}: ground truth lacks {missing}")
             self.vertices = g["vertices"]
+            self.pose = g["pose"].astype(np.float64) if "pose" in g else None
             self.faces = g["faces"].astype(np.int64)
             w, h = native_size
             cam = Camera(g["camera_K"], int(w), int(h), R=g["camera_R"], t=g["camera_t"])
@@ -120,6 +166,13 @@ class ClipFlows:
         return correspondence_flow(self.vertices[source], self.vertices[driving], self.faces, self.camera,
                                    self.depth_tol_m, hits_source=self.hits(source),
                                    hits_driving=self.hits(driving))
+
+    def expression(self, source: int, driving: int) -> np.ndarray:
+        """``(S, S) float32``: pixels of motion by the expression alone (:func:`expression_motion`)."""
+        if self.pose is None:
+            return np.zeros((self.camera.height, self.camera.width), np.float32)
+        return expression_motion(self.vertices[source], self.vertices[driving], self.pose[source],
+                                 self.pose[driving], self.faces, self.camera, self.hits(driving))
 
 
 def flip_flow(flow, valid):

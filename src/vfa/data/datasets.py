@@ -311,7 +311,9 @@ class PairDataset(torch.utils.data.Dataset):
     ``flow_targets=True`` adds ``flow (S,S,2)`` float32, the exact backward flow driving -> source
     in ``grid_sample`` coordinates, and ``flow_valid (S,S)`` bool (:mod:`vfa.data.correspondence`)
     for clips with ground-truth geometry (synthetic layout clips, not face-cropped); other clips
-    get ``flow_valid`` all False.
+    get ``flow_valid`` all False. With it comes ``flow_expression (S,S)`` float32, the pixels each
+    driving pixel's surface point moved by the expression alone, without the head's motion
+    (:func:`vfa.data.correspondence.expression_motion`; zeros without ground truth).
 
     ``motion_targets=True`` adds ``motion (2,K)`` float32, the ground-truth motion codes of the
     source and driving frames (:func:`vfa.synthetic.expressions.motion_code`: expression
@@ -430,12 +432,14 @@ class PairDataset(torch.utils.data.Dataset):
         item = {"source": src, "driving": drv, "has_depth": torch.tensor(has_depth),
                 "clip": k, "frames": torch.tensor([i, j])}
         if self.flow_targets:
-            flow, valid = self._flow(k, i, j)
+            flow, valid, expression = self._flow(k, i, j)
             if self.augment and flip:
                 from vfa.data.correspondence import flip_flow
 
                 flow, valid = flip_flow(flow, valid)
+                expression = expression[:, ::-1].copy()
             item["flow"], item["flow_valid"] = torch.from_numpy(flow), torch.from_numpy(valid)
+            item["flow_expression"] = torch.from_numpy(expression)
         if self.motion_targets:
             codes = self.motion_codes(k, self.augment and flip)
             if codes is None:
@@ -464,7 +468,8 @@ class PairDataset(torch.utils.data.Dataset):
         return None if codes is None else codes[int(mirror)]
 
     def _flow(self, k: int, i: int, j: int):
-        """Ground-truth flow of pair (source ``i``, driving ``j``) of clip ``k``, or an all-invalid one."""
+        """Ground-truth flow, valid mask and expression motion (px) of pair (source ``i``, driving
+        ``j``) of clip ``k``, or an all-invalid flow with zero motion."""
         S = self.size
         flows = self._flows.get(k, False)
         if flows is False:
@@ -479,8 +484,8 @@ class PairDataset(torch.utils.data.Dataset):
                 flows = ClipFlows(clip.ref.gt_path, (meta["width"], meta["height"]), S)
             self._flows[k] = flows
         if flows is None:
-            return np.zeros((S, S, 2), np.float32), np.zeros((S, S), bool)
-        return flows(i, j)
+            return np.zeros((S, S, 2), np.float32), np.zeros((S, S), bool), np.zeros((S, S), np.float32)
+        return (*flows(i, j), flows.expression(i, j))
 
 
 class FixedPairDataset(torch.utils.data.Dataset):

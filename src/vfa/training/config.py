@@ -91,6 +91,8 @@ class LossOptions:
     lambda_flow: float = 0.0  # flow EPE (px) against ground-truth correspondences (synthetic data
     #                           only; not in the paper); both stages
     flow_motion_weight: float = 0.0  # lambda_flow: per-pixel weight 1 + this * |true motion, px|
+    flow_expression_weight: float = 0.0  # lambda_flow: adds this * |motion by the expression
+    #                                      alone, px| to that weight (head pose taken out)
     lambda_motion: float = 0.0  # motion magnitudes A[:, :K] against ground-truth expression/pose
     #                             codes (synthetic data only; not in the paper)
     motion_code_scale: float = 4.0  # lambda_motion: least change of A per unit of code
@@ -212,7 +214,8 @@ class TrainConfig:
         need(lo.sp_window >= 1 and lo.sp_window % 2 == 1, f"sp_window should be an odd number >= 1, got {lo.sp_window}")
         need(d.max_frame_gap is None or d.max_frame_gap >= 1,
              f"max_frame_gap should be >= 1 or null, got {d.max_frame_gap}")
-        for name in ("rec_depth_weight", "flow_motion_weight", "lambda_flow", "lambda_motion"):
+        for name in ("rec_depth_weight", "flow_motion_weight", "flow_expression_weight", "lambda_flow",
+                     "lambda_motion"):
             need(getattr(lo, name) >= 0, f"{name} should be >= 0, got {getattr(lo, name)}")
         for name, value in (("motion_code_scale", lo.motion_code_scale), ("encoder_lr_mul", o.encoder_lr_mul),
                             ("motion_probe_lr_mul", lo.motion_probe_lr_mul)):

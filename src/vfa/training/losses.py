@@ -83,7 +83,8 @@ def structure_loss(pred: torch.Tensor, target: torch.Tensor, window: int = 5,
     return d if per_sample else d.mean()
 
 
-def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: float = 0.0) -> torch.Tensor:
+def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: float = 0.0,
+              expression: torch.Tensor | None = None, expression_weight: float = 0.0) -> torch.Tensor:
     """Supervised flow term (not in the paper): mean end-point error in pixels of the full image.
 
     Args:
@@ -100,6 +101,11 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: 
     ``motion_weight`` ``c > 0`` weighs each pixel by ``1 + c * |f_gt - identity|`` (ground-truth
     motion in full-resolution pixels), so small moving parts (eyelids, lips) count for more than
     the still rest of the face; the mean is then weighted.
+
+    ``expression_weight`` ``e > 0`` with ``expression (B,H,W)`` (the pixels each point moved by the
+    expression alone, :func:`vfa.data.correspondence.expression_motion`) adds ``e * expression``
+    to that weight, block-averaged like the flow: lips, lids and brows count for more, a head turn
+    does not. The two weights add.
     """
     from vfa.animation.layers import identity_grid
     from vfa.data.correspondence import downsample_flow
@@ -110,16 +116,24 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: 
     gt_flow = gt_flow.to(flows[-1].dtype)
     total = gt_flow.new_zeros(())
     n = 0
+    if expression_weight and expression is None:
+        raise ValueError("expression_weight > 0 needs the expression motion (PairDataset(flow_targets=True))")
     for f in flows:
         g, m = downsample_flow(gt_flow, valid, f.shape[1])
         if not bool(m.any()):
             continue
         d = (f.float() - g.float()) * (W / 2)
         epe = torch.sqrt((d * d).sum(-1) + _GRAD_EPS)
-        if motion_weight:
-            still = identity_grid(f.shape[1], f.shape[2], g.device, torch.float32)
-            motion = ((g.float() - still) * (W / 2)).norm(dim=-1)
-            w = 1 + motion_weight * motion
+        if motion_weight or expression_weight:
+            w = torch.ones_like(epe)
+            if motion_weight:
+                still = identity_grid(f.shape[1], f.shape[2], g.device, torch.float32)
+                w = w + motion_weight * ((g.float() - still) * (W / 2)).norm(dim=-1)
+            if expression_weight:
+                k = expression.shape[-1] // f.shape[2]
+                e = expression.float()[:, None]
+                e = (F.avg_pool2d(e, k) if k > 1 else e)[:, 0]
+                w = w + expression_weight * e
             total = total + (epe * w)[m].sum() / w[m].sum()
         else:
             total = total + epe[m].mean()
@@ -197,6 +211,7 @@ class LossWeights:
     flow: float = 0.0
     rec_depth: float = 1.0
     flow_motion: float = 0.0
+    flow_expression: float = 0.0
 
 
 class AnimatorLoss(nn.Module):
@@ -218,7 +233,7 @@ class AnimatorLoss(nn.Module):
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor, has_depth: torch.Tensor | None = None,
                 warped: torch.Tensor | None = None, flows=None, gt_flow: torch.Tensor | None = None,
-                flow_valid: torch.Tensor | None = None):
+                flow_valid: torch.Tensor | None = None, flow_expression: torch.Tensor | None = None):
         if pred.shape != target.shape or pred.shape[1] != 4:
             raise ValueError(f"expected (B,4,H,W) pred and target, got {tuple(pred.shape)} "
                              f"and {tuple(target.shape)}")
@@ -257,7 +272,7 @@ class AnimatorLoss(nn.Module):
             if flows is None or gt_flow is None or flow_valid is None:
                 raise ValueError("LossWeights.flow > 0 needs the predicted flows and the "
                                  "ground-truth flow with its valid mask (PairDataset(flow_targets=True))")
-            fl = flow_loss(flows, gt_flow, flow_valid, w.flow_motion)
+            fl = flow_loss(flows, gt_flow, flow_valid, w.flow_motion, flow_expression, w.flow_expression)
             total = total + w.flow * fl
             terms["flow"] = fl.detach()
         terms["total"] = total.detach()
@@ -274,16 +289,18 @@ class DistillLoss(nn.Module):
 
     def __init__(self, rec_weight: float = 200.0, vgg_weight: float = 1.0,
                  perceptual: nn.Module | None = None, flow_weight: float = 0.0,
-                 flow_motion_weight: float = 0.0):
+                 flow_motion_weight: float = 0.0, flow_expression_weight: float = 0.0):
         super().__init__()
         self.flow_motion_weight = flow_motion_weight
+        self.flow_expression_weight = flow_expression_weight
         self.rec_weight = rec_weight
         self.vgg_weight = vgg_weight
         self.perceptual = perceptual
         self.flow_weight = flow_weight
 
     def forward(self, student: torch.Tensor, teacher: torch.Tensor, flow: torch.Tensor | None = None,
-                gt_flow: torch.Tensor | None = None, flow_valid: torch.Tensor | None = None):
+                gt_flow: torch.Tensor | None = None, flow_valid: torch.Tensor | None = None,
+                flow_expression: torch.Tensor | None = None):
         teacher = teacher.detach().float()
         student = student.float()
         rec = rec_loss(student, teacher)
@@ -296,7 +313,8 @@ class DistillLoss(nn.Module):
         if self.flow_weight != 0:
             if flow is None or gt_flow is None or flow_valid is None:
                 raise ValueError("flow_weight > 0 needs the student's flow and the ground-truth flow")
-            fl = flow_loss(flow, gt_flow, flow_valid, self.flow_motion_weight)
+            fl = flow_loss(flow, gt_flow, flow_valid, self.flow_motion_weight, flow_expression,
+                           self.flow_expression_weight)
             total = total + self.flow_weight * fl
             terms["flow"] = fl.detach()
         terms["total"] = total.detach()

@@ -97,7 +97,8 @@ class GeneratorStage(Stage):
         c = self.cfg
         weights = LossWeights(vgg=c.loss.lambda_vgg, rec=c.loss.lambda_rec, sm=c.loss.lambda_sm, sp=c.loss.lambda_sp,
                               warp=c.loss.lambda_warp, flow=c.loss.lambda_flow, rec_depth=c.loss.rec_depth_weight,
-                              flow_motion=c.loss.flow_motion_weight)
+                              flow_motion=c.loss.flow_motion_weight,
+                              flow_expression=c.loss.flow_expression_weight)
         return AnimatorLoss(weights, perceptual, c.loss.sp_window)
 
     def param_groups(self, model, params, dataset):
@@ -179,7 +180,8 @@ class FlowStage(Stage):
 
         c = self.cfg
         return DistillLoss(c.distill.distill_rec, c.distill.distill_vgg, perceptual, flow_weight=c.loss.lambda_flow,
-                           flow_motion_weight=c.loss.flow_motion_weight)
+                           flow_motion_weight=c.loss.flow_motion_weight,
+                           flow_expression_weight=c.loss.flow_expression_weight)
 
     def set_modes(self, model):
         model.eval()  # the frozen teacher runs as at inference

@@ -444,6 +444,8 @@ class Trainer:
                 raise InputError("lambda_flow > 0 needs ground-truth flows: a dataset made with "
                                  "flow_targets=True (synthetic clips with gt/<clip>.npz)")
             gt = {"gt_flow": batch["flow"].to(self.device), "flow_valid": batch["flow_valid"].to(self.device)}
+            if self.cfg.loss.flow_expression_weight > 0:
+                gt["flow_expression"] = batch["flow_expression"].to(self.device)
         net = self.ddp if self.ddp is not None else self.stage.ddp_target(self.model)
         with self.autocast():
             loss, terms, output = self.stage.forward_loss(self.model, net, self.loss_fn, batch, src, drv, gt)
