@@ -259,6 +259,16 @@ def test_cache_round_trip_and_corrupt_entry(tmp_path):
     assert b.loaded_from_cache
     ra, rb = a.knn(tri, bary), b.knn(tri, bary)
     assert np.array_equal(ra.index, rb.index) and np.array_equal(ra.dist, rb.dist)
+    # stored small (int32 indices, no layout), loaded as built
+    entry = next((tmp_path / "geodesic").glob("graph-*.npz"))
+    with np.load(entry) as z:
+        assert z["_i"].dtype == np.int32 and "nb" not in z
+    assert b._i.dtype == np.int64 and np.array_equal(b._i, a._i) and np.array_equal(b._w, a._w)
+    assert all(np.array_equal(x, y) for x, y in zip(a._layout, b._layout))
+    # an entry of an earlier release (int64 indices and the layout) still loads
+    np.savez(entry, _i=a._i, _j=a._j, _w=a._w, **dict(zip(GeodesicSolver._LAYOUT, a._layout)))
+    old = GeodesicSolver.cached(V, F, cache_dir=tmp_path)
+    assert old.loaded_from_cache and np.array_equal(old.knn(tri, bary).index, ra.index)
     for f in (tmp_path / "geodesic").glob("graph-*.npz"):
         f.write_bytes(b"garbage")
     c = GeodesicSolver.cached(V, F, cache_dir=tmp_path)

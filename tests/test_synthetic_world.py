@@ -195,6 +195,8 @@ def test_mediapipe_detection_rate_over_a_larger_world(tmp_path):
     (["--people", "2", "--test-people", "3"], "cannot exceed"),
     (["--blink-every", "3", "1"], "--blink-every needs"),
     (["--blink-every", "0.1", "1"], "--blink-every needs"),
+    (["--expressive-per-s", "-1"], "between 0 and 10"),
+    (["--expressive-per-s", "many"], "expected a number"),
 ])
 def test_cli_rejects_out_of_range_arguments(tmp_path, args, message):
     proc = subprocess.run([sys.executable, "-m", "vfa.cli", "synth", "--out", str(tmp_path / "o"), *args],
@@ -228,3 +230,23 @@ def _detections(root):
                 total += 1
                 found += det.process(frame.color).multi_face_landmarks is not None
     return found, total
+
+
+def test_expressive_rate_reaches_the_written_clips(tmp_path):
+    """``synthesize(expressive_per_s=...)`` (``vfa synth --expressive-per-s``): the clips' ground
+    truth carries the events; the default world is unchanged by the option's existence."""
+    kw = dict(people=1, clips_per_person=1, frames=30, size=64, seed=3, test_people=0, n_vertices=2000,
+              progress=False, fps=10.0)
+    synthesize(tmp_path / "plain", **kw)
+    synthesize(tmp_path / "lively", expressive_per_s=3.0, **kw)
+    synthesize(tmp_path / "zero", expressive_per_s=0.0, **kw)
+
+    def expr(world):
+        with np.load(next((tmp_path / world).glob("*/*/gt/*.npz"))) as g:
+            return g["expression"]
+
+    assert np.array_equal(expr("plain"), expr("zero"))
+    change = lambda e: (e.max(0) - e.min(0)).sum()  # noqa: E731
+    assert change(expr("lively")) > change(expr("plain")) + 0.5
+    with pytest.raises(ValueError, match="expressive_per_s"):
+        synthesize(tmp_path / "bad", expressive_per_s=-1.0, **kw)

@@ -33,6 +33,16 @@ def _fps(text: str) -> float:
     return value
 
 
+def _rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 10.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 10 events per second, got {value}")
+    return value
+
+
 def _shard(text: str) -> tuple[int, int]:
     try:
         i, n = (int(x) for x in text.split("/"))
@@ -61,6 +71,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--blink-every", type=float, nargs=2, metavar=("MIN_S", "MAX_S"), default=None,
                    help="seconds between blinks, drawn uniformly (default 2 6; shorter gives "
                         "training data more blinks)")
+    p.add_argument("--expressive-per-s", type=_rate, default=None, metavar="RATE",
+                   help="expressive events per second: 1-3 random expressions (smiles, puckers, brows, "
+                        "winks, ...) rise and fall together within a clip (default 0, 0.5 with "
+                        "--randomize; more gives training pairs more expression change)")
     p.add_argument("--photos", default=None, metavar="DIR",
                    help="take the identities from the face photos in DIR (quality-filtered, split "
                         "train/test by person; written to OUT/photos.json); default: the two "
@@ -123,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
                      seed=args.seed, test_people=test_people, fps=args.fps,
                      n_vertices=args.vertices, progress=not args.quiet,
                      blink_interval_s=args.blink_every, photos=photos, randomize=args.randomize,
-                     shard=args.shard)
+                     shard=args.shard, expressive_per_s=args.expressive_per_s)
     print(f"vfa synth: {res['written']} clips written, {res['skipped']} already complete, "
           f"{res['clips']} in all, under {args.out}")
     return 0

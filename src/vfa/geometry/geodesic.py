@@ -229,9 +229,13 @@ class GeodesicSolver:
                 with np.load(path) as z:
                     self = cls.__new__(cls)
                     self.vertices, self.faces, self.strips, self.n = V, F, strips, len(V)
-                    for name in cls._ARRAYS:
-                        setattr(self, name, z[name])
-                    self._layout = tuple(z[n] for n in cls._LAYOUT) if "nb" in z else None
+                    for name in cls._ARRAYS:  # indices may be stored as int32: the kernels take int64
+                        a = z[name]
+                        setattr(self, name, a.astype(np.int64) if a.dtype.kind == "i" else a)
+                    if "nb" in z:  # entries of earlier releases kept the layout
+                        self._layout = tuple(z[n] for n in cls._LAYOUT)
+                    else:
+                        self._layout = face_layout(V, F) if strips >= 2 and len(F) else None
                     self.n_edges = len(self._w)
                     self._vgraph = None
                     self._labels = None
@@ -242,9 +246,12 @@ class GeodesicSolver:
         self = cls(V, F, strips=strips)
         from vfa.errors import atomic_path
 
-        arrays = {name: getattr(self, name) for name in cls._ARRAYS}
-        if self._layout is not None:
-            arrays.update(dict(zip(cls._LAYOUT, self._layout)))
+        # the edges only, indices as int32 where they fit: a third of the bytes of the edges and
+        # layout in int64 (the write was 0.1 s of a 100k-vertex cold bind); the layout is
+        # recomputed on load (0.04 s)
+        small = self.n < 2**31
+        arrays = {name: getattr(self, name).astype(np.int32) if small and name != "_w" else getattr(self, name)
+                  for name in cls._ARRAYS}
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)

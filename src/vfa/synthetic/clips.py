@@ -132,7 +132,8 @@ def write_clip(root, spec: ClipSpec, seed: int, n_frames: int, size: int = 256, 
 def synthesize(out, people: int, clips_per_person: int, frames: int, size: int = 256, seed: int = 0,
                test_people: int | None = None, fps: float = 30.0, n_vertices: int = DEFAULT_VERTICES,
                progress: bool = True, blink_interval_s: tuple | None = None, photos=None,
-               randomize: bool = False, shard: tuple[int, int] = (0, 1)) -> dict:
+               randomize: bool = False, shard: tuple[int, int] = (0, 1),
+               expressive_per_s: float | None = None) -> dict:
     """Write a whole synthetic world under ``out``; clips already complete are skipped (resume).
 
     ``blink_interval_s``: ``(min, max)`` seconds between blinks (default: the world's 2-6 s).
@@ -141,6 +142,8 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
     photos, test identities through the test photos); None: the two bundled photos.
     ``randomize``: a random look per clip (:mod:`vfa.synthetic.look`) and the wider
     trajectories of :data:`RANDOM_TRAJECTORY`.
+    ``expressive_per_s``: :attr:`TrajectoryConfig.expressive_per_s` of the clips written now
+    (default: 0, or :data:`RANDOM_TRAJECTORY`'s with ``randomize``).
     ``shard``: ``(i, n)`` writes only the clips whose index in the world's plan is ``i`` mod ``n``
     (n processes with i = 0..n-1 write the whole world between them, each clip once).
 
@@ -164,7 +167,11 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
     if not 0 <= i_shard < n_shard:
         raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard}")
     specs = plan_clips(seed, people, clips_per_person, test_people, pools)[i_shard::n_shard]
-    extra_traj = RANDOM_TRAJECTORY if randomize else {}
+    extra_traj = dict(RANDOM_TRAJECTORY) if randomize else {}
+    if expressive_per_s is not None:
+        if not expressive_per_s >= 0:
+            raise ValueError(f"expressive_per_s must be >= 0, got {expressive_per_s}")
+        extra_traj["expressive_per_s"] = float(expressive_per_s)
     written = skipped = 0
     bar = tqdm(specs, desc="vfa synth", unit="clip", disable=not progress)
     for spec in bar:
