@@ -15,7 +15,9 @@
 # OUT/summary.txt  the commands run and their timings
 #
 # Knobs (environment): PEOPLE, CLIPS, FRAMES, GEN_MINUTES, FLOW_MINUTES, BATCH, INIT, VIDEOS,
-# VIDEOS_EXCLUDE, REAL_FRAMES.
+# VIDEOS_EXCLUDE, REAL_FRAMES, EXPRESSIVE (expressive events per second in the world's clips,
+# default 2: expressions change within every clip), FLOW_EXPRESSION_WEIGHT (default 2). The two
+# defaults are CPU round 5's recipe (checkpoints/expressive-r5/README.md).
 set -euo pipefail
 
 OUT=${1:?usage: scripts/train_gpu.sh OUT [PHOTOS_DIR]}
@@ -41,7 +43,8 @@ log "train_gpu.sh $(date -u +%FT%TZ): $NPROC cores, device $DEVICE, model $MODEL
 t0=$(date +%s)
 synth=(vfa synth --out "$OUT/world" --photos "$PHOTOS" --randomize --people "$PEOPLE"
        --test-people $(( PEOPLE / 10 > 1 ? PEOPLE / 10 : 1 )) --clips-per-person "$CLIPS"
-       --frames "$FRAMES" --size "$SIZE" --vertices "$VERTICES" --seed 0 --quiet)
+       --frames "$FRAMES" --size "$SIZE" --vertices "$VERTICES" --seed 0 --quiet
+       --expressive-per-s "${EXPRESSIVE:-2}")
 "${synth[@]}" --shard "0/$NPROC" > "$OUT/synth-0.log" 2>&1  # the first one writes photos.json
 pids=()
 for i in $(seq 1 $(( NPROC - 1 ))); do
@@ -68,7 +71,7 @@ fi
 # 2. the generator, flow-supervised and depth-weighted, within its budget
 common=(--data "${DATA[@]}" --out "$OUT/runs" --model "$MODEL" --batch-size "$BATCH"
         --precision "$PRECISION" --device "$DEVICE" --workers "$WORKERS" --steps "$STEPS"
-        --set lambda_flow=10 --set ckpt_every=500)
+        --set lambda_flow=10 --set flow_expression_weight="${FLOW_EXPRESSION_WEIGHT:-2}" --set ckpt_every=500)
 t0=$(date +%s)
 gen_init=(); [ -n "$INIT" ] && gen_init=(--init "$INIT")
 vfa train "${common[@]}" "${gen_init[@]}" --lr 5e-4 --set rec_depth_weight=8 \
