@@ -18,14 +18,25 @@ def vec3(text: str) -> tuple[float, float, float]:
     return vec
 
 
-def int_range(lo: int, hi: int | None = None):
-    """An integer in ``[lo, hi]`` (no upper bound when ``hi`` is None)."""
+def _number(cast, text: str):
+    try:
+        return cast(text)
+    except ValueError:
+        what = "an integer" if cast is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
+def int_range(lo: int, hi: int | None = None, even: bool = False):
+    """An integer in ``[lo, hi]`` (no upper bound when ``hi`` is None); ``even``: and even
+    (H.264 colour planes)."""
 
     def parse(text: str) -> int:
-        value = int(text)
+        value = _number(int, text)
         if value < lo or (hi is not None and value > hi):
             bound = f"between {lo} and {hi}" if hi is not None else f">= {lo}"
             raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
+        if even and value % 2:
+            raise argparse.ArgumentTypeError(f"must be even (H.264 colour), got {value}")
         return value
 
     return parse
@@ -35,7 +46,7 @@ def float_range(lo: float, hi: float, unit: str = ""):
     """A float in ``[lo, hi]``; ``unit`` only names it in the message."""
 
     def parse(text: str) -> float:
-        value = float(text)
+        value = _number(float, text)
         if not lo <= value <= hi:
             raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}{unit}, got {value}")
         return value

@@ -5,26 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vfa.commands._args import float_range, int_range
+
 HELP = "write synthetic RGBD face clips with ground-truth meshes (train/test split by identity)"
-
-
-def _in_range(cast, lo, hi, unit: str = "", even: bool = False):
-    """An argparse type: ``cast(text)`` (int or float) within ``[lo, hi]`` (and even if asked)."""
-    what = "an integer" if cast is int else "a number"
-    span = f"{lo} and {hi}" if cast is int else f"{lo:g} and {hi:g}"
-
-    def parse(text: str):
-        try:
-            value = cast(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be between {span}{' ' + unit if unit else ''}, got {value}")
-        if even and value % 2:
-            raise argparse.ArgumentTypeError(f"must be even (H.264 colour), got {value}")
-        return value
-
-    return parse
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -39,24 +22,24 @@ def _shard(text: str) -> tuple[int, int]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="dataset root to write (<out>/<split>/<person>/...)")
-    p.add_argument("--people", type=_in_range(int, 1, 100000), default=10,
+    p.add_argument("--people", type=int_range(1, 100000), default=10,
                    help="identities in all, train + test (default 10)")
-    p.add_argument("--clips-per-person", type=_in_range(int, 1, 10000), default=4,
+    p.add_argument("--clips-per-person", type=int_range(1, 10000), default=4,
                    help="clips per identity (default 4)")
-    p.add_argument("--frames", type=_in_range(int, 1, 100000), default=64, help="frames per clip (default 64)")
-    p.add_argument("--size", type=_in_range(int, 32, 2048, even=True), default=256,
+    p.add_argument("--frames", type=int_range(1, 100000), default=64, help="frames per clip (default 64)")
+    p.add_argument("--size", type=int_range(32, 2048, even=True), default=256,
                    help="crop width and height in pixels (default 256)")
-    p.add_argument("--seed", type=_in_range(int, 0, 2**62), default=0, help="world seed (default 0)")
-    p.add_argument("--test-people", type=_in_range(int, 0, 100000), default=None,
+    p.add_argument("--seed", type=int_range(0, 2**62), default=0, help="world seed (default 0)")
+    p.add_argument("--test-people", type=int_range(0, 100000), default=None,
                    help="held-out identities for the test split (default: a fifth, >= 1 if people >= 2)")
-    p.add_argument("--fps", type=_in_range(float, 1, 240, "frames per second"), default=30.0,
+    p.add_argument("--fps", type=float_range(1, 240, " frames per second"), default=30.0,
                    help="frame rate (default 30)")
-    p.add_argument("--vertices", type=_in_range(int, 468, 200000), default=10000,
+    p.add_argument("--vertices", type=int_range(468, 200000), default=10000,
                    help="face surface density, about this many vertices (default 10000)")
     p.add_argument("--blink-every", type=float, nargs=2, metavar=("MIN_S", "MAX_S"), default=None,
                    help="seconds between blinks, drawn uniformly (default 2 6; shorter gives "
                         "training data more blinks)")
-    p.add_argument("--expressive-per-s", type=_in_range(float, 0, 10, "events per second"), default=None,
+    p.add_argument("--expressive-per-s", type=float_range(0, 10, " events per second"), default=None,
                    metavar="RATE",
                    help="expressive events per second: 1-3 random expressions (smiles, puckers, brows, "
                         "winks, ...) rise and fall together within a clip (default 0, 0.5 with "
