@@ -1,0 +1,84 @@
+"""The README's measuring tools: scripts/retarget_table.py and benchmarks/demo_roughness.py."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(script, *args):
+    return subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], capture_output=True, text=True)
+
+
+def _method(mean, p95, lip=None, blink=(1.5, 0.3), depth=None):
+    m = {"all": {"mean_mm": mean, "p95_mm": p95}, "eyelids_blink": {"mean_mm": blink[0], "transfer": blink[1]}}
+    if lip is not None:
+        m["upper_lip_open"] = {"mean_mm": lip}
+    if depth is not None:
+        m["peak_depth_motion_mm"] = {"pred": depth[0], "truth": depth[1]}
+    return m
+
+
+def test_retarget_table_prints_each_avatars_still_and_moving_rows(tmp_path):
+    report = {"avatars": {"remeshed": {
+        "network": _method(1.976, 4.414, lip=3.71, blink=(1.57, 0.304)),
+        "rest": _method(2.64, 8.0, lip=2.68, blink=(2.24, 0.0)),
+        "with_pose": {"network": _method(5.19, 10.2, blink=(0, 0.33), depth=(34.21, 34.4))},
+    }}}
+    path = tmp_path / "report.json"
+    path.write_text(json.dumps(report))
+    r = _run("scripts/retarget_table.py", path)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[1] == ("remeshed STILL | network: 1.98/4.41 lip 3.71 blink 1.57(0.30) | "
+                        "rest: 2.64/8.00 lip 2.68 blink 2.24(0.00)")
+    assert lines[2] == "remeshed POSE  | network: 5.19/10.20 depth 34.2/34.4 blink(0.33)"
+
+
+def test_retarget_table_refuses_a_file_that_is_not_a_report(tmp_path):
+    bad = tmp_path / "notes.json"
+    bad.write_text('{"something": 1}')
+    r = _run("scripts/retarget_table.py", bad)
+    assert r.returncode != 0
+    assert r.stderr.strip().splitlines() == [f"{bad}: not a retarget_eval report ('avatars')"]
+
+
+def test_demo_roughness_normals_turn_with_the_head_and_not_once_it_is_removed(tmp_path):
+    """A mesh turned rigidly by 30 degrees about y: each normal n is off by the angle between R n
+    and n (a loop over the faces gives the area-weighted normals), 0 once the head's motion is
+    removed; its roughness and non-rigid motion are 0."""
+    import trimesh
+
+    rest = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    v, f = np.asarray(rest.vertices), np.asarray(rest.faces)
+    avatar = tmp_path / "avatar.obj"
+    rest.export(avatar)
+    a = np.radians(30.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    out = tmp_path / "out"
+    out.mkdir()
+    np.savez(out / "animation.npz", positions=np.stack([v, v @ R.T]).astype(np.float32), faces=f,
+             fps=10.0, rest=v.astype(np.float32))
+    (out / "summary.json").write_text(json.dumps({"avatar": str(avatar), "avatar_frame": {"metres_per_unit": 1.0}}))
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import demo_roughness
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    m = demo_roughness.measure(out)
+    assert m["normal_deg"].shape == (2, len(v))
+    np.testing.assert_allclose(m["normal_deg"][0], 0, atol=1e-3)
+    n0 = np.zeros_like(v)
+    for tri in f:  # area-weighted: the cross product's length is twice the area
+        n0[tri] += np.cross(v[tri[1]] - v[tri[0]], v[tri[2]] - v[tri[0]])
+    n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
+    expected = np.degrees(np.arccos(np.clip(((n0 @ R.T) * n0).sum(1), -1, 1)))
+    assert expected.max() > 29.9 and expected.min() < 1.0  # the equator turns by 30, the poles not
+    np.testing.assert_allclose(m["normal_deg"][1], expected, atol=1e-3)
+    np.testing.assert_allclose(m["normal_aligned_deg"], 0, atol=1e-3)
+    np.testing.assert_allclose(m["roughness_mm"], 0, atol=1e-3)
+    np.testing.assert_allclose(m["nonrigid_mm"], 0, atol=1e-3)
