@@ -82,3 +82,31 @@ def test_demo_roughness_normals_turn_with_the_head_and_not_once_it_is_removed(tm
     np.testing.assert_allclose(m["normal_aligned_deg"], 0, atol=1e-3)
     np.testing.assert_allclose(m["roughness_mm"], 0, atol=1e-3)
     np.testing.assert_allclose(m["nonrigid_mm"], 0, atol=1e-3)
+
+
+def _expression_visibility():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import expression_visibility
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    return expression_visibility
+
+
+def test_expression_visibility_correlations_match_numpy_and_flag_constant_codes():
+    ev = _expression_visibility()
+    rng = np.random.default_rng(0)
+    pred, truth = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    truth[:, 2] = 0.5  # an expression that never changes: no correlation to speak of
+    c = ev.correlations(pred, truth)
+    for i in range(2):
+        assert np.isclose(c[i], np.corrcoef(pred[:, i], truth[:, i])[0, 1])
+    assert np.isnan(c[2])
+    import torch
+    assert ev.reader(128, 9)(torch.zeros(2, 3, 128, 128)).shape == (2, 9)
+
+
+def test_expression_visibility_refuses_a_folder_without_clips(tmp_path):
+    r = _run("benchmarks/expression_visibility.py", "--data", tmp_path, "--steps", 1)
+    assert r.returncode != 0
+    assert r.stderr.strip().splitlines() == [f"expression_visibility: no clips with ground truth under {tmp_path}/train"]
