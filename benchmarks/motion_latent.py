@@ -4,8 +4,9 @@
 
 MODEL: a model file/directory or a trainer ``step-*.pt``. Prints, for a held-out synthetic identity
 rendered with each expression at 0.8 (head still) against its neutral face, ``|dz|`` (encoder
-latent) and ``|dA|`` (motion magnitudes, which alone carry the driving motion into the generator).
-A motion the latent does not register cannot reach the flow. With a trainer checkpoint trained with
+latent) and ``|dA|`` (motion magnitudes, which alone carry the driving motion into the generator),
+also with only the colour or only the depth of the expressive frame. A motion the latent does not
+register cannot reach the flow. With a trainer checkpoint trained with
 ``lambda_motion`` and ``--data``, it also prints how well the motion-code read-out
 (:class:`vfa.training.losses.MotionCodeProbe`) predicts each code entry on that split's frames
 (correlation, RMSE in code units).
@@ -20,7 +21,10 @@ import torch
 
 
 def expression_response(model, identity: int = 0, world_seed: int = 0, amount: float = 0.8) -> dict:
-    """``{expression: (|dz|, |dA|)}`` for a held-out identity, each expression at ``amount``."""
+    """``{expression: (|dz|, |dA|, |dA| colour only, |dA| depth only)}`` for a held-out identity,
+    each expression at ``amount``; "colour only" pairs the expression's colour with the neutral
+    depth, "depth only" the neutral colour with the expression's depth (which channel the
+    motion latent reads the expression from)."""
     from vfa.data.depthnorm import DepthNorm
     from vfa.data.preprocess import to_tensor
     from vfa.synthetic.expressions import EXPRESSIONS
@@ -33,19 +37,22 @@ def expression_response(model, identity: int = 0, world_seed: int = 0, amount: f
     neutral = head.render(cam, np.zeros(len(EXPRESSIONS)), pose)
     norm = DepthNorm.from_reference(neutral.depth)
 
-    def encode(expr):
-        r = head.render(cam, expr, pose)
+    def encode(color, depth):
         with torch.no_grad():
-            z, _, a = model.encode(to_tensor(r.color, r.depth, norm)[None])
+            z, _, a = model.encode(to_tensor(color, depth, norm)[None])
         return z[0], a[0]
 
-    z0, a0 = encode(np.zeros(len(EXPRESSIONS)))
+    z0, a0 = encode(neutral.color, neutral.depth)
     out = {}
     for k, name in enumerate(EXPRESSIONS):
         e = np.zeros(len(EXPRESSIONS))
         e[k] = amount
-        z, a = encode(e)
-        out[name] = (float((z - z0).norm()), float((a - a0).norm()))
+        r = head.render(cam, e, pose)
+        z, a = encode(r.color, r.depth)
+        a_colour = encode(r.color, neutral.depth)[1]
+        a_depth = encode(neutral.color, r.depth)[1]
+        out[name] = tuple(float(x) for x in ((z - z0).norm(), (a - a0).norm(), (a_colour - a0).norm(),
+                                              (a_depth - a0).norm()))
     return out
 
 
@@ -86,9 +93,9 @@ def main() -> None:
     from vfa.animation.persist import load_pretrained
 
     model = load_pretrained(a.model).eval()
-    print(f"{'expression (0.8)':18s} {'|dz|':>7s} {'|dA|':>7s}")
-    for name, (dz, da) in expression_response(model).items():
-        print(f"{name:18s} {dz:7.3f} {da:7.3f}")
+    print(f"{'expression (0.8)':18s} {'|dz|':>7s} {'|dA|':>7s} {'|dA| colour only':>17s} {'|dA| depth only':>16s}")
+    for name, (dz, da, dc, dd) in expression_response(model).items():
+        print(f"{name:18s} {dz:7.3f} {da:7.3f} {dc:17.3f} {dd:16.3f}")
     if a.model.endswith(".pt") and a.data:
         from vfa.training.trainer import load_checkpoint
 
