@@ -25,15 +25,18 @@ import torch.nn as nn
 
 def load_split(roots: list[Path], split: str) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
     """Every frame ``(N,H,W,3) uint8`` of a split's clips with ground truth, its code ``(N,9)``, the names."""
-    import av
+    from vfa.data.layout import iter_clip, list_clips
+    from vfa.errors import InputError
 
     X, Y, names = [], [], ()
     for root in roots:
-        for gt in sorted((root / split).glob("*/gt/*.npz")):
-            video = gt.parent.parent / "color" / (gt.stem + ".mp4")
-            with av.open(str(video)) as c:
-                frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-            with np.load(gt) as z:
+        try:
+            refs = [r for r in list_clips(root, split) if r.gt_path.is_file()]
+        except InputError:  # no such folder or split: no clips from this root
+            refs = []
+        for ref in refs:
+            frames = [f.color for f in iter_clip(ref)]
+            with np.load(ref.gt_path) as z:
                 code, names = z["expression"], tuple(str(n) for n in z["expression_names"])
             n = min(len(frames), len(code))
             X.append(np.stack(frames[:n]))

@@ -14,6 +14,17 @@ def _run(script, *args):
     return subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], capture_output=True, text=True)
 
 
+def _benchmark(name):
+    """``benchmarks/<name>.py`` as a module."""
+    import importlib
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+
 def _method(mean, p95, lip=None, blink=(1.5, 0.3), depth=None):
     m = {"all": {"mean_mm": mean, "p95_mm": p95}, "eyelids_blink": {"mean_mm": blink[0], "transfer": blink[1]}}
     if lip is not None:
@@ -64,12 +75,7 @@ def test_demo_roughness_normals_turn_with_the_head_and_not_once_it_is_removed(tm
     np.savez(out / "animation.npz", positions=np.stack([v, v @ R.T]).astype(np.float32), faces=f,
              fps=10.0, rest=v.astype(np.float32))
     (out / "summary.json").write_text(json.dumps({"avatar": str(avatar), "avatar_frame": {"metres_per_unit": 1.0}}))
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import demo_roughness
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    m = demo_roughness.measure(out)
+    m = _benchmark("demo_roughness").measure(out)
     assert m["normal_deg"].shape == (2, len(v))
     np.testing.assert_allclose(m["normal_deg"][0], 0, atol=1e-3)
     n0 = np.zeros_like(v)
@@ -84,17 +90,8 @@ def test_demo_roughness_normals_turn_with_the_head_and_not_once_it_is_removed(tm
     np.testing.assert_allclose(m["nonrigid_mm"], 0, atol=1e-3)
 
 
-def _expression_visibility():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import expression_visibility
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-    return expression_visibility
-
-
 def test_expression_visibility_correlations_match_numpy_and_flag_constant_codes():
-    ev = _expression_visibility()
+    ev = _benchmark("expression_visibility")
     rng = np.random.default_rng(0)
     pred, truth = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
     truth[:, 2] = 0.5  # an expression that never changes: no correlation to speak of
