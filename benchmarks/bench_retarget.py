@@ -55,7 +55,7 @@ def controllers_on(V, F, K, seed=1, zmin=0.5):
 
 
 def bench_weights(V, F, K, authors: bool, strips: int = 4):
-    from vfa.geometry.geodesic import GeodesicSolver, surface_points
+    from vfa.geometry.geodesic import GeodesicSolver, default_threads, surface_points
 
     tri, bary = controllers_on(V, F, K)
     with tempfile.TemporaryDirectory() as cache:
@@ -65,7 +65,9 @@ def bench_weights(V, F, K, authors: bool, strips: int = 4):
         t0 = time.perf_counter()
         s2 = GeodesicSolver.cached(V, F, strips=strips, cache_dir=cache)
         t_load = time.perf_counter() - t0
-    s.knn(tri, bary, k=10)  # warm-up: imports, compiled-code cache
+    t0 = time.perf_counter()
+    s.knn(tri, bary, k=10)  # the first call: imports, compiled-code cache, the CSR rows
+    t_first = time.perf_counter() - t0
     times, cpu = [], []
     for _ in range(3):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -92,6 +94,8 @@ def bench_weights(V, F, K, authors: bool, strips: int = 4):
           f"k=10 weights {t_knn:.3f} s (median of 3)")
     print(f"    cold total (build + weights) {t_build + t_knn:.2f} s wall, {c_build + c_knn:.2f} s CPU "
           f"(build {c_build:.2f} + weights {c_knn:.2f}); with the graph cached {t_load + t_knn:.2f} s wall")
+    print(f"    as the first bind of a process sees it (build + the first knn call, which loads its compiled "
+          f"code and builds the CSR rows): {t_build + t_first:.2f} s wall; knn threads {default_threads()}")
     print(f"    geodesic error vs exact arcs: median {100 * np.median(rel):.2f}% (vertices among the "
           f"controllers {100 * np.median(rel_near):.2f}%), p95 {100 * np.percentile(rel, 95):.2f}%; "
           f"k-NN label agreement {100 * agree:.1f}%")

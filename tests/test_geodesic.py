@@ -172,6 +172,57 @@ def test_knn_matches_brute_force_dijkstra():
     assert res.index.min() >= 0 and res.index.max() < 60
 
 
+@pytest.mark.parametrize("threads", [2, 3, 5])
+def test_parallel_source_groups_match_brute_force(threads):
+    """Sources cut into groups, one pruned run per thread (each dropping labels that another
+    run's k-th distance beats): the merged labels equal the brute force's, on a cap of sources
+    (the far side of the sphere sees all groups compete) and on separate components."""
+    V1, F1 = sphere_mesh(subdiv=4)
+    V2, F2 = sphere_mesh(subdiv=2, R=0.3)
+    V = np.concatenate([V1, V2 + [0, 0, 3]])
+    F = np.concatenate([F1, F2 + len(V1)])
+    rng = np.random.default_rng(11)
+    cap = np.nonzero(V[F].mean(1)[:, 2] > 0.3)[0]
+    tri = rng.choice(cap, 80, replace=False)
+    bary = rng.dirichlet([1, 1, 1], 80)
+    s = GeodesicSolver(V, F)
+    ref_i, ref_d = brute_knn(s, tri, bary, 10)
+    res = s.knn(tri, bary, k=10, threads=threads)
+    one = s.knn(tri, bary, k=10, threads=1)
+    assert np.allclose(res.dist, ref_d, rtol=1e-12, atol=0)
+    assert np.mean(res.index == ref_i) > 0.999
+    assert np.array_equal(res.index, one.index) and np.array_equal(res.dist, one.dist)
+
+
+def test_knn_kernel_prunes_with_the_other_runs_bounds():
+    """The kernel's ``bound`` rows: a run writes its k-th distances in its own row and drops
+    labels that another row already beats, so a vertex where the other run is nearer gets none
+    of this run's labels."""
+    from vfa.geometry._kernels import knn_labels
+
+    # a path graph 0 - 1 - 2 - 3 - 4, unit edges; one source at vertex 0
+    n = 5
+    indptr = np.array([0, 1, 3, 5, 7, 8])
+    indices = np.array([1, 0, 2, 1, 3, 2, 4, 3])
+    w = np.ones(8)
+    seed = (np.array([0]), np.array([0]), np.array([0.0]))
+    bound = np.full((2, n), np.inf)
+    i, d = knn_labels(indptr, indices, w, *seed, n, 1, bound, 0)
+    assert np.array_equal(d[:, 0], [0, 1, 2, 3, 4]) and np.array_equal(bound[0], [0, 1, 2, 3, 4])
+    # another run already holds a label at distance 1.5 at vertex 2: this run stops there
+    bound = np.full((2, n), np.inf)
+    bound[1, 2] = 1.5
+    i, d = knn_labels(indptr, indices, w, *seed, n, 1, bound, 0)
+    assert np.array_equal(d[:2, 0], [0, 1]) and np.isinf(d[2:, 0]).all() and (i[2:, 0] == -1).all()
+
+
+def test_bad_thread_count():
+    V, F = sphere_mesh(subdiv=1)
+    for bad in (0, -1, 1.5):
+        with pytest.raises(ValueError, match="threads"):
+            GeodesicSolver(V, F).knn([0], [[1, 0, 0]], threads=bad)
+
+
 def test_knn_pairs_against_potpourri3d_exact_geodesics():
     """The pairs the weights use (each vertex's 10 nearest sources) against exact polyhedral
     geodesics (potpourri3d's edge-flip solver) on a bumpy, irregular mesh; sources at vertices."""
@@ -378,3 +429,17 @@ def test_compiled_graph_build_matches_slow_references():
     ref = csr_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(len(V), len(V)))
     assert np.array_equal(indptr, ref.indptr) and np.array_equal(indices, ref.indices)
     assert np.array_equal(data, ref.data)
+
+
+def test_threaded_graph_build_is_the_single_loop_graph(monkeypatch):
+    """A mesh large enough for the strips to be found in face ranges, one per thread: the same
+    edges, bit for bit, as one loop over all faces."""
+    import vfa.geometry.geodesic as geo
+    from vfa.geometry._kernels import strip_edges, unique_edges
+
+    V, F = sphere_mesh(subdiv=6, jitter=0.2)  # 81,920 faces
+    assert len(F) >= 50_000
+    monkeypatch.setattr(geo, "default_threads", lambda: 3)
+    i, j, w, layout = geo.build_surface_graph(V, F)
+    ri, rj, rw = unique_edges(len(V), V, F, *strip_edges(V, F, *geo.face_layout(V, F), 4))
+    assert np.array_equal(i, ri) and np.array_equal(j, rj) and np.array_equal(w, rw)

@@ -2,7 +2,7 @@
 
 - :func:`knn_labels`: the ``k`` nearest sources of every vertex, behind
   :meth:`vfa.geometry.geodesic.GeodesicSolver.knn`;
-- :func:`face_neighbours`, :func:`face_frames`, :func:`strip_edges`, :func:`unique_edges`,
+- :func:`face_neighbours`, :func:`face_frames`, :func:`strip_edges` (:func:`strip_edges_of`), :func:`unique_edges`,
   :func:`symmetric_csr`: the surface graph (:func:`vfa.geometry.geodesic.face_layout`,
   :func:`vfa.geometry.geodesic.build_surface_graph`), with the arithmetic of the numpy versions
   they replaced, so the graph is the same bit for bit (``tests/test_geodesic.py`` checks them
@@ -15,9 +15,9 @@
 The first use after an install compiles them (a few seconds, once: ``cache=True`` keeps the
 machine code beside the module).
 
-``k``-label Dijkstra: one priority queue of (distance, vertex, source) labels; a vertex keeps at
-most ``k`` tentative labels of distinct sources and is *settled* for a source when that label
-leaves the queue. Exact on the graph: if source ``s`` is among the ``k`` nearest of ``v`` and the
+``k``-label Dijkstra: a vertex keeps at most ``k`` tentative labels (source, distance) of
+distinct sources and is *settled* for a source when that label leaves the priority queue (of
+vertices, keyed by their nearest unsettled label). Exact on the graph: if source ``s`` is among the ``k`` nearest of ``v`` and the
 shortest path from ``s`` to ``v`` passes through ``u``, then ``s`` is also among the ``k`` nearest
 of ``u`` (any ``k`` sources nearer to ``u`` would be nearer to ``v`` through ``u``), so dropping
 labels that are not among a vertex's ``k`` best never loses a needed path. Each vertex settles at
@@ -32,8 +32,9 @@ import numba
 
 
 @numba.njit(cache=True, nogil=True)
-def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
-    """The ``k`` nearest sources of every vertex of a graph.
+def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me):
+    """The ``k`` nearest sources of every vertex of a graph, or of one group of sources in a
+    parallel run (:meth:`vfa.geometry.geodesic.GeodesicSolver.knn`).
 
     Args:
         indptr, indices, weights: CSR adjacency of the ``n`` vertices (directed rows; parallel
@@ -41,43 +42,56 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
         seed_v, seed_s, seed_d: ``(E,)`` initial labels: source ``seed_s`` reaches vertex
             ``seed_v`` at distance ``seed_d`` (a source's edges to its surroundings).
         k: labels per vertex.
+        bound: ``(P, n) float64``, inf at the start: row ``me`` is this run's; this run writes
+            there the largest of a vertex's labels once it holds ``k`` (so ``k`` sources of its
+            group are at most that far). The other rows are other runs' (other threads, other
+            source groups, running at the same time): a label at least as long as any row's
+            value at its vertex cannot be among the vertex's ``k`` nearest of all groups, and is
+            dropped. Any value read there is an upper bound of the true ``k``-th distance, so
+            the labels that matter are exact whatever the threads' timing.
+        me: this run's row of ``bound``.
 
     Returns ``index (n, k) int64`` (-1 = fewer than ``k`` sources reach the vertex) and
-    ``dist (n, k) float64`` (inf there), each row sorted by distance.
+    ``dist (n, k) float64`` (inf there), each row sorted by distance. With one row in ``bound``
+    these are the exact ``k`` nearest; with several, each run's rows hold its group's sources
+    among the ``k`` nearest of all groups with their exact distances (and perhaps others,
+    farther), so the ``k`` smallest of the runs' rows merged are the exact answer.
 
-    The queue is an indexed 4-ary heap of label slots (vertex x k): a better offer lowers its
-    slot's key in place, so every pop settles a label (4-ary: half the depth of a binary heap,
-    10-15 % faster here, the same labels). One loop body, no helper calls (a call
-    passing arrays costs reference counting per edge).
+    The queue is an indexed 4-ary heap of vertices, each keyed by its nearest unsettled label: a
+    pop settles that label and puts the vertex back with its next one, and an offer touches the
+    heap only when it becomes its vertex's nearest (a heap of label slots, one per vertex and
+    label, was 18 % slower: ten times the entries, and a heap update for every accepted offer).
+    One loop body, no helper calls (a call passing arrays costs reference counting per edge).
     """
-    tent_s = np.full(n * k, -1, np.int32)  # label slot v*k+t: source, distance, settled
+    tent_s = np.full(n * k, -1, np.int32)
     tent_d = np.full(n * k, np.inf)
     tent_done = np.zeros(n * k, np.bool_)
     ntent = np.zeros(n, np.int32)
-    maxd = np.full(n, np.inf)  # the largest tentative distance once a vertex holds k labels
+    maxd = bound[me]
+    P = bound.shape[0]
     out_s = np.full((n, k), -1, np.int64)
     out_d = np.full((n, k), np.inf)
     nset = np.zeros(n, np.int32)
-    heap = np.empty(n * k, np.int32)  # slots, ordered by tent_d
-    hkey = np.empty(n * k)  # their keys
-    pos = np.full(n * k, -1, np.int32)  # where each slot sits in the heap
+    heap = np.empty(n, np.int32)   # vertices keyed by their nearest unsettled label
+    hkey = np.empty(n)
+    pos = np.full(n, -1, np.int32)
     size = 0
     nseed = len(seed_v)
     q = 0
     while True:
-        if q < nseed:  # first the seeds, each as a one-edge relaxation
+        if q < nseed:
             v, s, d = -1, seed_s[q], 0.0
             lo, hi = q, q + 1
             q += 1
         else:
             if size == 0:
                 break
-            top = heap[0]
+            v = heap[0]
             size -= 1
             last = heap[size]
             dl = hkey[size]
             i = 0
-            while True:  # sift the last slot down from the root
+            while True:
                 c = 4 * i + 1
                 if c >= size:
                     break
@@ -96,21 +110,52 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
                 heap[i] = last
                 hkey[i] = dl
                 pos[last] = i
-            pos[top] = -1
-            v = top // k
-            s = tent_s[top]
-            d = tent_d[top]
-            tent_done[top] = True
+            pos[v] = -1
+            base = v * k
+            j = -1
+            d = np.inf
+            d2 = np.inf
+            for t in range(base, base + ntent[v]):
+                if not tent_done[t]:
+                    if tent_d[t] < d:
+                        d2 = d
+                        d = tent_d[t]
+                        j = t
+                    elif tent_d[t] < d2:
+                        d2 = tent_d[t]
+            s = tent_s[j]
+            tent_done[j] = True
             out_s[v, nset[v]] = s
             out_d[v, nset[v]] = d
             nset[v] += 1
+            if d2 < np.inf:  # v back in the queue with its next label
+                i = size
+                size += 1
+                while i > 0:
+                    p = (i - 1) >> 2
+                    if hkey[p] <= d2:
+                        break
+                    heap[i] = heap[p]
+                    hkey[i] = hkey[p]
+                    pos[heap[i]] = i
+                    i = p
+                heap[i] = v
+                hkey[i] = d2
+                pos[v] = i
             lo, hi = indptr[v], indptr[v + 1]
         for e in range(lo, hi):
             if v < 0:
                 w, nd = seed_v[e], seed_d[e]
             else:
                 w, nd = indices[e], d + weights[e]
-            if nd >= maxd[w]:  # w holds k labels, all nearer: s is not among its k nearest
+            if nd >= maxd[w]:
+                continue
+            pruned = False
+            for o in range(P):
+                if o != me and nd >= bound[o, w]:
+                    pruned = True
+                    break
+            if pruned:
                 continue
             base = w * k
             j = -1
@@ -125,7 +170,7 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
                 j = base + ntent[w]
                 ntent[w] += 1
                 tent_s[j] = s
-            else:  # replace the worst unsettled label (maxd says one is worse than nd)
+            else:
                 worst = -1.0
                 for u in range(base, base + k):
                     if not tent_done[u] and tent_d[u] > worst:
@@ -141,9 +186,11 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
                     if tent_d[u] > m:
                         m = tent_d[u]
                 maxd[w] = m
-            # insert slot j, or lower its key: sift up
-            i = pos[j]
-            if i < 0:
+            i = pos[w]
+            if i >= 0:
+                if hkey[i] <= nd:
+                    continue
+            else:
                 i = size
                 size += 1
             while i > 0:
@@ -154,9 +201,9 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k):
                 hkey[i] = hkey[p]
                 pos[heap[i]] = i
                 i = p
-            heap[i] = j
+            heap[i] = w
             hkey[i] = nd
-            pos[j] = i
+            pos[w] = i
     return out_s, out_d
 
 
@@ -346,6 +393,8 @@ def symmetric_csr(n, i, j, w):
         data[fill[i[e]]] = w[e]
         fill[i[e]] += 1
     return indptr, indices, data
+
+
 @numba.njit(cache=True, nogil=True, inline="always")
 def _cross(px, py, qx, qy, ax, ay, bx, by):
     """Whether segment PQ crosses segment AB strictly inside AB (2D); as
@@ -368,13 +417,21 @@ def strip_edges(V, F, nb, far, P2, U, strips):
     ``nb, far (F,3)``: the face across the edge opposite each corner and its far vertex (-1 =
     none); ``P2 (F,3,2)``: each face laid out in 2D; ``U (F,3,2)``: the far vertex across each
     edge unfolded into that layout."""
-    m = len(F)
+    return strip_edges_of(V, F, nb, far, P2, U, strips, 0, len(F))
+
+
+@numba.njit(cache=True, nogil=True)
+def strip_edges_of(V, F, nb, far, P2, U, strips, f0, f1):
+    """:func:`strip_edges` of the faces ``f0 .. f1 - 1`` only (the strips may reach any face):
+    threads build the graph in face ranges, and the edges of all ranges together are those of
+    :func:`strip_edges`."""
+    m = f1 - f0
     cap = 3 * m * (1 + (strips >= 3) + 4 * (strips >= 4))
     I = np.empty(cap, np.int64)
     J = np.empty(cap, np.int64)
     W = np.empty(cap)
     n = 0
-    for f in range(m):
+    for f in range(f0, f1):
         for k in range(3):  # 2-strip: corner k to the far vertex across the edge opposite it
             a, b = (k + 1) % 3, (k + 2) % 3
             if nb[f, k] >= 0 and _cross(P2[f, k, 0], P2[f, k, 1], U[f, k, 0], U[f, k, 1],

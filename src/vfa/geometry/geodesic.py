@@ -25,6 +25,9 @@ Method (chosen by measurement, see ``benchmarks/bench_retarget.py``):
   among the ``k`` nearest of every vertex on its shortest path to ``v``). The cost is that of about
   ``k`` single-source Dijkstras over the whole mesh, whatever the number of sources, and no vertex
   is far from the sources any more: the back of a head gets its exact graph distances too.
+  On several cores the sources are cut into bands, one run per band and thread, each dropping
+  the labels another run's ``k``-th distances already beat (so each run covers about its own
+  band); the merged labels are the single run's.
 * Components (separate eyeballs, teeth, ...) that hold no source are bound to the ``k`` nearest
   sources by Euclidean distance (``KNNResult.euclidean_fallback``): they have no surface path to any
   controller, and Euclidean proximity makes an eyeball follow its eyelids and teeth the lips.
@@ -52,6 +55,9 @@ __all__ = [
     "surface_points",
     "mesh_hash",
     "default_cache_dir",
+    "default_threads",
+    "source_groups",
+    "merge_knn",
 ]
 
 
@@ -158,9 +164,10 @@ def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4
     strips of three triangles, 4 = + strips of four (compiled loops over the faces,
     ``vfa.geometry._kernels.strip_edges`` and ``unique_edges``). Also returns the per-face layout
     ``(nb, far, P2, U)`` (:func:`face_layout`) used to join sources to their surroundings, or
-    None for ``strips=1``.
+    None for ``strips=1``. The strips of a large mesh are found in face ranges, one per thread
+    (:func:`default_threads`); the edge set is the same.
     """
-    from vfa.geometry._kernels import strip_edges, unique_edges
+    from vfa.geometry._kernels import strip_edges_of, unique_edges
 
     V = np.ascontiguousarray(vertices, dtype=np.float64)
     Fc = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
@@ -169,13 +176,66 @@ def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4
     w = np.zeros(0)
     if strips >= 2 and len(Fc):
         layout = face_layout(V, Fc)
-        i, j, w = strip_edges(V, Fc, *layout, strips)
+        P = default_threads() if len(Fc) >= 50_000 else 1  # a thread's start is not free
+        cuts = np.linspace(0, len(Fc), P + 1).astype(np.int64)
+        args = [(V, Fc, *layout, strips, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]
+        if P == 1:
+            i, j, w = strip_edges_of(*args[0])
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(P) as pool:  # the kernel releases the GIL
+                parts = list(pool.map(lambda a: strip_edges_of(*a), args))
+            i, j, w = (np.concatenate([q[c] for q in parts]) for c in range(3))
+    # one edge set whatever the order of the pieces (unique_edges keeps each pair's shortest)
     return unique_edges(len(V), V, Fc, i, j, w) + (layout,)
 
 
 def surface_points(vertices: np.ndarray, faces: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
     """Points on triangles: ``tri (K,)``, ``bary (K,3)`` -> ``(K,3)``."""
     return np.einsum("kc,kcd->kd", np.asarray(bary, dtype=np.float64), vertices[faces[tri]])
+
+
+def default_threads() -> int:
+    """Threads for :meth:`GeodesicSolver.knn`: the cores this process may use, at most 4 (more
+    groups of sources overlap more, and the runs share the memory bus)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+def source_groups(points: np.ndarray, n: int) -> np.ndarray:
+    """``(K,) int64`` group of each point ``(K, 3)``: ``n`` groups of (nearly) equal size, cut
+    along the points' principal axis, so that each group is a compact band of the surface."""
+    K = len(points)
+    if n <= 1 or K == 0:
+        return np.zeros(K, np.int64)
+    c = points - points.mean(0)
+    axis = np.linalg.svd(c, full_matrices=False)[2][0]
+    order = np.argsort(c @ axis, kind="stable")
+    group = np.empty(K, np.int64)
+    group[order] = np.arange(K) * n // K
+    return group
+
+
+def merge_knn(index: list, dist: list, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest of several ``(V, k)`` label sets of the same vertices: rows ordered by
+    distance, then source index (so equal distances come out in one order). Returns
+    ``index (V, k) int64``, ``dist (V, k) float64``."""
+    I = np.concatenate(index, axis=1)
+    D = np.concatenate(dist, axis=1)
+    o = _row_order(I, D)[:, :k]
+    return np.take_along_axis(I, o, 1), np.take_along_axis(D, o, 1)
+
+
+def _row_order(I: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Per row, the order of the columns by ``(D, I)`` (-1 indices, at inf, last)."""
+    key_i = np.where(I < 0, np.iinfo(np.int64).max, I)
+    o = np.argsort(key_i, axis=1, kind="stable")
+    o2 = np.argsort(np.take_along_axis(D, o, 1), axis=1, kind="stable")
+    return np.take_along_axis(o, o2, 1)
 
 
 # ---------------------------------------------------------------------- solver
@@ -323,13 +383,19 @@ class GeodesicSolver:
         src = np.asarray(sources, dtype=np.int64).reshape(-1)
         return np.asarray(dijkstra(self._vertex_graph(), directed=False, indices=src, min_only=True))
 
-    def knn(self, tri, bary, k: int = 10) -> KNNResult:
+    def knn(self, tri, bary, k: int = 10, threads: int | None = None) -> KNNResult:
         """The ``k`` nearest sources of every vertex by geodesic distance (exact on the surface
         graph: one ``k``-label Dijkstra, module docstring).
 
         Args:
             tri: ``(K,)`` triangle of each source; bary: ``(K,3)`` its barycentrics.
             k: neighbours per vertex.
+            threads: parallel runs (None: :func:`default_threads`). The sources are cut into
+                that many groups along their longest axis, one ``k``-label Dijkstra per group
+                runs in its own thread, and each prunes its labels with the others' ``k``-th
+                distances as they go (``vfa.geometry._kernels.knn_labels``), so a group's labels
+                stop where another group's sources are nearer. The merged labels are the same as
+                one run's, whatever the timing (ties aside).
 
         Returns a :class:`KNNResult`. Vertices of components without any source get the ``k``
         nearest sources by Euclidean distance (``euclidean_fallback`` True); vertices of
@@ -352,11 +418,28 @@ class GeodesicSolver:
             raise ValueError("source barycentrics must be finite")
         if k < 1:
             raise ValueError(f"k must be at least 1, got {k}")
+        if threads is not None and (int(threads) != threads or threads < 1):
+            raise ValueError(f"threads must be a positive integer, got {threads}")
         k_eff = min(k, S)
         snode, nodes, sw, pts = self._source_edges(tri, bary)
         G = self._vertex_graph()
-        best_i, best_d = knn_labels(G.indptr, G.indices, G.data, nodes.astype(np.int64), snode.astype(np.int64), sw,
-                                    self.n, k_eff)
+        P = max(1, min(default_threads() if threads is None else int(threads), S // k_eff))
+        group = source_groups(pts, P)[snode]
+        bound = np.full((P, self.n), np.inf)  # each run's k-th distances, read by the others
+        runs = []
+        for p in range(P):
+            m = group == p
+            runs.append((G.indptr, G.indices, G.data, nodes[m].astype(np.int64), snode[m].astype(np.int64), sw[m],
+                         self.n, k_eff, bound, p))
+        if P == 1:
+            parts = [knn_labels(*runs[0])]
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(P) as pool:  # the kernel releases the GIL
+                parts = list(pool.map(lambda a: knn_labels(*a), runs))
+        # one order for equal distances, however many runs
+        best_i, best_d = merge_knn([q[0] for q in parts], [q[1] for q in parts], k_eff)
         # components without any source: Euclidean
         fallback = ~np.isfinite(best_d[:, 0])
         if fallback.any():
