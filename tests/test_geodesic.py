@@ -194,6 +194,26 @@ def test_parallel_source_groups_match_brute_force(threads):
     assert np.array_equal(res.index, one.index) and np.array_equal(res.dist, one.dist)
 
 
+def test_merge_knn_against_a_sort():
+    """The merge of label sets: the k smallest by (distance, index), -1 / inf padding last."""
+    from vfa.geometry.geodesic import merge_knn
+
+    rng = np.random.default_rng(3)
+    V, k = 300, 4
+    parts_i, parts_d = [], []
+    for p in range(3):
+        d = np.round(rng.random((V, k)), 1)  # many equal distances
+        i = rng.permutation(V * k).reshape(V, k) % 50 + 50 * p  # groups hold distinct sources
+        none = rng.random((V, k)) < 0.3
+        parts_i.append(np.where(none, -1, i))
+        parts_d.append(np.where(none, np.inf, d))
+    I, D = merge_knn(parts_i, parts_d, k)
+    for v in range(V):
+        cand = sorted((d, i) for p in range(3) for i, d in zip(parts_i[p][v], parts_d[p][v]) if i >= 0)[:k]
+        cand += [(np.inf, -1)] * (k - len(cand))
+        assert [c[1] for c in cand] == list(I[v]) and [c[0] for c in cand] == list(D[v])
+
+
 def test_knn_kernel_prunes_with_the_other_runs_bounds():
     """The kernel's ``bound`` rows: a run writes its k-th distances in its own row and drops
     labels that another row already beats, so a vertex where the other run is nearer gets none

@@ -1,6 +1,6 @@
 """Compiled loops (numba) of the geometry stage: what numpy cannot vectorise or does in too many passes.
 
-- :func:`knn_labels`: the ``k`` nearest sources of every vertex, behind
+- :func:`knn_labels`, :func:`merge_labels`: the ``k`` nearest sources of every vertex, behind
   :meth:`vfa.geometry.geodesic.GeodesicSolver.knn`;
 - :func:`face_neighbours`, :func:`face_frames`, :func:`strip_edges` (:func:`strip_edges_of`), :func:`unique_edges`,
   :func:`symmetric_csr`: the surface graph (:func:`vfa.geometry.geodesic.face_layout`,
@@ -205,6 +205,37 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
             hkey[i] = nd
             pos[w] = i
     return out_s, out_d
+
+
+@numba.njit(cache=True, nogil=True)
+def merge_labels(index, dist, k):
+    """Per row, the ``k`` labels of ``index, dist (V, m)`` (-1 / inf = none) with the smallest
+    distances, ordered by distance and then source index (one order for equal distances, however
+    the labels were split among runs): ``(V, k)`` int64 / float64. An insertion sort of each row."""
+    V, m = index.shape
+    out_i = np.full((V, k), -1, np.int64)
+    out_d = np.full((V, k), np.inf)
+    bi = np.empty(m, np.int64)
+    bd = np.empty(m)
+    for v in range(V):
+        n = 0
+        for c in range(m):
+            s = index[v, c]
+            if s < 0:
+                continue
+            d = dist[v, c]
+            y = n
+            while y > 0 and (bd[y - 1] > d or (bd[y - 1] == d and bi[y - 1] > s)):
+                bd[y] = bd[y - 1]
+                bi[y] = bi[y - 1]
+                y -= 1
+            bd[y] = d
+            bi[y] = s
+            n += 1
+        for c in range(min(n, k)):
+            out_i[v, c] = bi[c]
+            out_d[v, c] = bd[c]
+    return out_i, out_d
 
 
 # ---------------------------------------------------------------------- surface graph edges

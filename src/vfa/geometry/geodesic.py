@@ -221,21 +221,15 @@ def source_groups(points: np.ndarray, n: int) -> np.ndarray:
 
 
 def merge_knn(index: list, dist: list, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest of several ``(V, k)`` label sets of the same vertices: rows ordered by
-    distance, then source index (so equal distances come out in one order). Returns
-    ``index (V, k) int64``, ``dist (V, k) float64``."""
-    I = np.concatenate(index, axis=1)
-    D = np.concatenate(dist, axis=1)
-    o = _row_order(I, D)[:, :k]
-    return np.take_along_axis(I, o, 1), np.take_along_axis(D, o, 1)
+    """The ``k`` nearest of several ``(V, k)`` label sets of the same vertices (-1 / inf = none):
+    rows ordered by distance, then source index (so equal distances come out in one order).
+    Returns ``index (V, k) int64``, ``dist (V, k) float64``
+    (``vfa.geometry._kernels.merge_labels``)."""
+    from vfa.geometry._kernels import merge_labels
 
-
-def _row_order(I: np.ndarray, D: np.ndarray) -> np.ndarray:
-    """Per row, the order of the columns by ``(D, I)`` (-1 indices, at inf, last)."""
-    key_i = np.where(I < 0, np.iinfo(np.int64).max, I)
-    o = np.argsort(key_i, axis=1, kind="stable")
-    o2 = np.argsort(np.take_along_axis(D, o, 1), axis=1, kind="stable")
-    return np.take_along_axis(o, o2, 1)
+    I = np.ascontiguousarray(np.concatenate(index, axis=1), dtype=np.int64)
+    D = np.ascontiguousarray(np.concatenate(dist, axis=1), dtype=np.float64)
+    return merge_labels(I, D, k)
 
 
 # ---------------------------------------------------------------------- solver
