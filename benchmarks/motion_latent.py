@@ -9,7 +9,11 @@ also with only the colour or only the depth of the expressive frame. A motion th
 register cannot reach the flow. With a trainer checkpoint trained with
 ``lambda_motion`` and ``--data``, it also prints how well the motion-code read-out
 (:class:`vfa.training.losses.MotionCodeProbe`) predicts each code entry on that split's frames
-(correlation, RMSE in code units).
+(correlation, RMSE in code units). With ``--readout DATA [DATA ...]`` (synthetic worlds), it fits
+a ridge regression from the frozen network's ``A`` (and from the encoder latent ``z``) to the
+motion codes on the ``train`` split's frames and prints each code's correlation on those frames
+and on the ``test`` split's (people never in training): what the motion path carries, for any
+model file, without a probe trained alongside it.
 """
 
 from __future__ import annotations
@@ -81,6 +85,47 @@ def probe_report(ckpt: dict, model, data: str, split: str, pairs: int) -> list[t
     return rows
 
 
+def ridge_readout(model, roots: list[str], pairs: int, lam: float = 100.0) -> dict:
+    """``{"A": (train corr, test corr), "z": (...)}``, each ``(K,)`` over the motion codes, of a
+    ridge regression (features standardised on the training frames, weight ``lam``) fitted on
+    the ``train`` split's driving frames of ``roots`` and applied to the ``test`` split's."""
+    from vfa.data.datasets import PairDataset
+
+    def features(split):
+        Z, A, Y = [], [], []
+        for root in roots:
+            ds = PairDataset(root, model.config.size, split=split, pairs_per_clip=pairs, motion_targets=True,
+                             augment=False, seed=3)
+            for k in range(0, len(ds), 32):
+                items = [ds[i] for i in range(k, min(k + 32, len(ds)))]
+                with torch.no_grad():
+                    z, _, a = model.encode(torch.stack([it["driving"] for it in items]))
+                Z.append(z.numpy())
+                A.append(a.numpy())
+                Y.append(np.stack([it["motion"][1].numpy() for it in items]))
+        return np.concatenate(Z), np.concatenate(A), np.concatenate(Y).astype(np.float64)
+
+    Ztr, Atr, Ytr = features("train")
+    Zte, Ate, Yte = features("test")
+    return {"A": ridge_correlations(Atr, Ytr, Ate, Yte, lam), "z": ridge_correlations(Ztr, Ytr, Zte, Yte, lam)}
+
+
+def ridge_correlations(Xtr, Ytr, Xte, Yte, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ridge regression ``Xtr (N,D) -> Ytr (N,K)`` (features standardised on ``Xtr``, targets
+    centred, penalty ``lam``), then the Pearson correlation of each target column between the
+    prediction and the truth on the fitting rows and on ``Xte, Yte``: ``((K,), (K,))``, nan where
+    a column does not vary."""
+    def corr(p, t):
+        p, t = p - p.mean(0), t - t.mean(0)
+        den = np.sqrt((p**2).sum(0) * (t**2).sum(0))
+        return np.where(den > 0, (p * t).sum(0) / np.where(den > 0, den, 1), np.nan)
+
+    mu, sd = Xtr.mean(0), Xtr.std(0) + 1e-6
+    a, b = (Xtr - mu) / sd, (Xte - mu) / sd
+    W = np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ (Ytr - Ytr.mean(0)))
+    return corr(a @ W, Ytr), corr(b @ W, Yte)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model")
@@ -88,6 +133,8 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--pairs", type=int, default=8, help="pairs per clip for the read-out report")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--readout", nargs="+", default=None, metavar="DATA",
+                    help="synthetic worlds: ridge read-out of the motion codes from A and z, train -> test split")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from vfa.animation.persist import load_pretrained
@@ -96,6 +143,15 @@ def main() -> None:
     print(f"{'expression (0.8)':18s} {'|dz|':>7s} {'|dA|':>7s} {'|dA| colour only':>17s} {'|dA| depth only':>16s}")
     for name, (dz, da, dc, dd) in expression_response(model).items():
         print(f"{name:18s} {dz:7.3f} {da:7.3f} {dc:17.3f} {dd:16.3f}")
+    if a.readout:
+        from vfa.synthetic.expressions import MOTION_CODE_NAMES
+
+        res = ridge_readout(model, a.readout, a.pairs)
+        print(f"\nridge read-out of the motion codes ({', '.join(a.readout)}; {a.pairs} pairs per clip), "
+              "correlation on the training / held-out frames:")
+        print(f"{'code':12s} {'from A':>13s} {'from z':>13s}")
+        for k, name in enumerate(MOTION_CODE_NAMES):
+            print(f"{name:12s} {res['A'][0][k]:6.2f} {res['A'][1][k]:6.2f} {res['z'][0][k]:6.2f} {res['z'][1][k]:6.2f}")
     if a.model.endswith(".pt") and a.data:
         from vfa.training.trainer import load_checkpoint
 

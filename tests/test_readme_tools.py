@@ -1,4 +1,5 @@
-"""The README's measuring tools: scripts/retarget_table.py and benchmarks/demo_roughness.py."""
+"""The README's measuring tools: scripts/retarget_table.py, benchmarks/demo_roughness.py, the read-outs of
+benchmarks/motion_latent.py."""
 
 import json
 import subprocess
@@ -107,3 +108,21 @@ def test_expression_visibility_refuses_a_folder_without_clips(tmp_path):
     r = _run("benchmarks/expression_visibility.py", "--data", tmp_path, "--steps", 1)
     assert r.returncode != 0
     assert r.stderr.strip().splitlines() == [f"expression_visibility: no clips with ground truth under {tmp_path}/train"]
+
+
+def test_ridge_readout_against_least_squares():
+    """motion_latent's ridge read-out: with a tiny penalty it is ordinary least squares (its
+    predictions correlate with numpy's lstsq fit's at 1), a code that is a linear function of the
+    features reads at ~1 on held-out rows, one independent of them at ~0."""
+    ridge = _benchmark("motion_latent").ridge_correlations
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((600, 8)) * [1, 2, 3, 4, 5, 6, 7, 8] + 3
+    Y = np.c_[X @ rng.standard_normal(8) + 0.01 * rng.standard_normal(600), rng.standard_normal(600)]
+    tr, te = ridge(X[:400], Y[:400], X[400:], Y[400:], lam=1e-9)
+    assert te[0] > 0.999 and abs(te[1]) < 0.2 and tr[0] > 0.999
+    # the training correlation of the second column is that of the least-squares fit
+    A = np.c_[X[:400], np.ones(400)]
+    fit = A @ np.linalg.lstsq(A, Y[:400, 1], rcond=None)[0]
+    assert np.isclose(tr[1], np.corrcoef(fit, Y[:400, 1])[0, 1], atol=1e-6)
+    # a constant column has no correlation
+    assert np.isnan(ridge(X[:400], np.ones((400, 1)), X[400:], np.ones((200, 1)), 1.0)[1][0])
