@@ -1,5 +1,6 @@
 """The README's measuring tools: scripts/retarget_table.py, benchmarks/demo_roughness.py, the read-outs of
-benchmarks/motion_latent.py."""
+benchmarks/motion_latent.py,
+scripts/pretrain_encoder.py."""
 
 import json
 import subprocess
@@ -24,6 +25,16 @@ def _benchmark(name):
         return importlib.import_module(name)
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
+
+
+def _benchmark_script(name):
+    """``scripts/<name>.py`` as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def _method(mean, p95, lip=None, blink=(1.5, 0.3), depth=None):
@@ -126,3 +137,39 @@ def test_ridge_readout_against_least_squares():
     assert np.isclose(tr[1], np.corrcoef(fit, Y[:400, 1])[0, 1], atol=1e-6)
     # a constant column has no correlation
     assert np.isnan(ridge(X[:400], np.ones((400, 1)), X[400:], np.ones((200, 1)), 1.0)[1][0])
+
+
+def test_pretrain_encoder_trains_the_encoder_only(tmp_path, tiny_world):
+    """scripts/pretrain_encoder.py: a few steps change the encoder, leave every other weight as it
+    was, and write a model `vfa train --init` loads; a world without motion codes and an output
+    that is not .safetensors are refused with one line."""
+    import torch
+
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import load_pretrained, save_model
+
+    init = save_model(RGBDAnimator("tiny-64"), tmp_path / "init.safetensors")
+    out = tmp_path / "enc.safetensors"
+    script = _benchmark_script("pretrain_encoder")
+    assert script.main(["--init", str(init), "--data", str(tiny_world), "--out", str(out), "--steps", "3",
+                        "--batch", "2"]) == 0
+    a, b = load_pretrained(init).state_dict(), load_pretrained(out).state_dict()
+    moved = {k for k in a if not torch.equal(a[k], b[k])}
+    assert moved and all(k.startswith("encoder.") for k in moved)
+    assert any(k.startswith("encoder.net_app") for k in moved) and any(k.startswith("encoder.fc") for k in moved)
+    # refusals
+    r = _run("scripts/pretrain_encoder.py", "--init", init, "--data", tiny_world, "--out", tmp_path / "x.pt")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"pretrain_encoder: {tmp_path / 'x.pt'}: the output should be a .safetensors file"]
+    assert not (tmp_path / "x.pt").exists()
+    import shutil
+
+    bare = tmp_path / "no_codes"
+    shutil.copytree(tiny_world, bare)
+    for gt in bare.rglob("gt"):
+        shutil.rmtree(gt)
+    r = _run("scripts/pretrain_encoder.py", "--init", init, "--data", bare, "--out", tmp_path / "y.safetensors")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"pretrain_encoder: {bare}: no ground-truth motion codes (gt/<clip>.npz): not a synthetic world"]
+    assert not (tmp_path / "y.safetensors").exists()
