@@ -4,8 +4,8 @@
         --data runs/photos128 runs/photos128x runs/photos128x2 --out runs/r8/enc.safetensors \\
         [--minutes 40] [--steps N] [--batch 4] [--lr 1e-3] [--keep 1.0] [--seed 0]
 
-An experiment beyond the paper (round 8 of the CPU campaign, ``checkpoints/README.md``). Each step
-encodes the source and driving frames of a batch of pairs and trains:
+An experiment beyond the paper (round 8 of the CPU campaign: README, "Measured figures", after
+round 7). Each step encodes the source and driving frames of a batch of pairs and trains:
 
 * the encoder (``net_app`` and the motion MLP) and a linear read-out
   (:class:`vfa.training.losses.MotionCodeProbe`, the one ``lambda_motion`` uses) so that the
