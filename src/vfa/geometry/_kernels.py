@@ -58,9 +58,10 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
     farther), so the ``k`` smallest of the runs' rows merged are the exact answer.
 
     The queue is an indexed 4-ary heap of vertices, each keyed by its nearest unsettled label: a
-    pop settles that label and puts the vertex back with its next one, and an offer touches the
-    heap only when it becomes its vertex's nearest (a heap of label slots, one per vertex and
-    label, was 18 % slower: ten times the entries, and a heap update for every accepted offer).
+    pop settles that label and sifts the vertex down from the root with its next one (or lets it
+    leave when it has none), and an offer touches the heap only when it becomes its vertex's
+    nearest (a heap of label slots, one per vertex and label, was 18 % slower: ten times the
+    entries, and a heap update for every accepted offer).
     One loop body, no helper calls (a call passing arrays costs reference counting per edge).
     """
     tent_s = np.full(n * k, -1, np.int32)
@@ -87,9 +88,29 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
             if size == 0:
                 break
             v = heap[0]
-            size -= 1
-            last = heap[size]
-            dl = hkey[size]
+            base = v * k
+            j = -1
+            d = np.inf
+            d2 = np.inf
+            for t in range(base, base + ntent[v]):
+                if not tent_done[t]:
+                    if tent_d[t] < d:
+                        d2 = d
+                        d = tent_d[t]
+                        j = t
+                    elif tent_d[t] < d2:
+                        d2 = tent_d[t]
+            s = tent_s[j]
+            tent_done[j] = True
+            out_s[v, nset[v]] = s
+            out_d[v, nset[v]] = d
+            nset[v] += 1
+            if d2 < np.inf:  # v stays at the root with its next label: sift it down
+                last, dl = v, d2
+            else:  # v leaves the queue: the last entry moves to the root
+                pos[v] = -1
+                size -= 1
+                last, dl = heap[size], hkey[size]
             i = 0
             while True:
                 c = 4 * i + 1
@@ -110,38 +131,6 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
                 heap[i] = last
                 hkey[i] = dl
                 pos[last] = i
-            pos[v] = -1
-            base = v * k
-            j = -1
-            d = np.inf
-            d2 = np.inf
-            for t in range(base, base + ntent[v]):
-                if not tent_done[t]:
-                    if tent_d[t] < d:
-                        d2 = d
-                        d = tent_d[t]
-                        j = t
-                    elif tent_d[t] < d2:
-                        d2 = tent_d[t]
-            s = tent_s[j]
-            tent_done[j] = True
-            out_s[v, nset[v]] = s
-            out_d[v, nset[v]] = d
-            nset[v] += 1
-            if d2 < np.inf:  # v back in the queue with its next label
-                i = size
-                size += 1
-                while i > 0:
-                    p = (i - 1) >> 2
-                    if hkey[p] <= d2:
-                        break
-                    heap[i] = heap[p]
-                    hkey[i] = hkey[p]
-                    pos[heap[i]] = i
-                    i = p
-                heap[i] = v
-                hkey[i] = d2
-                pos[v] = i
             lo, hi = indptr[v], indptr[v + 1]
         for e in range(lo, hi):
             if v < 0:
