@@ -19,6 +19,7 @@ model file, without a probe trained alongside it.
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 import torch
@@ -138,8 +139,12 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from vfa.animation.persist import load_pretrained
+    from vfa.errors import InputError
 
-    model = load_pretrained(a.model).eval()
+    try:
+        model = load_pretrained(a.model).eval()
+    except InputError as e:
+        sys.exit(f"motion_latent: {e}")
     print(f"{'expression (0.8)':18s} {'|dz|':>7s} {'|dA|':>7s} {'|dA| colour only':>17s} {'|dA| depth only':>16s}")
     for name, (dz, da, dc, dd) in expression_response(model).items():
         print(f"{name:18s} {dz:7.3f} {da:7.3f} {dc:17.3f} {dd:16.3f}")

@@ -173,3 +173,10 @@ def test_pretrain_encoder_trains_the_encoder_only(tmp_path, tiny_world):
     assert r.stderr.strip().splitlines() == [
         f"pretrain_encoder: {bare}: no ground-truth motion codes (gt/<clip>.npz): not a synthetic world"]
     assert not (tmp_path / "y.safetensors").exists()
+
+
+def test_motion_latent_refuses_a_missing_model_in_one_line(tmp_path):
+    missing = tmp_path / "none.safetensors"
+    r = _run("benchmarks/motion_latent.py", missing)
+    assert r.returncode != 0
+    assert r.stderr.strip().splitlines() == [f"motion_latent: {missing}: model checkpoint not found"]
