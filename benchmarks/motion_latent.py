@@ -23,6 +23,7 @@ import sys
 
 import numpy as np
 import torch
+from expression_visibility import correlations  # benchmarks/, beside this script
 
 
 def expression_response(model, identity: int = 0, world_seed: int = 0, amount: float = 0.8) -> dict:
@@ -116,15 +117,10 @@ def ridge_correlations(Xtr, Ytr, Xte, Yte, lam: float) -> tuple[np.ndarray, np.n
     centred, penalty ``lam``), then the Pearson correlation of each target column between the
     prediction and the truth on the fitting rows and on ``Xte, Yte``: ``((K,), (K,))``, nan where
     a column does not vary."""
-    def corr(p, t):
-        p, t = p - p.mean(0), t - t.mean(0)
-        den = np.sqrt((p**2).sum(0) * (t**2).sum(0))
-        return np.where(den > 0, (p * t).sum(0) / np.where(den > 0, den, 1), np.nan)
-
     mu, sd = Xtr.mean(0), Xtr.std(0) + 1e-6
     a, b = (Xtr - mu) / sd, (Xte - mu) / sd
     W = np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ (Ytr - Ytr.mean(0)))
-    return corr(a @ W, Ytr), corr(b @ W, Yte)
+    return correlations(a @ W, Ytr), correlations(b @ W, Yte)
 
 
 def main() -> None:

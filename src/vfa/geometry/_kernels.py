@@ -64,11 +64,11 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
     entries, and a heap update for every accepted offer).
     One loop body, no helper calls (a call passing arrays costs reference counting per edge).
     """
-    tent_s = np.full(n * k, -1, np.int32)
+    tent_s = np.full(n * k, -1, np.int32)  # label slot v*k+t: source, distance, settled
     tent_d = np.full(n * k, np.inf)
     tent_done = np.zeros(n * k, np.bool_)
     ntent = np.zeros(n, np.int32)
-    maxd = bound[me]
+    maxd = bound[me]  # this run's largest tentative distance once a vertex holds k labels
     P = bound.shape[0]
     out_s = np.full((n, k), -1, np.int64)
     out_d = np.full((n, k), np.inf)
@@ -80,14 +80,14 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
     nseed = len(seed_v)
     q = 0
     while True:
-        if q < nseed:
+        if q < nseed:  # first the seeds, each as a one-edge relaxation
             v, s, d = -1, seed_s[q], 0.0
             lo, hi = q, q + 1
             q += 1
         else:
             if size == 0:
                 break
-            v = heap[0]
+            v = heap[0]  # settle its nearest unsettled label (d, source s); d2: the next one
             base = v * k
             j = -1
             d = np.inf
@@ -137,9 +137,9 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
                 w, nd = seed_v[e], seed_d[e]
             else:
                 w, nd = indices[e], d + weights[e]
-            if nd >= maxd[w]:
+            if nd >= maxd[w]:  # w holds k labels of this run, all nearer: s is not among its k nearest
                 continue
-            pruned = False
+            pruned = False  # nor if another run holds k labels there, all nearer
             for o in range(P):
                 if o != me and nd >= bound[o, w]:
                     pruned = True
@@ -159,7 +159,7 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
                 j = base + ntent[w]
                 ntent[w] += 1
                 tent_s[j] = s
-            else:
+            else:  # replace the worst unsettled label (maxd says one is worse than nd)
                 worst = -1.0
                 for u in range(base, base + k):
                     if not tent_done[u] and tent_d[u] > worst:
@@ -175,6 +175,7 @@ def knn_labels(indptr, indices, weights, seed_v, seed_s, seed_d, n, k, bound, me
                     if tent_d[u] > m:
                         m = tent_d[u]
                 maxd[w] = m
+            # w into the queue, or a lower key, when nd is now its nearest unsettled label: sift up
             i = pos[w]
             if i >= 0:
                 if hkey[i] <= nd:

@@ -178,15 +178,9 @@ def build_surface_graph(vertices: np.ndarray, faces: np.ndarray, strips: int = 4
         layout = face_layout(V, Fc)
         P = default_threads() if len(Fc) >= 50_000 else 1  # a thread's start is not free
         cuts = np.linspace(0, len(Fc), P + 1).astype(np.int64)
-        args = [(V, Fc, *layout, strips, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])]
-        if P == 1:
-            i, j, w = strip_edges_of(*args[0])
-        else:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(P) as pool:  # the kernel releases the GIL
-                parts = list(pool.map(lambda a: strip_edges_of(*a), args))
-            i, j, w = (np.concatenate([q[c] for q in parts]) for c in range(3))
+        parts = run_threads(strip_edges_of, [(V, Fc, *layout, strips, int(a), int(b))
+                                             for a, b in zip(cuts[:-1], cuts[1:])])
+        i, j, w = (np.concatenate([q[c] for q in parts]) for c in range(3))
     # one edge set whatever the order of the pieces (unique_edges keeps each pair's shortest)
     return unique_edges(len(V), V, Fc, i, j, w) + (layout,)
 
@@ -197,13 +191,24 @@ def surface_points(vertices: np.ndarray, faces: np.ndarray, tri: np.ndarray, bar
 
 
 def default_threads() -> int:
-    """Threads for :meth:`GeodesicSolver.knn`: the cores this process may use, at most 4 (more
-    groups of sources overlap more, and the runs share the memory bus)."""
+    """Threads for :meth:`GeodesicSolver.knn` and the graph's strips: the cores this process may
+    use, at most 4 (more groups of sources overlap more, and the runs share the memory bus)."""
     try:
         n = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):  # not on Linux
         n = os.cpu_count() or 1
     return max(1, min(4, n))
+
+
+def run_threads(kernel, calls: list[tuple]) -> list:
+    """``[kernel(*c) for c in calls]``, each call in its own thread when there are several (the
+    compiled kernels release the GIL), in the order of ``calls``."""
+    if len(calls) == 1:
+        return [kernel(*calls[0])]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(calls)) as pool:
+        return list(pool.map(lambda c: kernel(*c), calls))
 
 
 def source_groups(points: np.ndarray, n: int) -> np.ndarray:
@@ -425,13 +430,7 @@ class GeodesicSolver:
             m = group == p
             runs.append((G.indptr, G.indices, G.data, nodes[m].astype(np.int64), snode[m].astype(np.int64), sw[m],
                          self.n, k_eff, bound, p))
-        if P == 1:
-            parts = [knn_labels(*runs[0])]
-        else:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(P) as pool:  # the kernel releases the GIL
-                parts = list(pool.map(lambda a: knn_labels(*a), runs))
+        parts = run_threads(knn_labels, runs)
         # one order for equal distances, however many runs
         best_i, best_d = merge_knn([q[0] for q in parts], [q[1] for q in parts], k_eff)
         # components without any source: Euclidean
