@@ -420,3 +420,60 @@ def test_trainer_flow_expression_weight(tmp_path, tiny_world):
         assert logged and float(json.loads(logged[-1])["loss/flow"]) > 0
     with pytest.raises(InputError, match="flow_expression_weight"):
         TrainConfig.of(flow_expression_weight=-1.0).validate()
+
+
+def _face_landmarks_px(size: int) -> np.ndarray:
+    """A real face's MediaPipe mesh ``(468, 3)`` placed in a ``size`` px frame (z scaled alike)."""
+    from vfa.synthetic.template import photo_landmarks
+
+    lm = np.array(photo_landmarks("astronaut")[:468], np.float64)
+    lo, hi = lm[:, :2].min(0), lm[:, :2].max(0)
+    s = 0.7 * size / float((hi - lo).max())
+    return np.concatenate([(lm[:, :2] - (lo + hi) / 2) * s + size / 2, lm[:, 2:] * s], axis=1)
+
+
+def test_landmark_flows_of_a_moved_face_are_its_motion(tmp_path):
+    """Driving = source shifted by (3, -2) px: every valid pixel's flow points 3 px left, 2 down;
+    a jaw drop moves the chin's pixels, not the forehead's."""
+    from vfa.data.correspondence import LandmarkFlows
+    from vfa.data.layout import nominal_K
+
+    S = 64
+    src = _face_landmarks_px(S)
+    drv = src + np.array([3.0, -2.0, 0.0])
+    path = tmp_path / "lm.npz"
+    np.savez(path, landmarks=np.stack([src, drv]).astype(np.float32))
+    K = nominal_K(S, S)
+    flows = LandmarkFlows(path, K, (S, S), S)
+    flow, valid = flows(0, 1)
+    assert flow.shape == (S, S, 2) and valid.mean() > 0.2
+    v, u = np.nonzero(valid)
+    got = grid_to_pixel(flow[v, u].astype(np.float64), S, S)
+    np.testing.assert_allclose(got, np.stack([u - 3.0, v + 2.0], axis=1), atol=2e-3)
+    assert np.abs(flows.expression(0, 1)).max() == 0
+    # the same at half the resolution: the camera is resized with the frames
+    flow2, valid2 = LandmarkFlows(path, K, (S, S), S // 2)(0, 1)
+    v, u = np.nonzero(valid2)
+    np.testing.assert_allclose(grid_to_pixel(flow2[v, u].astype(np.float64), S // 2, S // 2),
+                               np.stack([u - 1.5, v + 1.0], axis=1), atol=2e-3)
+    # a jaw drop: points below the mouth move, the forehead does not
+    jaw = src.copy()
+    chin = src[:, 1] > src[13, 1] + 2  # below the upper lip (landmark 13)
+    jaw[chin, 1] += 4.0
+    np.savez(path, landmarks=np.stack([src, jaw]).astype(np.float32))
+    flow, valid = LandmarkFlows(path, K, (S, S), S)(0, 1)
+    v, u = np.nonzero(valid)
+    motion = np.linalg.norm(grid_to_pixel(flow[v, u].astype(np.float64), S, S) - np.stack([u, v], 1), axis=1)
+    assert np.median(motion[v > src[152, 1] - 4]) > 3.5  # near the chin (landmark 152)
+    assert np.median(motion[v < src[6, 1]]) < 1e-3  # above the nose bridge (landmark 6)
+
+
+def test_landmark_flows_refuse_a_bad_file(tmp_path):
+    from vfa.data.correspondence import LandmarkFlows
+
+    np.savez(tmp_path / "bad.npz", landmarks=np.zeros((2, 100, 3), np.float32))
+    with pytest.raises(ValueError, match=r"bad.npz: landmarks should be \(T, 468, 3\)"):
+        LandmarkFlows(tmp_path / "bad.npz", np.eye(3), (64, 64), 64)
+    np.savez(tmp_path / "other.npz", points=np.zeros((2, 468, 3), np.float32))
+    with pytest.raises(ValueError, match="other.npz: no 'landmarks' array"):
+        LandmarkFlows(tmp_path / "other.npz", np.eye(3), (64, 64), 64)

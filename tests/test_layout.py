@@ -137,6 +137,28 @@ def test_exception_leaves_nothing(tmp_path):
     assert list_clips(tmp_path) == []
 
 
+def test_landmarks_are_renamed_with_the_clip_and_checked(tmp_path):
+    frames = _frames(3)
+    with pytest.raises(RuntimeError, match="boom"):  # an exception after them leaves nothing
+        with ClipWriter(tmp_path, "train", "p000", "c000", fps=25, K=K) as w:
+            for c, d in frames:
+                w.write(c, d)
+            w.write_landmarks(np.zeros((3, 468, 3)))
+            raise RuntimeError("boom")
+    assert _files(tmp_path) == []
+    with ClipWriter(tmp_path, "train", "p000", "c000", fps=25, K=K) as w:
+        for c, d in frames:
+            w.write(c, d)
+        with pytest.raises(ValueError, match=r"landmarks should be \(3, 468, 3\), one per frame written, got \(2, 468, 3\)"):
+            w.write_landmarks(np.zeros((2, 468, 3)))
+        w.write_landmarks(np.arange(3 * 468 * 3).reshape(3, 468, 3))
+    with np.load(w.ref.landmarks_path) as f:
+        np.testing.assert_array_equal(f["landmarks"], np.arange(3 * 468 * 3, dtype=np.float32).reshape(3, 468, 3))
+    _write(tmp_path, _frames(2))  # a rewrite without landmarks drops the older ones
+    assert w.ref.exists() and not w.ref.landmarks_path.exists()
+    assert not [p for p in tmp_path.rglob(".*")]
+
+
 def test_no_frames_is_an_error_and_leaves_nothing(tmp_path):
     with pytest.raises(ValueError, match="no frames"):
         with ClipWriter(tmp_path, "train", "p000", "c000", fps=25, K=K):

@@ -2,6 +2,7 @@
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -89,3 +90,51 @@ def test_prepare_cli_writes_and_reports(tmp_path, capsys):
     assert "2 frames (0 without a face left out), depth estimated, 7.5 fps" in line
     meta = json.loads((out / "train" / "real-take_1" / "meta" / "c000.json").read_text())
     assert meta["fps"] == pytest.approx(7.5) and meta["prepared_from"].endswith("take 1.mp4")
+
+
+def test_prepared_clip_keeps_its_face_mesh_for_the_flow_term(tmp_path):
+    """The clip stores MediaPipe's mesh of each written frame; with ``landmark_flows`` the flow
+    term gets its flow (a still face: the identity on the face), without it none."""
+    from vfa.data import layout
+    from vfa.data.datasets import PairDataset
+    from vfa.data.prepare import prepare_clip
+    from vfa.data.preprocess import detect_face_landmarks
+    from vfa.geometry.camera import grid_to_pixel
+
+    video = _rgb_video(tmp_path / "still.mp4", n=4, blank_at=(1,))
+    prepare_clip(video, tmp_path / "world", person="real-a", clip="c000", size=64)
+    ref = layout.ClipRef(tmp_path / "world", "train", "real-a", "c000")
+    with np.load(ref.landmarks_path) as f:
+        lm = f["landmarks"]
+    assert lm.shape == (3, 468, 3) and lm.dtype == np.float32  # the frame without a face is left out
+    first = layout.read_frames(ref, [0])[0]
+    np.testing.assert_allclose(lm[0, :, :2], detect_face_landmarks(first.color), atol=1.5)  # H.264
+    item = PairDataset(tmp_path / "world", 64, pairs_per_clip=1, flow_targets=True, augment=False,
+                       landmark_flows=True)[0]
+    m = item["flow_valid"].numpy()
+    assert m.mean() > 0.15
+    v, u = np.nonzero(m)
+    moved = np.linalg.norm(grid_to_pixel(item["flow"].numpy()[v, u].astype(np.float64), 64, 64)
+                           - np.stack([u, v], 1), axis=1)
+    assert np.median(moved) < 0.5  # MediaPipe's jitter between frames of one still face
+    assert not PairDataset(tmp_path / "world", 64, pairs_per_clip=1, flow_targets=True)[0]["flow_valid"].any()
+
+
+def test_trainer_flow_term_on_prepared_captures(tmp_path):
+    """``landmark_flows`` gives a prepared capture (no ground truth) a flow term in training."""
+    from vfa.data.prepare import prepare_clip
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    video = _rgb_video(tmp_path / "still.mp4", n=3)
+    prepare_clip(video, tmp_path / "world", person="real-a", clip="c000", size=64)
+    logs = {}
+    for on in (False, True):
+        cfg = TrainConfig.of(model="tiny-64", data=str(tmp_path / "world"), steps=1, batch_size=2,
+                             lambda_flow=2.0, landmark_flows=on, lambda_vgg=0.0, log_every=1,
+                             image_every=0, pairs_per_clip=2)
+        res = Trainer(cfg, out_dir=tmp_path / f"runs{on}").run()
+        lines = (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines()
+        logs[on] = [json.loads(line) for line in lines if "loss/flow" in line]
+    assert float(logs[True][-1]["loss/flow"]) > 0  # the still face's flow, against the network's
+    assert not logs[False] or float(logs[False][-1]["loss/flow"]) == 0

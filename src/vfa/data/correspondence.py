@@ -14,6 +14,13 @@ both frames (same faces, vertices per frame) that flow is exact:
 
 Pixels that miss the driving mesh are not valid (background: no correspondence to learn).
 
+Real captures have no ground truth, but a prepared clip keeps MediaPipe's face mesh of every frame
+(:mod:`vfa.data.prepare`): :class:`LandmarkFlows` lifts it to the camera frame
+(:func:`vfa.data.pseudo_depth.landmarks_to_camera`) and takes the same flow between two frames of
+that mesh, piecewise affine between its landmarks, defined on the face (not inside an open mouth or
+the eyes, whose openings the mesh leaves open). It is MediaPipe's estimate, with its jitter (about a
+pixel) and its idea of the face, not the truth.
+
 Used by :class:`vfa.data.datasets.PairDataset` (``flow_targets=True``) for the optional
 supervised flow term ``lambda_flow`` (not in the paper; needs ground truth, so only synthetic
 data has it). :func:`flip_flow` mirrors a flow with its images.
@@ -27,7 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["correspondence_flow", "expression_motion", "frame_hits", "ClipFlows", "flip_flow", "downsample_flow"]
+__all__ = ["correspondence_flow", "expression_motion", "frame_hits", "ClipFlows", "LandmarkFlows", "flip_flow",
+           "downsample_flow"]
 
 
 def frame_hits(vertices: np.ndarray, faces: np.ndarray, camera):
@@ -125,7 +133,33 @@ def expression_motion(vertices_source: np.ndarray, vertices_driving: np.ndarray,
     return out.reshape(H, W)
 
 
-class ClipFlows:
+class _MeshFlows:
+    """Flows between frames of one mesh sequence ``vertices (T,V,3)``, ``faces``, seen by
+    ``camera``; ray casts cached per frame (about 330 kB per frame at 128 px)."""
+
+    def _setup(self, vertices, faces, camera, depth_tol_m: float, max_cached_frames: int) -> None:
+        self.vertices, self.faces, self.camera = vertices, faces, camera
+        self.depth_tol_m = float(depth_tol_m)
+        self.max_cached_frames = int(max_cached_frames)
+        self._cache: dict[int, tuple] = {}
+
+    def hits(self, frame: int):
+        h = self._cache.get(frame)
+        if h is None:
+            h = frame_hits(self.vertices[frame], self.faces, self.camera)
+            if len(self._cache) >= self.max_cached_frames:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[frame] = h
+        return h
+
+    def __call__(self, source: int, driving: int):
+        """``(flow (S,S,2) float32, valid (S,S) bool)`` of driving frame ``driving`` -> source ``source``."""
+        return correspondence_flow(self.vertices[source], self.vertices[driving], self.faces, self.camera,
+                                   self.depth_tol_m, hits_source=self.hits(source),
+                                   hits_driving=self.hits(driving))
+
+
+class ClipFlows(_MeshFlows):
     """Ground-truth flows between frames of one synthetic clip (``gt/<clip>.npz``), at ``size``.
 
     ``ClipFlows(gt_path, native_size, size)(i, j) -> (flow (S,S,2) float32, valid (S,S) bool)``:
@@ -143,29 +177,13 @@ class ClipFlows:
             missing = [k for k in ("vertices", "faces", "camera_K", "camera_R", "camera_t") if k not in g]
             if missing:
                 raise ValueError(f"{gt_path}: ground truth lacks {missing}")
-            self.vertices = g["vertices"]
+            vertices = g["vertices"]
             self.pose = g["pose"].astype(np.float64) if "pose" in g else None
-            self.faces = g["faces"].astype(np.int64)
+            faces = g["faces"].astype(np.int64)
             w, h = native_size
             cam = Camera(g["camera_K"], int(w), int(h), R=g["camera_R"], t=g["camera_t"])
-        self.camera = cam if (w, h) == (size, size) else cam.resized(size, size)
-        self.depth_tol_m = float(depth_tol_m)
-        self.max_cached_frames = int(max_cached_frames)
-        self._cache: dict[int, tuple] = {}
-
-    def hits(self, frame: int):
-        h = self._cache.get(frame)
-        if h is None:
-            h = frame_hits(self.vertices[frame], self.faces, self.camera)
-            if len(self._cache) >= self.max_cached_frames:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[frame] = h
-        return h
-
-    def __call__(self, source: int, driving: int):
-        return correspondence_flow(self.vertices[source], self.vertices[driving], self.faces, self.camera,
-                                   self.depth_tol_m, hits_source=self.hits(source),
-                                   hits_driving=self.hits(driving))
+        cam = cam if (w, h) == (size, size) else cam.resized(size, size)
+        self._setup(vertices, faces, cam, depth_tol_m, max_cached_frames)
 
     def expression(self, source: int, driving: int) -> np.ndarray:
         """``(S, S) float32``: pixels of motion by the expression alone (:func:`expression_motion`)."""
@@ -173,6 +191,40 @@ class ClipFlows:
             return np.zeros((self.camera.height, self.camera.width), np.float32)
         return expression_motion(self.vertices[source], self.vertices[driving], self.pose[source],
                                  self.pose[driving], self.faces, self.camera, self.hits(driving))
+
+
+class LandmarkFlows(_MeshFlows):
+    """Flows between frames of a prepared capture from its face mesh (``landmarks/<clip>.npz``).
+
+    ``LandmarkFlows(landmarks_path, K, native_size, size)(i, j) -> (flow (S,S,2) float32,
+    valid (S,S) bool)``, the backward flow driving frame ``j`` -> source frame ``i``
+    (:func:`correspondence_flow` on MediaPipe's mesh of the two frames, lifted with the clip's
+    ``K (3,3)`` at ``native_size (W, H)``; triangles of :func:`vfa.synthetic.template.face_template`,
+    the mouth and eyes left open). :meth:`expression` is zeros: the head's pose is not known.
+    """
+
+    def __init__(self, landmarks_path, K, native_size: tuple[int, int], size: int,
+                 depth_tol_m: float = 0.003, max_cached_frames: int = 512):
+        from vfa.data.pseudo_depth import landmarks_to_camera
+        from vfa.geometry.camera import Camera
+        from vfa.synthetic.template import face_template
+
+        with np.load(landmarks_path) as g:
+            if "landmarks" not in g:
+                raise ValueError(f"{landmarks_path}: no 'landmarks' array")
+            lm = np.asarray(g["landmarks"], np.float64)
+        if lm.ndim != 3 or lm.shape[1:] != (468, 3):
+            raise ValueError(f"{landmarks_path}: landmarks should be (T, 468, 3), got {lm.shape}")
+        w, h = native_size
+        lm[..., :2] -= 0.5  # MediaPipe puts pixel i's centre at i + 0.5, the camera at i
+        vertices = np.stack([landmarks_to_camera(f, K) for f in lm])
+        cam = Camera(np.asarray(K, np.float64), int(w), int(h))
+        cam = cam if (w, h) == (size, size) else cam.resized(size, size)
+        self._setup(vertices, np.asarray(face_template().faces, np.int64), cam, depth_tol_m, max_cached_frames)
+
+    def expression(self, source: int, driving: int) -> np.ndarray:
+        """Zeros ``(S, S) float32``: without the head's pose the expression's share is unknown."""
+        return np.zeros((self.camera.height, self.camera.width), np.float32)
 
 
 def flip_flow(flow, valid):

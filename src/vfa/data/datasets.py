@@ -310,8 +310,10 @@ class PairDataset(torch.utils.data.Dataset):
 
     ``flow_targets=True`` adds ``flow (S,S,2)`` float32, the exact backward flow driving -> source
     in ``grid_sample`` coordinates, and ``flow_valid (S,S)`` bool (:mod:`vfa.data.correspondence`)
-    for clips with ground-truth geometry (synthetic layout clips, not face-cropped); other clips
-    get ``flow_valid`` all False. With it comes ``flow_expression (S,S)`` float32, the pixels each
+    for clips with ground-truth geometry (synthetic layout clips, not face-cropped), and MediaPipe's
+    estimate of it for prepared captures that keep their face mesh
+    (:class:`vfa.data.correspondence.LandmarkFlows`) when ``landmark_flows=True``;
+    other clips get ``flow_valid`` all False. With it comes ``flow_expression (S,S)`` float32, the pixels each
     driving pixel's surface point moved by the expression alone, without the head's motion
     (:func:`vfa.data.correspondence.expression_motion`; zeros without ground truth).
 
@@ -326,9 +328,10 @@ class PairDataset(torch.utils.data.Dataset):
                  remove_background: bool | None = None, pairs_per_clip: int = 16,
                  max_frame_gap: int | None = None, augment: bool = True, flip_p: float = 0.5,
                  jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0, flow_targets: bool = False,
-                 motion_targets: bool = False):
+                 motion_targets: bool = False, landmark_flows: bool = False):
         self.size = int(size)
         self.flow_targets = bool(flow_targets)
+        self.landmark_flows = bool(landmark_flows)
         self.motion_targets = bool(motion_targets)
         self._flows: dict[int, object] = {}
         self._codes: dict[int, object] = {}
@@ -482,6 +485,13 @@ class PairDataset(torch.utils.data.Dataset):
 
                 meta = layout.read_meta(clip.ref)
                 flows = ClipFlows(clip.ref.gt_path, (meta["width"], meta["height"]), S)
+            elif (clip.kind == "layout" and not crop and self.landmark_flows
+                  and clip.ref.landmarks_path.is_file()):
+                from vfa.data import layout
+                from vfa.data.correspondence import LandmarkFlows
+
+                meta = layout.read_meta(clip.ref)
+                flows = LandmarkFlows(clip.ref.landmarks_path, meta["K"], (meta["width"], meta["height"]), S)
             self._flows[k] = flows
         if flows is None:
             return np.zeros((S, S, 2), np.float32), np.zeros((S, S), bool), np.zeros((S, S), np.float32)

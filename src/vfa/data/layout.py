@@ -6,6 +6,7 @@
     <root>/<split>/<person>/depth/<clip>.nut   FFV1 gray16le, millimetres, 0 = background
     <root>/<split>/<person>/meta/<clip>.json   K, fps, depth scale, normalisation, n_frames...
     <root>/<split>/<person>/gt/<clip>.npz      synthetic clips only: ground truth arrays
+    <root>/<split>/<person>/landmarks/<clip>.npz  prepared captures: MediaPipe's face mesh per frame
 
 Color encoding: libx264, ``crf=10``, ``preset=medium``, ``pix_fmt=yuv444p`` (no chroma
 subsampling, so the sharp face/black-background edge of a crop keeps its colour), a keyframe
@@ -88,6 +89,10 @@ class ClipRef:
     @property
     def gt_path(self) -> Path:
         return self.person_dir / "gt" / f"{self.clip}.npz"
+
+    @property
+    def landmarks_path(self) -> Path:
+        return self.person_dir / "landmarks" / f"{self.clip}.npz"
 
     def exists(self) -> bool:
         """True when the clip was written completely (color, depth and meta all present)."""
@@ -174,6 +179,7 @@ class ClipWriter:
         for final in (ref.color_path, ref.depth_path, ref.meta_path, ref.gt_path):
             final.parent.mkdir(parents=True, exist_ok=True)
             _remove_stale_temporaries(final)
+        _remove_stale_temporaries(ref.landmarks_path)
         self._tmp = {"color": _tmp_name(ref.color_path), "depth": _tmp_name(ref.depth_path)}
         self._open = True
         return self
@@ -266,6 +272,23 @@ class ClipWriter:
         with open(tmp, "wb") as fh:
             np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()})
 
+    def write_landmarks(self, landmarks) -> None:
+        """Store MediaPipe's face mesh of every written frame, ``(T, 468, 3)`` (pixels of the
+        clip's frames; z in pixels of the width, :func:`vfa.data.preprocess.detect_face_landmarks`),
+        as ``landmarks/<clip>.npz``; renamed into place with the rest of the clip. Call it after
+        the last frame: ``T`` must be the number of frames written."""
+        if not self._open:
+            raise RuntimeError("ClipWriter.write_landmarks outside its `with` block")
+        lm = np.asarray(landmarks, dtype=np.float32)
+        if lm.ndim != 3 or lm.shape[1:] != (468, 3) or len(lm) != self.n_frames:
+            raise ValueError(f"landmarks should be ({self.n_frames}, 468, 3), one per frame written, "
+                             f"got {lm.shape}")
+        self.ref.landmarks_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self._tmp.get("landmarks") or _tmp_name(self.ref.landmarks_path)
+        self._tmp["landmarks"] = tmp
+        with open(tmp, "wb") as fh:
+            np.savez(fh, landmarks=lm)
+
     def _close_containers(self) -> None:
         for c in (self._color, self._depth):
             if c is not None:
@@ -307,12 +330,13 @@ class ClipWriter:
         self._tmp["meta"].write_text(json.dumps(meta, indent=1))
         # Invalidate an older clip of the same name first (color marks completeness), then
         # rename everything, color last: at every instant the clip is either absent or whole.
-        for old in (ref.color_path, ref.meta_path, ref.gt_path):
+        for old in (ref.color_path, ref.meta_path, ref.gt_path, ref.landmarks_path):
             if old.exists():
                 old.unlink()
         os.replace(self._tmp.pop("depth"), ref.depth_path)
-        if "gt" in self._tmp:
-            os.replace(self._tmp.pop("gt"), ref.gt_path)
+        for key, final in (("gt", ref.gt_path), ("landmarks", ref.landmarks_path)):
+            if key in self._tmp:
+                os.replace(self._tmp.pop(key), final)
         os.replace(self._tmp.pop("meta"), ref.meta_path)
         os.replace(self._tmp.pop("color"), ref.color_path)
 

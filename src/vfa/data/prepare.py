@@ -6,8 +6,10 @@ Each frame goes through the same preprocessing ``vfa animate`` applies to that c
 (:meth:`vfa.data.preprocess.ClipPreprocessor.for_stream`: the face crop fixed on the first
 frame, background removal by depth), so a network trained on the clip sees exactly what it
 sees at use. The clip stores its depth map (``depth_norm``) and says where its depth came from
-(``depth_source``: ``measured`` or ``estimated``); it has no ground truth, so the optional flow
-and motion terms skip it. Frames where MediaPipe finds no face are left out (and counted): an
+(``depth_source``: ``measured`` or ``estimated``). It has no ground truth, so the motion term
+skips it; it keeps MediaPipe's face mesh of every frame (``landmarks/<clip>.npz``), from which
+the optional flow term takes a correspondence between two of its frames
+(:class:`vfa.data.correspondence.LandmarkFlows`). Frames where MediaPipe finds no face are left out (and counted): an
 estimated depth is empty there, and a crop without the face teaches nothing.
 
 Training on photo-world clips and prepared clips together: prepare into the world's folder
@@ -18,6 +20,8 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
+
+import numpy as np
 
 from vfa.errors import InputError
 
@@ -63,6 +67,7 @@ def prepare_clip(path, out_root, person: str, clip: str, size: int = 128, split:
         bar = stack.enter_context(tqdm(total=total, unit="frame", desc=f"prepare {Path(path).name}",
                                        disable=not progress))
         writer = None
+        marks = []
         for k, frame in enumerate(stream):
             if k % stride or (max_frames is not None and written >= max_frames):
                 continue
@@ -72,7 +77,8 @@ def prepare_clip(path, out_root, person: str, clip: str, size: int = 128, split:
                 except ValueError as err:
                     raise InputError(f"first frame: {err}", path) from None
             color, depth, K = pre(frame.color, frame.depth, frame.K)
-            if detect_face_landmarks(color) is None:
+            lm = detect_face_landmarks(color, with_z=True)
+            if lm is None:
                 dropped += 1
                 continue
             if writer is None:
@@ -80,8 +86,10 @@ def prepare_clip(path, out_root, person: str, clip: str, size: int = 128, split:
                     out_root, split, person, clip, fps=fps, K=K, depth_norm=pre.depth_norm,
                     extra_meta={"depth_source": depth_source, "prepared_from": str(path)}))
             writer.write(color, depth)
+            marks.append(lm)
             written += 1
             bar.update(1)
         if writer is None:
             raise InputError("no frame with a face to write", path)
+        writer.write_landmarks(np.stack(marks))
     return {"frames": written, "frames_without_face": dropped, "depth": depth_source, "fps": fps}

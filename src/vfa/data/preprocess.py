@@ -61,15 +61,21 @@ def _face_mesh():
     return _MP_FACE_MESH
 
 
-def detect_face_landmarks(color: np.ndarray) -> np.ndarray | None:
-    """MediaPipe FaceMesh on ``color (H,W,3) uint8`` RGB -> ``(468, 2)`` pixel (u, v), or None."""
+def detect_face_landmarks(color: np.ndarray, with_z: bool = False) -> np.ndarray | None:
+    """MediaPipe FaceMesh on ``color (H,W,3) uint8`` RGB -> ``(468, 2)`` pixel (u, v), or None.
+
+    ``with_z``: ``(468, 3)``, the third column MediaPipe's relative depth in pixels of the width
+    (what :func:`vfa.data.pseudo_depth.landmarks_to_camera` lifts to metres).
+    """
     color = np.ascontiguousarray(color)
     with _MP_LOCK:
         res = _face_mesh().process(color)
     if not res.multi_face_landmarks:
         return None
     h, w = color.shape[:2]
-    lm = res.multi_face_landmarks[0].landmark
+    lm = res.multi_face_landmarks[0].landmark[:468]
+    if with_z:
+        return np.array([[p.x * w, p.y * h, p.z * w] for p in lm], dtype=np.float64)
     return np.array([[p.x * w, p.y * h] for p in lm], dtype=np.float64)
 
 

@@ -44,6 +44,8 @@ class DataOptions:
     remove_background: bool | None = None  # None: off for layout clips, on for raw RGBD
     pairs_per_clip: int = 16  # dataset items per clip per epoch
     max_frame_gap: int | None = None  # |source - driving| frame distance cap (None: any)
+    landmark_flows: bool = False  # lambda_flow also on prepared captures, against the flow of
+    #                               their MediaPipe face mesh (vfa.data.correspondence.LandmarkFlows)
     augment: bool = True
     flip_p: float = 0.5
     jitter: tuple = (0.1, 0.1, 0.1, 0.05)  # brightness, contrast, saturation, hue
