@@ -479,19 +479,18 @@ class PairDataset(torch.utils.data.Dataset):
             flows = None
             clip = self.clips[k]
             crop = self.crop_face if self.crop_face is not None else (clip.kind != "layout")
-            if clip.kind == "layout" and not crop and clip.ref.gt_path.is_file():
+            ref = clip.ref
+            gt = clip.kind == "layout" and not crop and ref.gt_path.is_file()
+            marks = (clip.kind == "layout" and not crop and self.landmark_flows and not gt
+                     and ref.landmarks_path.is_file())
+            if gt or marks:
                 from vfa.data import layout
-                from vfa.data.correspondence import ClipFlows
+                from vfa.data.correspondence import ClipFlows, LandmarkFlows
 
-                meta = layout.read_meta(clip.ref)
-                flows = ClipFlows(clip.ref.gt_path, (meta["width"], meta["height"]), S)
-            elif (clip.kind == "layout" and not crop and self.landmark_flows
-                  and clip.ref.landmarks_path.is_file()):
-                from vfa.data import layout
-                from vfa.data.correspondence import LandmarkFlows
-
-                meta = layout.read_meta(clip.ref)
-                flows = LandmarkFlows(clip.ref.landmarks_path, meta["K"], (meta["width"], meta["height"]), S)
+                meta = layout.read_meta(ref)
+                native = (meta["width"], meta["height"])
+                flows = (ClipFlows(ref.gt_path, native, S) if gt
+                         else LandmarkFlows(ref.landmarks_path, meta["K"], native, S))
             self._flows[k] = flows
         if flows is None:
             return np.zeros((S, S, 2), np.float32), np.zeros((S, S), bool), np.zeros((S, S), np.float32)
