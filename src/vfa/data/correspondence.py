@@ -22,8 +22,8 @@ the eyes, whose openings the mesh leaves open). It is MediaPipe's estimate, with
 pixel) and its idea of the face, not the truth.
 
 Used by :class:`vfa.data.datasets.PairDataset` (``flow_targets=True``) for the optional
-supervised flow term ``lambda_flow`` (not in the paper; needs ground truth, so only synthetic
-data has it). :func:`flip_flow` mirrors a flow with its images.
+supervised flow term ``lambda_flow`` (not in the paper; synthetic clips, and prepared captures
+with ``landmark_flows``). :func:`flip_flow` mirrors a flow with its images.
 
 :func:`expression_motion` splits off the part of that motion the head pose does not explain: per
 driving pixel, how far (in pixels) the surface point has moved by the *expression* alone, for the

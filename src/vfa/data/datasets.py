@@ -480,9 +480,9 @@ class PairDataset(torch.utils.data.Dataset):
             clip = self.clips[k]
             crop = self.crop_face if self.crop_face is not None else (clip.kind != "layout")
             ref = clip.ref
-            gt = clip.kind == "layout" and not crop and ref.gt_path.is_file()
-            marks = (clip.kind == "layout" and not crop and self.landmark_flows and not gt
-                     and ref.landmarks_path.is_file())
+            geometry = clip.kind == "layout" and not crop  # frames as stored: a mesh can be projected
+            gt = geometry and ref.gt_path.is_file()
+            marks = geometry and not gt and self.landmark_flows and ref.landmarks_path.is_file()
             if gt or marks:
                 from vfa.data import layout
                 from vfa.data.correspondence import ClipFlows, LandmarkFlows

@@ -61,6 +61,15 @@ def _face_mesh():
     return _MP_FACE_MESH
 
 
+def mesh_landmarks(result, width: int, height: int) -> np.ndarray | None:
+    """The first face of a MediaPipe FaceMesh ``result`` as ``(N, 3)`` float64 pixels (u, v; z in
+    pixels of the width), N = 468 or 478 (refined); None when it found no face."""
+    if not result.multi_face_landmarks:
+        return None
+    lm = result.multi_face_landmarks[0].landmark
+    return np.array([[p.x * width, p.y * height, p.z * width] for p in lm], dtype=np.float64)
+
+
 def detect_face_landmarks(color: np.ndarray, with_z: bool = False) -> np.ndarray | None:
     """MediaPipe FaceMesh on ``color (H,W,3) uint8`` RGB -> ``(468, 2)`` pixel (u, v), or None.
 
@@ -70,13 +79,11 @@ def detect_face_landmarks(color: np.ndarray, with_z: bool = False) -> np.ndarray
     color = np.ascontiguousarray(color)
     with _MP_LOCK:
         res = _face_mesh().process(color)
-    if not res.multi_face_landmarks:
-        return None
     h, w = color.shape[:2]
-    lm = res.multi_face_landmarks[0].landmark[:468]
-    if with_z:
-        return np.array([[p.x * w, p.y * h, p.z * w] for p in lm], dtype=np.float64)
-    return np.array([[p.x * w, p.y * h] for p in lm], dtype=np.float64)
+    lm = mesh_landmarks(res, w, h)
+    if lm is None:
+        return None
+    return lm[:468] if with_z else lm[:468, :2]
 
 
 def face_crop_box(landmarks: np.ndarray, scale: float = CROP_SCALE, shift_y: float = 0.0) -> CropBox:

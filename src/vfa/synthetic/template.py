@@ -90,10 +90,9 @@ def detect_landmarks(image: np.ndarray) -> np.ndarray | None:
     h, w = image.shape[:2]
     with fm.FaceMesh(static_image_mode=True, refine_landmarks=True, max_num_faces=1) as det:
         res = det.process(np.ascontiguousarray(image[..., :3]))
-    if not res.multi_face_landmarks:
-        return None
-    lm = res.multi_face_landmarks[0].landmark
-    return np.array([[p.x * w, p.y * h, p.z * w] for p in lm], dtype=np.float64)
+    from vfa.data.preprocess import mesh_landmarks
+
+    return mesh_landmarks(res, w, h)
 
 
 def compute_photo_landmarks(path: str | Path | None = None) -> dict[str, np.ndarray]:

@@ -54,13 +54,13 @@ class RGBVideoStream(RGBDStream):
     def estimated_depth(self, color: np.ndarray, detector) -> np.ndarray:
         """The depth ``(H,W)`` float32 metres estimated for ``color (H,W,3)`` uint8 from
         ``detector``'s (a MediaPipe ``FaceMesh``) face mesh; 0 everywhere without a face."""
+        from vfa.data.preprocess import mesh_landmarks
         from vfa.data.pseudo_depth import face_depth
 
         W, H = self.size
-        res = detector.process(color)
-        if not res.multi_face_landmarks:
+        lm = mesh_landmarks(detector.process(color), W, H)
+        if lm is None:
             return np.zeros((H, W), dtype=np.float32)
-        lm = np.array([[p.x * W, p.y * H, p.z * W] for p in res.multi_face_landmarks[0].landmark])
         return face_depth(lm, self.K, self.size)
 
     def _raw(self):
