@@ -13,6 +13,7 @@ from vfa.animation.layers import (
     Upsample,
     identity_grid,
     make_kernel,
+    offsets_to_flow,
     upfirdn2d,
     warp,
 )
@@ -130,3 +131,38 @@ def test_layers_follow_input_dtype():
     assert out.dtype == torch.float64
     assert identity_grid(2, 2, dtype=torch.float16).dtype == torch.float16
     assert math.isfinite(out.abs().sum().item())
+
+
+def test_offsets_to_flow_is_assembled_at_float32_under_bf16_autocast():
+    """identity + tanh(offset), pixel by pixel, against the helper fed bf16 logits inside autocast:
+    the flow stays float32 (a bf16 sum would round it to 2^-8 near the borders: 1/4 px at 128)."""
+    h, w = 6, 128
+    logits = (torch.randn(2, 3, h, w) * 1e-3).to(torch.bfloat16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        flow = offsets_to_flow(logits)
+    assert flow.dtype == torch.float32 and flow.shape == (2, h, w, 2)
+    ref = torch.empty(2, h, w, 2, dtype=torch.float64)
+    for b in range(2):
+        for i in range(h):
+            for j in range(w):
+                ref[b, i, j, 0] = (2 * j + 1) / w - 1 + math.tanh(float(logits[b, 0, i, j]))
+                ref[b, i, j, 1] = (2 * i + 1) / h - 1 + math.tanh(float(logits[b, 1, i, j]))
+    assert (flow.double() - ref).abs().max().item() < 1e-6
+    # float64 logits keep float64
+    assert offsets_to_flow(logits.double()).dtype == torch.float64
+
+
+def test_warp_samples_half_precision_images_at_the_flows_positions():
+    """A bf16 image warped by a float32 flow a tenth of a pixel off the grid equals the float32 warp
+    of the same image (rounded once at the end), not a warp at bf16-rounded positions."""
+    h, w = 4, 128
+    x = torch.randn(1, 2, h, w).to(torch.bfloat16)
+    flow = identity_grid(h, w)
+    flow[..., 0] += 0.1 * 2 / w
+    out = warp(x, flow)
+    assert out.dtype == torch.bfloat16
+    ref = F.grid_sample(x.float(), flow, mode="bilinear", padding_mode="zeros", align_corners=False)
+    torch.testing.assert_close(out, ref.to(torch.bfloat16), rtol=0, atol=0)
+    rounded = F.grid_sample(x.float(), flow.to(torch.bfloat16).float(), mode="bilinear", padding_mode="zeros",
+                            align_corners=False)
+    assert (rounded - ref).abs().max() > 1e-2  # what the bf16 grid used to do

@@ -199,3 +199,49 @@ def test_trainer_encoder_lr_mul(tmp_path, tiny_world):
     assert len(plain.optimizer.param_groups) == 1  # the layout older checkpoints resume into
     with pytest.raises(InputError, match="encoder_lr_mul"):
         TrainConfig.of(encoder_lr_mul=0.0).validate()
+
+
+def test_motion_reader_starts_at_zero_and_adds_to_the_magnitudes(tmp_path):
+    """A model with a motion reader (not in the paper) built from a trained one's weights animates
+    exactly as it did; once the reader's output layer moves, A moves by exactly the reader's
+    output (checked against the two parts computed by hand); the config survives a save."""
+    import dataclasses
+
+    from vfa.animation.config import ModelConfig
+    from vfa.animation.encoder import MotionReader
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import load_pretrained, save_model
+
+    torch.manual_seed(0)
+    base = RGBDAnimator("tiny-64").eval()
+    cfg = dataclasses.replace(base.config, motion_reader=(8, 8, 16))
+    m = RGBDAnimator(cfg).eval()
+    missing, unexpected = m.load_state_dict(base.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("encoder.reader.") for k in missing)
+    x = torch.rand(2, 4, 64, 64) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(m(x, x.flip(0))["rgbd"], base(x, x.flip(0))["rgbd"], rtol=0, atol=0)
+        torch.nn.init.normal_(m.encoder.reader.out.weight, std=0.1)
+        z, _, a = m.encode(x)
+        h = x
+        for layer in m.encoder.reader.convs:  # by hand: conv, leaky ReLU, ... then the linear layer
+            h = layer(h)
+        assert h.shape == (2, 16, 8, 8)
+        torch.testing.assert_close(a, m.encoder.fc(z) + h.flatten(1) @ m.encoder.reader.out.weight.T
+                                   + m.encoder.reader.out.bias)
+        assert not torch.allclose(a, base.encode(x)[2])
+    with pytest.raises(ValueError, match="needs the frames"):
+        m.encoder.magnitudes(z)
+    save_model(m, tmp_path / "r.safetensors")
+    back = load_pretrained(tmp_path / "r.safetensors")
+    assert back.config.motion_reader == (8, 8, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(back.encode(x)[2], a)
+    # the paper's encoder writes no such key: configs from before the field read the same
+    assert "motion_reader" not in base.config.to_dict()
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    assert isinstance(m.encoder.reader, MotionReader) and base.encoder.reader is None
+    with pytest.raises(ValueError, match="motion_reader"):
+        dataclasses.replace(base.config, motion_reader=(8,) * 7)  # 64 px halves 6 times at most
+    with pytest.raises(ValueError, match="motion_reader"):
+        dataclasses.replace(base.config, motion_reader=(8, 0))

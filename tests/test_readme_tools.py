@@ -157,6 +157,17 @@ def test_pretrain_encoder_trains_the_encoder_only(tmp_path, tiny_world):
     moved = {k for k in a if not torch.equal(a[k], b[k])}
     assert moved and all(k.startswith("encoder.") for k in moved)
     assert any(k.startswith("encoder.net_app") for k in moved) and any(k.startswith("encoder.fc") for k in moved)
+    # --reader: a motion reader is added and trained alone; every other weight is the init's
+    out_r = tmp_path / "reader.safetensors"
+    assert script.main(["--init", str(init), "--data", str(tiny_world), "--out", str(out_r), "--steps", "3",
+                        "--batch", "4", "--reader", "8,8,16"]) == 0
+    r = load_pretrained(out_r)
+    assert r.config.motion_reader == (8, 8, 16)
+    c = r.state_dict()
+    assert all(torch.equal(a[k], c[k]) for k in a)
+    assert any(k.startswith("encoder.reader.") and not torch.equal(c[k], torch.zeros_like(c[k])) for k in c
+               if k.startswith("encoder.reader.out"))
+    assert script.main(["--init", str(init), "--data", str(tiny_world), "--out", str(out_r), "--reader", "8,x"]) == 2
     # refusals
     r = _run("scripts/pretrain_encoder.py", "--init", init, "--data", tiny_world, "--out", tmp_path / "x.pt")
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [

@@ -53,6 +53,10 @@ class ModelConfig:
         flow_channels: widths of the dense flow generator's U-Net, from full resolution down
             (each further entry halves the resolution).
         image_channels: channels of the network tensors, RGB + normalised depth (4).
+        motion_reader: **not in the paper** (empty, the default: off). Widths of a plain CNN
+            (:class:`~vfa.animation.encoder.MotionReader`: stride-2 4x4 convolutions, no equalised
+            learning rate) whose output is added to the motion magnitudes ``A``; its last layer
+            starts at zero, so a trained model gains one without changing what it does.
     """
 
     size: int = 256
@@ -65,10 +69,12 @@ class ModelConfig:
     depth_beta_input: str = "decoder"
     flow_channels: tuple[int, ...] = (32, 64, 128, 256)
     image_channels: int = 4
+    motion_reader: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
         object.__setattr__(self, "flow_channels", tuple(int(c) for c in self.flow_channels))
+        object.__setattr__(self, "motion_reader", tuple(int(c) for c in self.motion_reader))
         log_size = math.log2(self.size) if self.size > 0 else -1
         if self.size < 16 or log_size != int(log_size):
             raise ValueError(f"size should be a power of two >= 16, got {self.size}")
@@ -101,6 +107,9 @@ class ModelConfig:
             )
         if self.image_channels < 1:
             raise ValueError(f"image_channels should be >= 1, got {self.image_channels}")
+        if self.motion_reader and (min(self.motion_reader) < 1 or 2 ** len(self.motion_reader) > self.size):
+            raise ValueError(f"motion_reader should be positive widths, at most log2(size)={int(log_size)} "
+                             f"of them, got {self.motion_reader}")
 
     # -- derived sizes -------------------------------------------------------------------------
     @property
@@ -128,6 +137,9 @@ class ModelConfig:
         d = dataclasses.asdict(self)
         d["channels"] = list(self.channels)
         d["flow_channels"] = list(self.flow_channels)
+        d["motion_reader"] = list(self.motion_reader)
+        if not self.motion_reader:  # the paper's encoder: configs written before the field read the same
+            del d["motion_reader"]
         return d
 
     @classmethod

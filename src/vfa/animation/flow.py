@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import ModelConfig
-from .layers import ConvLayer, EqualConv2d, StyledConv, identity_grid, warp
+from .layers import ConvLayer, EqualConv2d, StyledConv, offsets_to_flow, warp
 
 __all__ = ["DenseFlowGenerator", "distillation_targets"]
 
@@ -63,8 +63,7 @@ class DenseFlowGenerator(nn.Module):
             ``flow``) and ``rgbd (B,C_img,H,W) = mask * warped + (1 - mask) * inpaint``.
         """
         b, c, h, w = source.shape
-        grid = identity_grid(h, w, device=source.device, dtype=flow_logits.dtype)
-        base_flow = torch.tanh(flow_logits[:, :2]).permute(0, 2, 3, 1) + grid
+        base_flow = offsets_to_flow(flow_logits)
         x = torch.cat([source, flow_logits.to(source.dtype), warp(source, base_flow)], dim=1)
         skips = [self.stem(x)]
         for layer in self.down:
@@ -75,7 +74,7 @@ class DenseFlowGenerator(nn.Module):
             y = layer(torch.cat([y, skip.to(y.dtype)], dim=1), latent)
         r = self.head(y)
         logits = flow_logits.to(r.dtype) + r[:, :3]
-        flow = torch.tanh(logits[:, :2]).permute(0, 2, 3, 1) + grid.to(r.dtype)
+        flow = offsets_to_flow(logits)
         mask = torch.sigmoid(logits[:, 2:3])
         inpaint = r[:, 3:]
         warped = warp(source, flow)

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from .config import ModelConfig
-from .layers import BLUR_KERNEL, ConstantInput, ConvLayer, ModulatedConv2d, StyledConv, Upsample, identity_grid, warp
+from .layers import BLUR_KERNEL, ConstantInput, ConvLayer, ModulatedConv2d, StyledConv, Upsample, offsets_to_flow, warp
 from .motion import DepthMotionDictionary
 
 __all__ = ["ToImage", "ToFlow", "Generator"]
@@ -77,9 +77,7 @@ class ToFlow(nn.Module):
 
 def logits_to_flow_mask(logits: Tensor) -> tuple[Tensor, Tensor]:
     """``logits (B,3,H,W) -> (flow (B,H,W,2), mask (B,1,H,W))``: identity + tanh offsets, sigmoid mask."""
-    b, _, h, w = logits.shape
-    grid = identity_grid(h, w, device=logits.device, dtype=logits.dtype)
-    flow = torch.tanh(logits[:, :2]).permute(0, 2, 3, 1) + grid
+    flow = offsets_to_flow(logits)
     mask = torch.sigmoid(logits[:, 2:3])
     return flow, mask
 

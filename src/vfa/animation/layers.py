@@ -34,6 +34,7 @@ __all__ = [
     "StyledConv",
     "ConstantInput",
     "identity_grid",
+    "offsets_to_flow",
     "warp",
 ]
 
@@ -302,6 +303,21 @@ def identity_grid(height: int, width: int, device: torch.device | str | None = N
     return torch.stack((gx, gy), dim=-1)[None]
 
 
+def offsets_to_flow(logits: Tensor) -> Tensor:
+    """``identity + tanh(logits[:, :2])``: ``logits (B,>=2,H,W) -> flow (B,H,W,2)`` in ``grid_sample``
+    coordinates (``align_corners=False``), at least float32.
+
+    Under bf16 autocast the logits are bf16, and a bf16 sum with the identity grid would round the
+    flow to 2^-8 of the half-width near the borders (a quarter pixel at 128 px): the flow is
+    assembled at float32 (or the logits' own precision when higher) instead.
+    """
+    _, _, h, w = logits.shape
+    dt = torch.promote_types(logits.dtype, torch.float32)
+    with torch.autocast(device_type=logits.device.type, enabled=False):
+        off = torch.tanh(logits[:, :2].to(dt)).permute(0, 2, 3, 1)
+        return off + identity_grid(h, w, device=logits.device, dtype=dt)
+
+
 def warp(x: Tensor, flow: Tensor) -> Tensor:
     """Backward warping ``f_w``: ``out[b,:,i,j] = x[b,:, flow[b,i,j]]`` (bilinear, zeros outside).
 
@@ -313,4 +329,8 @@ def warp(x: Tensor, flow: Tensor) -> Tensor:
     Returns:
         ``(B,C,H,W)`` in ``x``'s dtype.
     """
+    if x.dtype in (torch.float16, torch.bfloat16) and flow.dtype in (torch.float32, torch.float64):
+        # sample at the flow's precision: a half-precision grid would round the sampling positions
+        return F.grid_sample(x.float(), flow.float(), mode="bilinear", padding_mode="zeros",
+                             align_corners=False).to(x.dtype)
     return F.grid_sample(x, flow.to(x.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)

@@ -74,7 +74,7 @@ class RGBDAnimator(nn.Module):
     def encode(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
         """Encode frames ``(B,C_img,H,W)`` -> ``(z (B,latent_dim), feats (coarse..fine), A (B,motion_dim))``."""
         z, feats = self.encoder(x)
-        return z, feats, self.encoder.magnitudes(z)
+        return z, feats, self.encoder.magnitudes(z, x)
 
     def compose_latent(self, z_source: Tensor, alpha_driving: Tensor, alpha_ref: Tensor | None = None,
                        alpha_source: Tensor | None = None) -> Tensor:

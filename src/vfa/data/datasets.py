@@ -455,6 +455,11 @@ class PairDataset(torch.utils.data.Dataset):
                 item["motion_valid"] = torch.tensor(True)
         return item
 
+    def frames(self, k: int, indices) -> torch.Tensor:
+        """Frames ``indices`` of clip ``k`` as the network sees them, without augmentation:
+        ``(T,4,S,S)`` float32 in [-1, 1]."""
+        return torch.stack([self._prep[k].tensor(c, d) for c, d in read_clip_frames(self.clips[k], list(indices))])
+
     def motion_codes(self, k: int, mirror: bool):
         """Motion codes ``(T,K)`` of every frame of clip ``k`` (mirrored for flipped pairs), or None."""
         if k not in self._codes:
