@@ -17,7 +17,10 @@
 # Knobs (environment): PEOPLE, CLIPS, FRAMES, GEN_MINUTES, FLOW_MINUTES, BATCH, INIT, VIDEOS,
 # VIDEOS_EXCLUDE, REAL_FRAMES, EXPRESSIVE (expressive events per second in the world's clips,
 # default 2: expressions change within every clip), FLOW_EXPRESSION_WEIGHT (default 2). The two
-# defaults are CPU round 5's recipe (checkpoints/expressive-r5/README.md).
+# defaults are CPU round 5's recipe (checkpoints/expressive-r5/README.md). TRAIN_SET: more
+# `vfa train --set` options for both stages, GEN_SET for the generator stage only, each
+# space-separated (e.g. round 11's motion reader: INIT=checkpoints/motion-reader-r11/model.safetensors
+# TRAIN_SET='overrides={"motion_reader":[32,64,96,128,128]}' GEN_SET=lambda_motion=5).
 set -euo pipefail
 
 OUT=${1:?usage: scripts/train_gpu.sh OUT [PHOTOS_DIR]}
@@ -72,8 +75,10 @@ fi
 common=(--data "${DATA[@]}" --out "$OUT/runs" --model "$MODEL" --batch-size "$BATCH"
         --precision "$PRECISION" --device "$DEVICE" --workers "$WORKERS" --steps "$STEPS"
         --set lambda_flow=10 --set flow_expression_weight="${FLOW_EXPRESSION_WEIGHT:-2}" --set ckpt_every=500)
+for kv in ${TRAIN_SET:-}; do common+=(--set "$kv"); done
 t0=$(date +%s)
 gen_init=(); [ -n "$INIT" ] && gen_init=(--init "$INIT")
+for kv in ${GEN_SET:-}; do gen_init+=(--set "$kv"); done
 vfa train "${common[@]}" "${gen_init[@]}" --lr 5e-4 --set rec_depth_weight=8 \
   --set max_minutes="$GEN_MINUTES" --set desc=gpu-generator
 GEN_RUN=$(ls -d "$OUT"/runs/*gpu-generator | tail -n 1)

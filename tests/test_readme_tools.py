@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -191,3 +192,28 @@ def test_motion_latent_refuses_a_missing_model_in_one_line(tmp_path):
     r = _run("benchmarks/motion_latent.py", missing)
     assert r.returncode != 0
     assert r.stderr.strip().splitlines() == [f"motion_latent: {missing}: model checkpoint not found"]
+
+
+FACE_PHOTOS = ROOT.parent / "shared" / "data" / "faces" / "images"
+
+
+@pytest.mark.skipif(not FACE_PHOTOS.is_dir(), reason="../shared/data/faces is not here")
+def test_train_gpu_dry_run_takes_extra_options(tmp_path):
+    """scripts/train_gpu.sh with DRY_RUN=1 (tiny world and model on CPU, about 25 s) builds its
+    world, trains both stages with TRAIN_SET (both) and GEN_SET (generator only) and writes a
+    model vfa animate loads: here round 11's motion reader and the motion-code term."""
+    import json
+    import os
+
+    from vfa.animation.persist import load_pretrained
+
+    env = dict(os.environ, DRY_RUN="1", TRAIN_SET='overrides={"motion_reader":[8,8,16]}', GEN_SET="lambda_motion=5")
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "train_gpu.sh"), str(tmp_path / "out"), str(FACE_PHOTOS)],
+                       capture_output=True, text=True, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert load_pretrained(tmp_path / "out" / "model").config.motion_reader == (8, 8, 16)
+    gen = next((tmp_path / "out" / "runs").glob("*gpu-generator"))
+    rows = [json.loads(line) for line in (gen / "log.jsonl").read_text().splitlines()]
+    assert any("loss/motion" in row for row in rows)
+    summary = (tmp_path / "out" / "summary.txt").read_text()
+    assert "world:" in summary and "generator:" in summary and "flow:" in summary and "model:" in summary
