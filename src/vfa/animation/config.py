@@ -137,8 +137,9 @@ class ModelConfig:
         d = dataclasses.asdict(self)
         d["channels"] = list(self.channels)
         d["flow_channels"] = list(self.flow_channels)
-        d["motion_reader"] = list(self.motion_reader)
-        if not self.motion_reader:  # the paper's encoder: configs written before the field read the same
+        if self.motion_reader:
+            d["motion_reader"] = list(self.motion_reader)
+        else:  # the paper's encoder: its config reads as those written before the field
             del d["motion_reader"]
         return d
 

@@ -62,7 +62,6 @@ class DenseFlowGenerator(nn.Module):
             ``mask (B,1,H,W)``, ``inpaint (B,C_img,H,W)``, ``warped (B,C_img,H,W)`` (source warped by
             ``flow``) and ``rgbd (B,C_img,H,W) = mask * warped + (1 - mask) * inpaint``.
         """
-        b, c, h, w = source.shape
         base_flow = offsets_to_flow(flow_logits)
         x = torch.cat([source, flow_logits.to(source.dtype), warp(source, base_flow)], dim=1)
         skips = [self.stem(x)]

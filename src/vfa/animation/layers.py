@@ -331,6 +331,6 @@ def warp(x: Tensor, flow: Tensor) -> Tensor:
     """
     if x.dtype in (torch.float16, torch.bfloat16) and flow.dtype in (torch.float32, torch.float64):
         # sample at the flow's precision: a half-precision grid would round the sampling positions
-        return F.grid_sample(x.float(), flow.float(), mode="bilinear", padding_mode="zeros",
+        return F.grid_sample(x.to(flow.dtype), flow, mode="bilinear", padding_mode="zeros",
                              align_corners=False).to(x.dtype)
     return F.grid_sample(x, flow.to(x.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
