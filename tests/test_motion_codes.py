@@ -201,6 +201,28 @@ def test_trainer_encoder_lr_mul(tmp_path, tiny_world):
         TrainConfig.of(encoder_lr_mul=0.0).validate()
 
 
+def test_trainer_train_only_freezes_the_rest(tmp_path, tiny_world):
+    """train_only: one step moves exactly the named parameters (the motion dictionary here) and
+    leaves every other weight bit for bit; a prefix that names nothing is refused."""
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer
+
+    cfg = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=1, batch_size=2, lambda_vgg=0.0,
+                         image_every=0, pairs_per_clip=4, train_only=["motion."])
+    assert TrainConfig.from_dict(cfg.to_dict()).optim.train_only == ("motion.",)
+    tr = Trainer(cfg, out_dir=tmp_path / "runs")
+    tr.setup(dry_run=True)
+    before = {n: p.detach().clone() for n, p in tr.model.named_parameters()}
+    tr = Trainer(cfg, out_dir=tmp_path / "runs")
+    tr.run()
+    moved = {n for n, p in tr.model.named_parameters() if not torch.equal(p.detach(), before[n])}
+    assert moved == {"motion.weight"}
+    assert [n for n, p in tr.model.named_parameters() if p.requires_grad] == ["motion.weight"]
+    with pytest.raises(InputError, match="train_only"):
+        Trainer(cfg.replace(train_only=["decoder.nothing"]), out_dir=tmp_path / "bad").setup(dry_run=True)
+
+
 def test_motion_reader_starts_at_zero_and_adds_to_the_magnitudes(tmp_path):
     """A model with a motion reader (not in the paper) built from a trained one's weights animates
     exactly as it did; once the reader's output layer moves, A moves by exactly the reader's

@@ -217,3 +217,37 @@ def test_train_gpu_dry_run_takes_extra_options(tmp_path):
     assert any("loss/motion" in row for row in rows)
     summary = (tmp_path / "out" / "summary.txt").read_text()
     assert "world:" in summary and "generator:" in summary and "flow:" in summary and "model:" in summary
+
+
+def test_fitted_motion_epe_and_fit_recover_a_flow_the_generator_drew():
+    """benchmarks/fitted_motion.py: the masked end-point error against a pixel-by-pixel loop, and
+    the fit of the magnitudes A finds a flow the generator drew from other magnitudes (its error
+    falls to a small part of where it started)."""
+    import torch
+
+    fm = _benchmark("fitted_motion")
+    g = torch.Generator().manual_seed(0)
+    f, gt = torch.rand(2, 4, 4, 2, generator=g), torch.rand(2, 4, 4, 2, generator=g)
+    mask = torch.rand(2, 4, 4, generator=g) > 0.4
+    e = fm.epe_on(f, gt, mask)
+    for b in range(2):
+        errs = [float(((f[b, i, j] - gt[b, i, j]) * 2).norm()) for i in range(4) for j in range(4) if mask[b, i, j]]
+        assert e[b].item() == pytest.approx(np.mean(errs), rel=1e-5)
+
+    from vfa.animation.model import RGBDAnimator
+
+    torch.manual_seed(0)
+    model = RGBDAnimator("tiny-64").eval()
+    for p in model.parameters():  # an untrained flow head draws the identity: make it draw something
+        p.requires_grad_(False)
+        p.add_(0.05 * torch.randn_like(p))
+    src = torch.rand(2, 4, 64, 64) * 2 - 1
+    with torch.no_grad():
+        z, feats, a0 = model.encode(src)
+        a_true = a0 + torch.randn_like(a0)
+        gt = model.generator(z + model.motion(a_true), feats)["flows"][-1]
+        start = model.generator(z + model.motion(a0), feats)["flows"][-1]
+    valid = torch.ones(gt.shape[:3], dtype=torch.bool)
+    fitted = fm.fit(model, src, feats, z, a0, gt, valid.float(), 150, False)
+    before, after = fm.epe_on(start, gt, valid), fm.epe_on(fitted, gt, valid)
+    assert (before > 0.05).all() and (after < 0.05 * before).all(), (before, after)

@@ -72,9 +72,13 @@ class OptimOptions:
     encoder_lr_mul: float = 1.0  # stage generator: the encoder's lr as a multiple of lr
     grad_clip: float = 0.0  # max grad norm; 0 = off
     precision: str = "auto"  # auto: fp32 on CPU, bf16 on a GPU that supports it, else fp16
+    train_only: tuple = ()  # parameter-name prefixes (e.g. "encoder.reader"): train only those of
+    #                         the stage's parameters, the rest frozen; empty = all of them
 
     def __post_init__(self):
         self.betas = tuple(float(v) for v in self.betas)
+        self.train_only = (self.train_only,) if isinstance(self.train_only, str) else tuple(
+            str(v) for v in self.train_only)
 
 
 @dataclasses.dataclass
@@ -150,7 +154,7 @@ _RENAMED = {"model": "model.preset", "model_overrides": "model.overrides", "data
             "data_format": "data.format"}
 _FLAT = {f.name: f"{g}.{f.name}" for g, cls in GROUPS.items() for f in dataclasses.fields(cls)}
 _FLAT.update(_RENAMED)
-_TUPLES = ("data.jitter", "optim.betas", "loss.vgg_scales", "loss.vgg_layer_weights")
+_TUPLES = ("data.jitter", "optim.betas", "optim.train_only", "loss.vgg_scales", "loss.vgg_layer_weights")
 
 
 @dataclasses.dataclass

@@ -260,6 +260,13 @@ class Trainer:
         else:  # VFA's RGBDAnimator or a baseline (FOMM, OSFV, DaGAN), by the config's arch
             model = build_model(self.model_config)
         train_params = self.stage.trained(model)
+        only = cfg.optim.train_only
+        if only:
+            keep = {id(p) for n, p in model.named_parameters() if n.startswith(only)}
+            train_params = [p for p in train_params if id(p) in keep]
+            if not train_params:
+                raise InputError(f"train_only {list(only)}: no parameter of stage {cfg.stage!r} has a name "
+                                 f"starting so (e.g. encoder, encoder.reader, motion, generator)")
         ids = {id(p) for p in train_params}
         for p in model.parameters():
             p.requires_grad_(id(p) in ids)

@@ -1,0 +1,185 @@
+"""Can the generator draw an expression at all? Its flow from the encoder's motion magnitudes against
+the best flow any magnitudes (or any latent) give it.
+
+    python benchmarks/fitted_motion.py MODEL --photos-json checkpoints/photos-r1/photos.json
+        [--people 6] [--steps 150] [--threads 2]
+    python benchmarks/fitted_motion.py MODEL --data runs/photos128x [--split test] [--pairs 4]
+
+Pairs with an exact backward flow driving -> source: with ``--photos-json``, the held-out people of
+``benchmarks/heldout_people.py`` (a photo world's test split), each rendered as that benchmark's
+still-head clip at the network's size, the neutral first frame as the source and each expression's
+peak (jaw, smile, pucker, brows, blink) and 3 talking frames as the driving frames, scored on the
+pixels that move by more than 0.5 px; with ``--data``, pairs of a synthetic world's clips (with
+head motion), scored on the pixels the expression alone moves by more than 1 px
+(``PairDataset(flow_targets=True)``'s ``flow_expression``). The generator's final flow is scored
+as the end-point error (px) of
+
+* ``still``: the identity flow (nothing moves);
+* ``encoder``: the network as it is, ``z_S + D(A_D)``;
+* ``fitted A``: ``z_S + D(A)`` with the 20 magnitudes ``A`` fitted to the exact flow by Adam
+  (``--steps``, from the encoder's ``A_D``): the best the motion dictionary lets the generator draw;
+* ``fitted z``: ``z_S + D(A_D) + w`` with a free latent offset ``w`` (all ``latent_dim``
+  entries): the best the generator draws from any latent.
+
+and summarised per expression (``--data``: the pair's dominant change, the largest
+``|code_D - code_S|`` among the expression entries of the motion code) as the share explained, ``1 - EPE / EPE_still`` (median
+over the pairs). If ``fitted A`` explains a smile the encoder misses, the encoder is what fails
+(the generator can draw it from magnitudes in its dictionary); if only ``fitted z`` does, the
+dictionary's 20 directions lack it; if neither, the generator cannot draw it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+import torch
+
+
+def epe_on(flow, gt, mask):
+    """Mean end-point error (px) of ``flow (B,H,W,2)`` against ``gt`` on ``mask (B,H,W)``, per pair."""
+    d = (flow.float() - gt.float()) * (gt.shape[2] / 2)
+    e = torch.sqrt((d * d).sum(-1) + 1e-12)
+    m = mask.float()
+    return (e * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
+
+
+def fit(model, src, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
+    """Adam on the weighted final-level EPE; returns the fitted flow ``(B,H,W,2)`` (detached)."""
+    a = init_a.clone().requires_grad_(not free_latent)
+    w = torch.zeros_like(z_s, requires_grad=free_latent)
+    opt = torch.optim.Adam([w if free_latent else a], lr=0.05 if not free_latent else 0.02)
+    for _ in range(steps):
+        latent = z_s + model.motion(a) + w
+        flow = model.generator(latent, feats)["flows"][-1]
+        d = (flow - gt) * (gt.shape[2] / 2)
+        loss = (torch.sqrt((d * d).sum(-1) + 1e-6) * weight).sum() / weight.sum().clamp_min(1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        return model.generator(z_s + model.motion(a) + w, feats)["flows"][-1]
+
+
+def heldout_batches(photos_json, people: int, size: int, tmp):
+    """Batches ``(source, driving, gt (B,H,W,2), mask (B,H,W), weight, names)`` of the held-out
+    people's still-head clips: neutral source, each expression's peak and 3 talking frames."""
+    from pathlib import Path
+
+    from vfa.animation.layers import identity_grid
+    from vfa.data.correspondence import correspondence_flow
+    from vfa.data.datasets import PairDataset
+    from vfa.evaluation.heldout import heldout_people, heldout_sequence
+    from vfa.evaluation.retarget_eval import write_driving_clip
+    from vfa.synthetic.world import template_head
+
+    expr, pose, segments = heldout_sequence(5, with_pose=False)
+    picks = [(name, int(f[len(f) // 2])) for name, f in segments.items() if name != "talk"]
+    picks += [("talk", int(t)) for t in segments["talk"][[5, 15, 25]]]
+    for k, photo in enumerate(heldout_people(photos_json, people)):
+        head = template_head(photo, 10000)
+        root = Path(tmp) / f"p{k}"
+        write_driving_clip(root, head, expr, pose, size, f"person{k}")
+        frames = PairDataset(root, size, split="test", augment=False).frames(0, [0] + [t for _, t in picks])
+        cam = head.camera(size)
+        v0 = head.vertices(expr[0], pose[0])
+        gts, valids = [], []
+        for _, t in picks:
+            f, v = correspondence_flow(v0, head.vertices(expr[t], pose[t]), head.faces, cam)
+            gts.append(torch.from_numpy(f))
+            valids.append(torch.from_numpy(v))
+        gt, valid = torch.stack(gts), torch.stack(valids)
+        moved = ((gt - identity_grid(size, size)) * (size / 2)).norm(dim=-1)
+        mask = valid & (moved > 0.5)
+        weight = valid.float() * (1 + 2 * moved)
+        yield frames[:1].expand(len(picks), -1, -1, -1), frames[1:], gt, mask, weight, [n for n, _ in picks]
+
+
+def world_batches(data, split: str, pairs: int, size: int, batch: int, seed: int):
+    """The same from a synthetic world's pairs; names: the dominant expression change."""
+    from vfa.data.datasets import PairDataset
+    from vfa.synthetic.expressions import EXPRESSIONS
+
+    ds = PairDataset(data, size, split=split, pairs_per_clip=pairs, augment=False, flow_targets=True,
+                     motion_targets=True, seed=seed)
+    for s in range(0, len(ds), batch):
+        items = [ds[i] for i in range(s, min(s + batch, len(ds)))]
+        b = {k: torch.stack([it[k] for it in items]) for k in ("source", "driving", "flow", "flow_valid",
+                                                             "flow_expression", "motion")}
+        mask = b["flow_valid"] & (b["flow_expression"] > 1.0)
+        keep = mask.flatten(1).sum(1) >= 10
+        if not bool(keep.any()):
+            continue
+        b = {k: v[keep] for k, v in b.items()}
+        change = (b["motion"][:, 1, :len(EXPRESSIONS)] - b["motion"][:, 0, :len(EXPRESSIONS)]).abs()
+        weight = b["flow_valid"].float() * (1 + 2 * b["flow_expression"])
+        yield (b["source"], b["driving"], b["flow"], mask[keep], weight,
+               [EXPRESSIONS[int(j)] for j in change.argmax(1)])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("model")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--photos-json", help="photos.json of a vfa synth --photos world: its held-out people")
+    src.add_argument("--data", help="a vfa synth world")
+    ap.add_argument("--people", type=int, default=6)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--pairs", type=int, default=4, help="--data: pairs per clip")
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+
+    import tempfile
+
+    from vfa.animation.layers import identity_grid
+    from vfa.animation.persist import load_pretrained
+
+    model = load_pretrained(a.model).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    size = model.config.size
+    rows = {k: [] for k in ("still", "encoder", "fitted A", "fitted z")}
+    groups = []
+    t0 = time.time()
+    with tempfile.TemporaryDirectory(prefix="vfa-fitted-") as tmp:
+        batches = (heldout_batches(a.photos_json, a.people, size, tmp) if a.photos_json
+                   else world_batches(a.data, a.split, a.pairs, size, a.batch, a.seed))
+        for source, driving, gt, mask, weight, names in batches:
+            with torch.no_grad():
+                z_s, feats, _ = model.encode(source)
+                _, _, a_d = model.encode(driving)
+                enc_flow = model.generator(z_s + model.motion(a_d), feats)["flows"][-1]
+            fa = fit(model, source, feats, z_s, a_d, gt, weight, a.steps, False)
+            fz = fit(model, source, feats, z_s, a_d, gt, weight, a.steps, True)
+            ident = identity_grid(*gt.shape[1:3], dtype=gt.dtype).expand_as(gt)
+            for name, f in (("still", ident), ("encoder", enc_flow), ("fitted A", fa), ("fitted z", fz)):
+                rows[name].append(epe_on(f, gt, mask))
+            groups += names
+            print(f"{len(groups)} pairs ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
+    epe = {k: torch.cat(v).numpy() for k, v in rows.items()}
+    groups = np.array(groups)
+    where = f"the held-out people of {a.photos_json}, still head" if a.photos_json else f"{a.data} ({a.split})"
+    print(f"{a.model} on {where}: {len(groups)} pairs; EPE px (mean) / explained, 1 - EPE/EPE_still "
+          f"(median over pairs), fits of {a.steps} Adam steps")
+    print("| expression | pairs | still EPE | encoder | fitted A | fitted z |")
+    print("|---|---|---|---|---|---|")
+    for g in ["all"] + list(dict.fromkeys(groups)):
+        sel = np.ones(len(groups), bool) if g == "all" else groups == g
+        still = epe["still"][sel]
+        cells = []
+        for k in ("encoder", "fitted A", "fitted z"):
+            expl = 1 - epe[k][sel] / np.maximum(still, 1e-6)
+            cells.append(f"{epe[k][sel].mean():.2f} / {100 * np.median(expl):.0f} %")
+        print(f"| {g} | {int(sel.sum())} | {still.mean():.2f} | " + " | ".join(cells) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
