@@ -31,6 +31,7 @@ dictionary's 20 directions lack it; if neither, the generator cannot draw it.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -46,8 +47,11 @@ def epe_on(flow, gt, mask):
     return (e * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
 
 
-def fit(model, src, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
-    """Adam on the weighted final-level EPE; returns the fitted flow ``(B,H,W,2)`` (detached)."""
+def fit(model, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
+    """Fit the magnitudes ``A (B,K)`` (from ``init_a``), or with ``free_latent`` an offset of the
+    latent ``z_s + D(init_a)`` ``(B,latent_dim)``, to the flow ``gt (B,H,W,2)``: Adam on the final
+    level's end-point error weighted by ``weight (B,H,W)``, through the frozen generator on the
+    source features ``feats``. Returns the fitted flow ``(B,H,W,2)`` (detached)."""
     a = init_a.clone().requires_grad_(not free_latent)
     w = torch.zeros_like(z_s, requires_grad=free_latent)
     opt = torch.optim.Adam([w if free_latent else a], lr=0.05 if not free_latent else 0.02)
@@ -141,7 +145,16 @@ def main(argv=None) -> int:
     from vfa.animation.layers import identity_grid
     from vfa.animation.persist import load_pretrained
 
-    model = load_pretrained(a.model).eval()
+    from vfa.errors import InputError
+
+    if a.photos_json and not os.path.isfile(a.photos_json):
+        print(f"fitted_motion: {a.photos_json}: no such file", file=sys.stderr)
+        return 2
+    try:
+        model = load_pretrained(a.model).eval()
+    except (InputError, ValueError, OSError) as e:
+        print(f"fitted_motion: {e}", file=sys.stderr)
+        return 2
     for p in model.parameters():
         p.requires_grad_(False)
     size = model.config.size
@@ -156,8 +169,8 @@ def main(argv=None) -> int:
                 z_s, feats, _ = model.encode(source)
                 _, _, a_d = model.encode(driving)
                 enc_flow = model.generator(z_s + model.motion(a_d), feats)["flows"][-1]
-            fa = fit(model, source, feats, z_s, a_d, gt, weight, a.steps, False)
-            fz = fit(model, source, feats, z_s, a_d, gt, weight, a.steps, True)
+            fa = fit(model, feats, z_s, a_d, gt, weight, a.steps, False)
+            fz = fit(model, feats, z_s, a_d, gt, weight, a.steps, True)
             ident = identity_grid(*gt.shape[1:3], dtype=gt.dtype).expand_as(gt)
             for name, f in (("still", ident), ("encoder", enc_flow), ("fitted A", fa), ("fitted z", fz)):
                 rows[name].append(epe_on(f, gt, mask))

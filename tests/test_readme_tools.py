@@ -248,6 +248,13 @@ def test_fitted_motion_epe_and_fit_recover_a_flow_the_generator_drew():
         gt = model.generator(z + model.motion(a_true), feats)["flows"][-1]
         start = model.generator(z + model.motion(a0), feats)["flows"][-1]
     valid = torch.ones(gt.shape[:3], dtype=torch.bool)
-    fitted = fm.fit(model, src, feats, z, a0, gt, valid.float(), 150, False)
+    fitted = fm.fit(model, feats, z, a0, gt, valid.float(), 150, False)
     before, after = fm.epe_on(start, gt, valid), fm.epe_on(fitted, gt, valid)
     assert (before > 0.05).all() and (after < 0.05 * before).all(), (before, after)
+
+
+def test_fitted_motion_refuses_a_missing_photos_json(tmp_path):
+    r = _run("benchmarks/fitted_motion.py", "src/vfa/assets/checkpoints/default-small-128", "--photos-json",
+             tmp_path / "none.json")
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"fitted_motion: {tmp_path / 'none.json'}: no such file"]
