@@ -250,3 +250,24 @@ def test_expressive_rate_reaches_the_written_clips(tmp_path):
     assert change(expr("lively")) > change(expr("plain")) + 0.5
     with pytest.raises(ValueError, match="expressive_per_s"):
         synthesize(tmp_path / "bad", expressive_per_s=-1.0, **kw)
+
+
+def test_head_motion_zero_keeps_the_head_still_and_the_expressions(tmp_path):
+    """``synthesize(head_motion=0)`` (``vfa synth --head-motion 0``): every frame's pose is zero,
+    the expressions are those of the default world frame for frame, and half the motion halves the
+    pose (tanh's limit scales with it); a negative factor is refused."""
+    kw = dict(people=1, clips_per_person=1, frames=30, size=64, seed=3, test_people=0, n_vertices=2000,
+              progress=False, fps=10.0, randomize=True)
+    for name, f in (("plain", None), ("still", 0.0), ("half", 0.5)):
+        synthesize(tmp_path / name, head_motion=f, **kw)
+
+    def gt(world):
+        with np.load(next((tmp_path / world).glob("*/*/gt/*.npz"))) as g:
+            return g["expression"], g["pose"]
+
+    (e0, p0), (e1, p1), (e2, p2) = gt("plain"), gt("still"), gt("half")
+    assert np.abs(p0).max() > 1.0 and not np.any(p1)
+    np.testing.assert_array_equal(e0, e1)
+    np.testing.assert_allclose(p2, 0.5 * p0, rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="head_motion"):
+        synthesize(tmp_path / "bad", head_motion=-1.0, **kw)

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="expressive events per second: 1-3 random expressions (smiles, puckers, brows, "
                         "winks, ...) rise and fall together within a clip (default 0, 0.5 with "
                         "--randomize; more gives training pairs more expression change)")
+    p.add_argument("--head-motion", type=float_range(0, 10, ""), default=None, metavar="SCALE",
+                   help="a factor on the head's pose ranges (default 1; 0: a still head, the expression "
+                        "alone moves)")
     p.add_argument("--photos", default=None, metavar="DIR",
                    help="take the identities from the face photos in DIR (quality-filtered, split "
                         "train/test by person; written to OUT/photos.json); default: the two "
@@ -106,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
                      seed=args.seed, test_people=test_people, fps=args.fps,
                      n_vertices=args.vertices, progress=not args.quiet,
                      blink_interval_s=args.blink_every, photos=photos, randomize=args.randomize,
-                     shard=args.shard, expressive_per_s=args.expressive_per_s)
+                     shard=args.shard, expressive_per_s=args.expressive_per_s,
+                     head_motion=args.head_motion)
     print(f"vfa synth: {res['written']} clips written, {res['skipped']} already complete, "
           f"{res['clips']} in all, under {args.out}")
     return 0

@@ -112,12 +112,13 @@ def write_rgb_video(path, head, expr: np.ndarray, pose: np.ndarray, size: int = 
     return path
 
 
-def heldout_people(photos_json, max_people: int | None = None) -> list[str]:
-    """One photo per held-out person of a photo world's ``photos.json`` (the first by name)."""
+def heldout_people(photos_json, max_people: int | None = None, split: str = "test") -> list[str]:
+    """One photo per held-out person of a photo world's ``photos.json`` (the first by name);
+    ``split="train"``: one per training person instead (people the network has seen)."""
     d = json.loads(Path(photos_json).read_text())
     people = d.get("people", {})
     seen, out = set(), []
-    for p in sorted(d["test"]):
+    for p in sorted(d[split]):
         key = people.get(p, p)
         if key in seen:
             continue

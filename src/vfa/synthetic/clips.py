@@ -133,7 +133,7 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
                test_people: int | None = None, fps: float = 30.0, n_vertices: int = DEFAULT_VERTICES,
                progress: bool = True, blink_interval_s: tuple | None = None, photos=None,
                randomize: bool = False, shard: tuple[int, int] = (0, 1),
-               expressive_per_s: float | None = None) -> dict:
+               expressive_per_s: float | None = None, head_motion: float | None = None) -> dict:
     """Write a whole synthetic world under ``out``; clips already complete are skipped (resume).
 
     ``blink_interval_s``: ``(min, max)`` seconds between blinks (default: the world's 2-6 s).
@@ -144,6 +144,8 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
     trajectories of :data:`RANDOM_TRAJECTORY`.
     ``expressive_per_s``: :attr:`TrajectoryConfig.expressive_per_s` of the clips written now
     (default: 0, or :data:`RANDOM_TRAJECTORY`'s with ``randomize``).
+    ``head_motion``: a factor on the head's pose ranges (yaw, pitch, roll, translations) of the
+    clips written now (default 1; 0 keeps the head still, so that the expression alone moves).
     ``shard``: ``(i, n)`` writes only the clips whose index in the world's plan is ``i`` mod ``n``
     (n processes with i = 0..n-1 write the whole world between them, each clip once).
 
@@ -172,6 +174,11 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
         if not expressive_per_s >= 0:
             raise ValueError(f"expressive_per_s must be >= 0, got {expressive_per_s}")
         extra_traj["expressive_per_s"] = float(expressive_per_s)
+    if head_motion is not None:
+        if not head_motion >= 0:
+            raise ValueError(f"head_motion must be >= 0, got {head_motion}")
+        for k in ("yaw_deg", "pitch_deg", "roll_deg", "txy_m", "tz_m"):
+            extra_traj[k] = extra_traj.get(k, getattr(TrajectoryConfig(), k)) * float(head_motion)
     written = skipped = 0
     bar = tqdm(specs, desc="vfa synth", unit="clip", disable=not progress)
     for spec in bar:

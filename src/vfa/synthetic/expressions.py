@@ -459,7 +459,7 @@ def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = Traj
     ], axis=1)
     lim = np.array([config.yaw_deg, config.pitch_deg, config.roll_deg, config.txy_m, config.txy_m,
                     config.tz_m]) * 1.6
-    pose = lim * np.tanh(pose / lim)
+    pose = np.where(lim > 0, lim * np.tanh(pose / np.where(lim > 0, lim, 1.0)), 0.0)  # a range 0: still
     if config.expressive_per_s > 0:  # drawn last: the rest of the trajectory stays as without them
         _expressive_events(e, t, dur, rng, config.expressive_per_s)
         expr = np.stack([e[k] for k in EXPRESSIONS], axis=1)
