@@ -67,7 +67,7 @@ def fit(model, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
         return model.generator(z_s + model.motion(a) + w, feats)["flows"][-1]
 
 
-def heldout_batches(photos_json, people: int, size: int, tmp):
+def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test"):
     """Batches ``(source, driving, gt (B,H,W,2), mask (B,H,W), weight, names)`` of the held-out
     people's still-head clips: neutral source, each expression's peak and 3 talking frames."""
     from pathlib import Path
@@ -82,7 +82,7 @@ def heldout_batches(photos_json, people: int, size: int, tmp):
     expr, pose, segments = heldout_sequence(5, with_pose=False)
     picks = [(name, int(f[len(f) // 2])) for name, f in segments.items() if name != "talk"]
     picks += [("talk", int(t)) for t in segments["talk"][[5, 15, 25]]]
-    for k, photo in enumerate(heldout_people(photos_json, people)):
+    for k, photo in enumerate(heldout_people(photos_json, people, split)):
         head = template_head(photo, 10000)
         root = Path(tmp) / f"p{k}"
         write_driving_clip(root, head, expr, pose, size, f"person{k}")
@@ -130,9 +130,11 @@ def main(argv=None) -> int:
     src.add_argument("--photos-json", help="photos.json of a vfa synth --photos world: its held-out people")
     src.add_argument("--data", help="a vfa synth world")
     ap.add_argument("--people", type=int, default=6)
-    ap.add_argument("--split", default="test")
+    ap.add_argument("--split", default="test", choices=("test", "train"),
+                    help="test: people never in training; train: the training people (with --photos-json, "
+                         "their photos rendered as the held-out clips)")
     ap.add_argument("--pairs", type=int, default=4, help="--data: pairs per clip")
-    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--steps", type=int, default=150, help="Adam steps of each fit; 0: the encoder alone (fast)")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
@@ -162,32 +164,36 @@ def main(argv=None) -> int:
     groups = []
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="vfa-fitted-") as tmp:
-        batches = (heldout_batches(a.photos_json, a.people, size, tmp) if a.photos_json
+        batches = (heldout_batches(a.photos_json, a.people, size, tmp, a.split) if a.photos_json
                    else world_batches(a.data, a.split, a.pairs, size, a.batch, a.seed))
         for source, driving, gt, mask, weight, names in batches:
             with torch.no_grad():
                 z_s, feats, _ = model.encode(source)
                 _, _, a_d = model.encode(driving)
                 enc_flow = model.generator(z_s + model.motion(a_d), feats)["flows"][-1]
-            fa = fit(model, feats, z_s, a_d, gt, weight, a.steps, False)
-            fz = fit(model, feats, z_s, a_d, gt, weight, a.steps, True)
             ident = identity_grid(*gt.shape[1:3], dtype=gt.dtype).expand_as(gt)
-            for name, f in (("still", ident), ("encoder", enc_flow), ("fitted A", fa), ("fitted z", fz)):
+            flows = {"still": ident, "encoder": enc_flow}
+            if a.steps:
+                flows["fitted A"] = fit(model, feats, z_s, a_d, gt, weight, a.steps, False)
+                flows["fitted z"] = fit(model, feats, z_s, a_d, gt, weight, a.steps, True)
+            for name, f in flows.items():
                 rows[name].append(epe_on(f, gt, mask))
             groups += names
             print(f"{len(groups)} pairs ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
-    epe = {k: torch.cat(v).numpy() for k, v in rows.items()}
+    epe = {k: torch.cat(v).numpy() for k, v in rows.items() if v}
+    columns = [k for k in ("encoder", "fitted A", "fitted z") if k in epe]
     groups = np.array(groups)
-    where = f"the held-out people of {a.photos_json}, still head" if a.photos_json else f"{a.data} ({a.split})"
+    who = "held-out" if a.split == "test" else "training"
+    where = f"the {who} people of {a.photos_json}, still head" if a.photos_json else f"{a.data} ({a.split})"
     print(f"{a.model} on {where}: {len(groups)} pairs; EPE px (mean) / explained, 1 - EPE/EPE_still "
-          f"(median over pairs), fits of {a.steps} Adam steps")
-    print("| expression | pairs | still EPE | encoder | fitted A | fitted z |")
-    print("|---|---|---|---|---|---|")
+          f"(median over pairs)" + (f", fits of {a.steps} Adam steps" if a.steps else ""))
+    print("| expression | pairs | still EPE | " + " | ".join(columns) + " |")
+    print("|---|---|---|" + "---|" * len(columns))
     for g in ["all"] + list(dict.fromkeys(groups)):
         sel = np.ones(len(groups), bool) if g == "all" else groups == g
         still = epe["still"][sel]
         cells = []
-        for k in ("encoder", "fitted A", "fitted z"):
+        for k in columns:
             expl = 1 - epe[k][sel] / np.maximum(still, 1e-6)
             cells.append(f"{epe[k][sel].mean():.2f} / {100 * np.median(expl):.0f} %")
         print(f"| {g} | {int(sel.sum())} | {still.mean():.2f} | " + " | ".join(cells) + " |")
