@@ -67,9 +67,33 @@ def fit(model, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
         return model.generator(z_s + model.motion(a) + w, feats)["flows"][-1]
 
 
-def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test"):
+def write_looked_clip(root, head, expr, pose, size: int, clip: str, seed: int):
+    """``head`` through ``expr``/``pose`` rendered with a random look (:func:`vfa.synthetic.look.sample_look`),
+    written as a dataset-layout clip; returns its camera."""
+    from vfa.data.layout import ClipWriter
+    from vfa.synthetic.clips import render_frames
+    from vfa.synthetic.look import sample_look
+
+    rng = np.random.default_rng(seed)
+    lk = sample_look(rng)
+    cam = head.camera(size, fill=lk.fill, fov_deg=lk.fov_deg)
+    extra = {"synthetic": {"identity": head.identity.to_dict(), "camera": cam.to_dict(), "look": lk.to_dict()}}
+    with ClipWriter(root, "test", head.identity.name, clip, fps=30.0, K=cam.K, extra_meta=extra) as w:
+        for color, depth, _ in render_frames(head, expr, pose, cam, lk, rng):
+            w.write(color, depth)
+    return cam
+
+
+def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test", phase: float = 0.5,
+                    look: str = "plain", seed: int = 0, identity: str = "template"):
     """Batches ``(source, driving, gt (B,H,W,2), mask (B,H,W), weight, names)`` of the held-out
-    people's still-head clips: neutral source, each expression's peak and 3 talking frames."""
+    people's still-head clips: neutral source, each expression's peak and 3 talking frames.
+    ``look="random"``: each clip rendered with a random look of a ``vfa synth --randomize`` world
+    (framing, field of view, light, colour, sensor-like depth), drawn from ``seed``; ``"plain"``:
+    as ``benchmarks/heldout_people.py`` renders it. ``identity="sampled"``: each person's head
+    with a ``vfa synth`` world's identity variation (shape blended towards another photo of the
+    split, bumps, skin tone, white balance; :func:`vfa.synthetic.identity.sample_identity`, world
+    seed ``seed``) instead of the photo's own neutral head."""
     from pathlib import Path
 
     from vfa.animation.layers import identity_grid
@@ -80,14 +104,26 @@ def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test
     from vfa.synthetic.world import template_head
 
     expr, pose, segments = heldout_sequence(5, with_pose=False)
-    picks = [(name, int(f[len(f) // 2])) for name, f in segments.items() if name != "talk"]
+    picks = [(name, int(f[min(int(phase * len(f)), len(f) - 1)])) for name, f in segments.items() if name != "talk"]
     picks += [("talk", int(t)) for t in segments["talk"][[5, 15, 25]]]
+    import json
+
+    from vfa.synthetic.identity import sample_identity
+    from vfa.synthetic.world import build_head
+
+    pool = tuple(sorted(json.loads(Path(photos_json).read_text())[split]))
     for k, photo in enumerate(heldout_people(photos_json, people, split)):
-        head = template_head(photo, 10000)
+        if identity == "template":
+            head = template_head(photo, 10000)
+        else:
+            head = build_head(sample_identity(seed, split, pool.index(photo), pool), 10000)
         root = Path(tmp) / f"p{k}"
-        write_driving_clip(root, head, expr, pose, size, f"person{k}")
+        if look == "plain":
+            write_driving_clip(root, head, expr, pose, size, f"person{k}")
+            cam = head.camera(size)
+        else:
+            cam = write_looked_clip(root, head, expr, pose, size, f"person{k}", seed * 1000 + k)
         frames = PairDataset(root, size, split="test", augment=False).frames(0, [0] + [t for _, t in picks])
-        cam = head.camera(size)
         v0 = head.vertices(expr[0], pose[0])
         gts, valids = [], []
         for _, t in picks:
@@ -134,6 +170,15 @@ def main(argv=None) -> int:
                     help="test: people never in training; train: the training people (with --photos-json, "
                          "their photos rendered as the held-out clips)")
     ap.add_argument("--pairs", type=int, default=4, help="--data: pairs per clip")
+    ap.add_argument("--phase", type=float, default=0.5,
+                    help="--photos-json: where in each expression's rise and fall the driving frame is "
+                         "(0.5: the peak; 0.1: a third of the way up)")
+    ap.add_argument("--look", choices=("plain", "random"), default="plain",
+                    help="--photos-json: render the clips as heldout_people.py does (plain) or with a "
+                         "random look of a vfa synth --randomize world")
+    ap.add_argument("--identity", choices=("template", "sampled"), default="template",
+                    help="--photos-json: each person's own neutral head (template, as heldout_people.py) or "
+                         "with a vfa synth world's identity variation (sampled)")
     ap.add_argument("--steps", type=int, default=150, help="Adam steps of each fit; 0: the encoder alone (fast)")
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
@@ -164,7 +209,8 @@ def main(argv=None) -> int:
     groups = []
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="vfa-fitted-") as tmp:
-        batches = (heldout_batches(a.photos_json, a.people, size, tmp, a.split) if a.photos_json
+        batches = (heldout_batches(a.photos_json, a.people, size, tmp, a.split, a.phase, a.look, a.seed,
+                                   a.identity) if a.photos_json
                    else world_batches(a.data, a.split, a.pairs, size, a.batch, a.seed))
         for source, driving, gt, mask, weight, names in batches:
             with torch.no_grad():
