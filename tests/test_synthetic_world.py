@@ -197,6 +197,7 @@ def test_mediapipe_detection_rate_over_a_larger_world(tmp_path):
     (["--blink-every", "0.1", "1"], "--blink-every needs"),
     (["--expressive-per-s", "-1"], "between 0 and 10"),
     (["--expressive-per-s", "many"], "expected a number"),
+    (["--head-motion", "-0.5"], "between 0 and 10"),
 ])
 def test_cli_rejects_out_of_range_arguments(tmp_path, args, message):
     proc = subprocess.run([sys.executable, "-m", "vfa.cli", "synth", "--out", str(tmp_path / "o"), *args],
