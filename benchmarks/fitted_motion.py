@@ -22,8 +22,8 @@ as the end-point error (px) of
   entries): the best the generator draws from any latent.
 
 and summarised per expression (``--data``: the pair's dominant change, the largest
-``|code_D - code_S|`` among the expression entries of the motion code) as the share explained, ``1 - EPE / EPE_still`` (median
-over the pairs). If ``fitted A`` explains a smile the encoder misses, the encoder is what fails
+``|code_D - code_S|`` among the expression entries of the motion code) as the share explained,
+``1 - EPE / EPE_still`` (median over the pairs). If ``fitted A`` explains a smile the encoder misses, the encoder is what fails
 (the generator can draw it from magnitudes in its dictionary); if only ``fitted z`` does, the
 dictionary's 20 directions lack it; if neither, the generator cannot draw it.
 """
@@ -191,7 +191,6 @@ def main(argv=None) -> int:
 
     from vfa.animation.layers import identity_grid
     from vfa.animation.persist import load_pretrained
-
     from vfa.errors import InputError
 
     if a.photos_json and not os.path.isfile(a.photos_json):
