@@ -39,12 +39,17 @@ import numpy as np
 import torch
 
 
+def epe_map(flow, gt, eps: float = 1e-12):
+    """End-point error (px) of ``flow (B,H,W,2)`` against ``gt`` (``grid_sample`` coordinates) per
+    pixel, ``(B,H,W)``; ``eps`` keeps the square root differentiable at 0."""
+    d = (flow.float() - gt.float()) * (gt.shape[2] / 2)
+    return torch.sqrt((d * d).sum(-1) + eps)
+
+
 def epe_on(flow, gt, mask):
     """Mean end-point error (px) of ``flow (B,H,W,2)`` against ``gt`` on ``mask (B,H,W)``, per pair."""
-    d = (flow.float() - gt.float()) * (gt.shape[2] / 2)
-    e = torch.sqrt((d * d).sum(-1) + 1e-12)
     m = mask.float()
-    return (e * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
+    return (epe_map(flow, gt) * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
 
 
 def fit(model, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
@@ -58,30 +63,12 @@ def fit(model, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
     for _ in range(steps):
         latent = z_s + model.motion(a) + w
         flow = model.generator(latent, feats)["flows"][-1]
-        d = (flow - gt) * (gt.shape[2] / 2)
-        loss = (torch.sqrt((d * d).sum(-1) + 1e-6) * weight).sum() / weight.sum().clamp_min(1.0)
+        loss = (epe_map(flow, gt, 1e-6) * weight).sum() / weight.sum().clamp_min(1.0)
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad():
         return model.generator(z_s + model.motion(a) + w, feats)["flows"][-1]
-
-
-def write_looked_clip(root, head, expr, pose, size: int, clip: str, seed: int):
-    """``head`` through ``expr``/``pose`` rendered with a random look (:func:`vfa.synthetic.look.sample_look`),
-    written as a dataset-layout clip; returns its camera."""
-    from vfa.data.layout import ClipWriter
-    from vfa.synthetic.clips import render_frames
-    from vfa.synthetic.look import sample_look
-
-    rng = np.random.default_rng(seed)
-    lk = sample_look(rng)
-    cam = head.camera(size, fill=lk.fill, fov_deg=lk.fov_deg)
-    extra = {"synthetic": {"identity": head.identity.to_dict(), "camera": cam.to_dict(), "look": lk.to_dict()}}
-    with ClipWriter(root, "test", head.identity.name, clip, fps=30.0, K=cam.K, extra_meta=extra) as w:
-        for color, depth, _ in render_frames(head, expr, pose, cam, lk, rng):
-            w.write(color, depth)
-    return cam
 
 
 def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test", phase: float = 0.5,
@@ -94,35 +81,32 @@ def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test
     with a ``vfa synth`` world's identity variation (shape blended towards another photo of the
     split, bumps, skin tone, white balance; :func:`vfa.synthetic.identity.sample_identity`, world
     seed ``seed``) instead of the photo's own neutral head."""
+    import json
     from pathlib import Path
 
     from vfa.animation.layers import identity_grid
     from vfa.data.correspondence import correspondence_flow
     from vfa.data.datasets import PairDataset
     from vfa.evaluation.heldout import heldout_people, heldout_sequence
-    from vfa.evaluation.retarget_eval import write_driving_clip
-    from vfa.synthetic.world import template_head
+    from vfa.evaluation.retarget_eval import driving_camera, write_driving_clip
+    from vfa.synthetic.identity import sample_identity
+    from vfa.synthetic.look import sample_look
+    from vfa.synthetic.world import build_head, template_head
 
     expr, pose, segments = heldout_sequence(5, with_pose=False)
     picks = [(name, int(f[min(int(phase * len(f)), len(f) - 1)])) for name, f in segments.items() if name != "talk"]
     picks += [("talk", int(t)) for t in segments["talk"][[5, 15, 25]]]
-    import json
-
-    from vfa.synthetic.identity import sample_identity
-    from vfa.synthetic.world import build_head
-
-    pool = tuple(sorted(json.loads(Path(photos_json).read_text())[split]))
+    pool = tuple(sorted(json.loads(Path(photos_json).read_text())[split])) if identity == "sampled" else ()
     for k, photo in enumerate(heldout_people(photos_json, people, split)):
         if identity == "template":
             head = template_head(photo, 10000)
         else:
             head = build_head(sample_identity(seed, split, pool.index(photo), pool), 10000)
         root = Path(tmp) / f"p{k}"
-        if look == "plain":
-            write_driving_clip(root, head, expr, pose, size, f"person{k}")
-            cam = head.camera(size)
-        else:
-            cam = write_looked_clip(root, head, expr, pose, size, f"person{k}", seed * 1000 + k)
+        rng = np.random.default_rng(seed * 1000 + k) if look == "random" else None
+        lk = sample_look(rng) if rng is not None else None
+        write_driving_clip(root, head, expr, pose, size, f"person{k}", look=lk, rng=rng)
+        cam = driving_camera(head, size, lk)
         frames = PairDataset(root, size, split="test", augment=False).frames(0, [0] + [t for _, t in picks])
         v0 = head.vertices(expr[0], pose[0])
         gts, valids = [], []

@@ -79,3 +79,29 @@ def test_eyelid_scores_numbers():
     assert still["true_motion_mm"] == pytest.approx(still["mean_mm"])
     half = eyelid_scores(gt * 0.5 + 0.01, gt, lids, frames)  # a constant offset does not count
     assert half["transfer"] == pytest.approx(0.5)
+
+
+def test_write_driving_clip_with_a_look_frames_and_records_it(tmp_path):
+    """write_driving_clip(look=...): the clip is framed by the look (its intrinsics are
+    driving_camera's, not the plain face-crop camera's), renders differently from the plain clip,
+    and records the look; without one, the plain camera as before."""
+    from vfa.data.layout import read_meta
+    from vfa.data.rgbd_io import open_rgbd
+    from vfa.evaluation.retarget_eval import driving_camera, write_driving_clip
+    from vfa.synthetic.expressions import EXPRESSIONS
+    from vfa.synthetic.look import sample_look
+    from vfa.synthetic.world import template_head
+
+    head = template_head(n_vertices=2000)
+    expr, pose = np.zeros((2, len(EXPRESSIONS))), np.zeros((2, 6))
+    rng = np.random.default_rng(3)
+    look = sample_look(rng)
+    plain = write_driving_clip(tmp_path / "plain", head, expr, pose, 64, "c")
+    looked = write_driving_clip(tmp_path / "look", head, expr, pose, 64, "c", look=look, rng=rng)
+    np.testing.assert_allclose(read_meta(plain)["K"], head.camera(64).K)
+    np.testing.assert_allclose(read_meta(looked)["K"], driving_camera(head, 64, look).K)
+    assert not np.allclose(driving_camera(head, 64, look).K, head.camera(64).K)
+    assert read_meta(looked)["synthetic"]["look"] == json.loads(json.dumps(look.to_dict()))
+    assert "look" not in read_meta(plain)["synthetic"]
+    a, b = next(iter(open_rgbd(plain.color_path))), next(iter(open_rgbd(looked.color_path)))
+    assert not np.array_equal(a.color, b.color)

@@ -343,20 +343,31 @@ def checkpoint_info(path) -> dict:
             "size": int(size)}
 
 
-def write_driving_clip(root, head, expr: np.ndarray, pose: np.ndarray, size: int, clip: str, fps: float = 30.0):
+def write_driving_clip(root, head, expr: np.ndarray, pose: np.ndarray, size: int, clip: str, fps: float = 30.0,
+                       look=None, rng=None):
     """Render ``head`` through ``expr``/``pose`` with its face-crop camera like ``vfa synth``
     (:func:`vfa.synthetic.clips.render_frames`) and write a dataset-layout clip; returns its
-    :class:`~vfa.data.layout.ClipRef`."""
+    :class:`~vfa.data.layout.ClipRef`. ``look``: a :class:`vfa.synthetic.look.ClipLook` (its
+    framing, light, colour and sensor depth, drawn with ``rng``) as a ``vfa synth --randomize``
+    clip has; the camera is then :func:`driving_camera`'s."""
     from vfa.data.layout import ClipWriter
     from vfa.synthetic.clips import render_frames
 
-    cam = head.camera(size)
+    cam = driving_camera(head, size, look)
     extra = {"synthetic": {"identity": head.identity.to_dict(), "camera": cam.to_dict(),
                            "purpose": "retarget_eval driving clip"}}
+    if look is not None:
+        extra["synthetic"]["look"] = look.to_dict()
     with ClipWriter(root, "test", head.identity.name, clip, fps=fps, K=cam.K, extra_meta=extra) as w:
-        for color, depth, _ in render_frames(head, expr, pose, cam):
+        for color, depth, _ in render_frames(head, expr, pose, cam, look, rng):
             w.write(color, depth)
     return w.ref
+
+
+def driving_camera(head, size: int, look=None):
+    """The camera :func:`write_driving_clip` renders ``head`` with: its face-crop camera, framed
+    by ``look`` when given."""
+    return head.camera(size) if look is None else head.camera(size, fill=look.fill, fov_deg=look.fov_deg)
 
 
 def _score(P: np.ndarray, gt: np.ndarray, face: np.ndarray, upper: np.ndarray, open_frames: np.ndarray,

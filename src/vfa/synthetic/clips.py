@@ -177,8 +177,9 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
     if head_motion is not None:
         if not head_motion >= 0:
             raise ValueError(f"head_motion must be >= 0, got {head_motion}")
+        default = TrajectoryConfig()
         for k in ("yaw_deg", "pitch_deg", "roll_deg", "txy_m", "tz_m"):
-            extra_traj[k] = extra_traj.get(k, getattr(TrajectoryConfig(), k)) * float(head_motion)
+            extra_traj[k] = extra_traj.get(k, getattr(default, k)) * float(head_motion)
     written = skipped = 0
     bar = tqdm(specs, desc="vfa synth", unit="clip", disable=not progress)
     for spec in bar:
