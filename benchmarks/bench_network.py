@@ -85,7 +85,7 @@ def bench(name: str, device: torch.device, batch: int, iters: int, warmup: int, 
 
         def infer_one():
             _, _, a_d = cpu_model.encode(drv1)
-            out = cpu_model.decode(src1, feats, cpu_model.compose_latent(z_s, a_d))
+            out = cpu_model.decode(src1, feats, cpu_model.compose_latent(z_s, a_d, source_reading=cpu_model.source_reading(src1)))
             cpu_model.flow_generator(out["source"], out["flow_logits"], out["latent"])
 
         gf_infer = count_gflops(infer_one)

@@ -199,6 +199,9 @@ def main(argv=None) -> int:
             with torch.no_grad():
                 z_s, feats, _ = model.encode(source)
                 _, _, a_d = model.encode(driving)
+                reading = model.source_reading(source)
+                if reading is not None:  # a relative reader: its reading of the source taken out
+                    a_d = a_d - reading
                 enc_flow = model.generator(z_s + model.motion(a_d), feats)["flows"][-1]
             ident = identity_grid(*gt.shape[1:3], dtype=gt.dtype).expand_as(gt)
             flows = {"still": ident, "encoder": enc_flow}

@@ -267,3 +267,53 @@ def test_motion_reader_starts_at_zero_and_adds_to_the_magnitudes(tmp_path):
         dataclasses.replace(base.config, motion_reader=(8,) * 7)  # 64 px halves 6 times at most
     with pytest.raises(ValueError, match="motion_reader"):
         dataclasses.replace(base.config, motion_reader=(8, 0))
+
+
+def test_relative_motion_reader_enters_only_as_a_difference(tmp_path):
+    """``motion_reader_relative`` (not in the paper): the latent is ``z_S + D(fc(z_D) + r(D) - r(S))``
+    in absolute mode and ``z_S + D(A_D) - D(A_D0) + D(fc(z_S))`` in relative mode (checked against
+    the parts computed by hand); a frame driving itself is animated exactly as without the reader
+    (its reading cancels); the streaming session gives model.forward's frames; the config survives
+    a save and is refused without reader widths."""
+    import dataclasses
+
+    from vfa.animation.config import ModelConfig
+    from vfa.animation.inference import Animator
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import load_pretrained, save_model
+
+    torch.manual_seed(0)
+    base = RGBDAnimator("tiny-64").eval()
+    cfg = dataclasses.replace(base.config, motion_reader=(8, 8, 16), motion_reader_relative=True)
+    m = RGBDAnimator(cfg).eval()
+    m.load_state_dict(base.state_dict(), strict=False)
+    torch.nn.init.normal_(m.encoder.reader.out.weight, std=0.1)
+    s, d = torch.rand(1, 4, 64, 64) * 2 - 1, torch.rand(3, 4, 64, 64) * 2 - 1
+    ref = d[:1]
+    with torch.no_grad():
+        r_s, r_d = m.encoder.reader(s), m.encoder.reader(d)
+        assert r_s.abs().max() > 1e-3  # the reader reads something
+        z_s, z_d = m.encoder(s)[0], m.encoder(d)[0]
+        fc_s, fc_d = m.encoder.fc(z_s), m.encoder.fc(z_d)
+        out = m(s, d)
+        torch.testing.assert_close(out["latent"], z_s + m.motion(fc_d + r_d - r_s))
+        # the source driving itself: exactly the reader-less model's frame
+        torch.testing.assert_close(m(s, s)["rgbd"], base(s, s)["rgbd"], rtol=0, atol=1e-6)
+        rel = m(s, d, driving_ref=ref)
+        want = z_s + m.motion(fc_d + r_d) - m.motion(fc_d[:1] + r_d[:1]) + m.motion(fc_s)
+        torch.testing.assert_close(rel["latent"], want)
+        # the inference session composes the same latent, in both modes
+        anim = Animator(m, device="cpu", batch_size=2)
+        torch.testing.assert_close(anim.animate(s[0], d)[0], out["rgbd"].clamp(-1, 1), rtol=0, atol=1e-5)
+        torch.testing.assert_close(anim.animate(s[0], d, driving_ref=ref[0])[0], rel["rgbd"].clamp(-1, 1),
+                                   rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="source_reading"):
+        m.compose_latent(z_s, fc_d)
+    with pytest.raises(ValueError, match="source_reading"):
+        base.compose_latent(z_s, fc_d, source_reading=r_s)
+    save_model(m, tmp_path / "rel.safetensors")
+    assert load_pretrained(tmp_path / "rel.safetensors").config.motion_reader_relative is True
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    assert "motion_reader_relative" not in dataclasses.replace(cfg, motion_reader_relative=False).to_dict()
+    with pytest.raises(ValueError, match="motion_reader_relative needs a motion_reader"):
+        dataclasses.replace(base.config, motion_reader_relative=True)

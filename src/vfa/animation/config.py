@@ -57,6 +57,13 @@ class ModelConfig:
             (:class:`~vfa.animation.encoder.MotionReader`: stride-2 4x4 convolutions, no equalised
             learning rate) whose output is added to the motion magnitudes ``A``; its last layer
             starts at zero, so a trained model gains one without changing what it does.
+        motion_reader_relative: **not in the paper** (False: the reader's term is added to every
+            frame's ``A``). True: the reader's term enters the latent only as a difference, its
+            reading of the driving frame minus its reading of the source frame (absolute mode) or
+            of the reference driving frame (relative mode): ``z_S + D(A_D - r(S))``, or
+            ``z_S + D(A_D) - D(A_D0) + D(A_S - r(S))``. A frame's state that the frozen encoder
+            does not read (a source already smiling) then cancels instead of making the target
+            of the driving frame's reading depend on the source.
     """
 
     size: int = 256
@@ -70,6 +77,7 @@ class ModelConfig:
     flow_channels: tuple[int, ...] = (32, 64, 128, 256)
     image_channels: int = 4
     motion_reader: tuple[int, ...] = ()
+    motion_reader_relative: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -110,6 +118,8 @@ class ModelConfig:
         if self.motion_reader and (min(self.motion_reader) < 1 or 2 ** len(self.motion_reader) > self.size):
             raise ValueError(f"motion_reader should be positive widths, at most log2(size)={int(log_size)} "
                              f"of them, got {self.motion_reader}")
+        if self.motion_reader_relative and not self.motion_reader:
+            raise ValueError("motion_reader_relative needs a motion_reader (its widths)")
 
     # -- derived sizes -------------------------------------------------------------------------
     @property
@@ -141,6 +151,8 @@ class ModelConfig:
             d["motion_reader"] = list(self.motion_reader)
         else:  # the paper's encoder: its config reads as those written before the field
             del d["motion_reader"]
+        if not self.motion_reader_relative:
+            del d["motion_reader_relative"]
         return d
 
     @classmethod

@@ -165,6 +165,7 @@ class AnimationSession:
         self.ref = None
         if not self.keypoint_model:
             self.z_s, self.feats, self.alpha_s = m.encode(self.src)
+            self.reading_s = m.source_reading(self.src)
         self.alpha_r = None
         if isinstance(driving_ref, str):
             if driving_ref != "first":
@@ -193,7 +194,8 @@ class AnimationSession:
         if self.driving_ref == "first" and self.alpha_r is None:
             self.alpha_r = alpha_d[:1]
         relative = self.alpha_r is not None
-        latent = m.compose_latent(self.z_s, alpha_d, self.alpha_r, self.alpha_s if relative else None)
+        latent = m.compose_latent(self.z_s, alpha_d, self.alpha_r, self.alpha_s if relative else None,
+                                  self.reading_s)
         out = m.decode(self.src, self.feats, latent)
         if self.animator.flow == "generator":  # ablation: the generator's own final-level flow
             return out["rgbd"].clamp(-1, 1), out["flow"]

@@ -76,8 +76,16 @@ class RGBDAnimator(nn.Module):
         z, feats = self.encoder(x)
         return z, feats, self.encoder.magnitudes(z, x)
 
+    def source_reading(self, x: Tensor) -> Tensor | None:
+        """The reader's term of source frames ``x (B,C_img,H,W)`` that
+        :attr:`ModelConfig.motion_reader_relative` takes out of the latent ``(B,motion_dim)``,
+        or None (no relative reader: nothing to take out)."""
+        if not self.config.motion_reader_relative:
+            return None
+        return self.encoder.reader(x)
+
     def compose_latent(self, z_source: Tensor, alpha_driving: Tensor, alpha_ref: Tensor | None = None,
-                       alpha_source: Tensor | None = None) -> Tensor:
+                       alpha_source: Tensor | None = None, source_reading: Tensor | None = None) -> Tensor:
         """``z_{S->D}`` from the source latent and motion magnitudes (broadcast over a batch of 1).
 
         Args:
@@ -85,14 +93,24 @@ class RGBDAnimator(nn.Module):
             alpha_driving: ``A_D`` ``(B|1,motion_dim)``.
             alpha_ref: ``A_{D0}`` of the reference driving frame, or None for absolute mode.
             alpha_source: ``A_S`` (required with ``alpha_ref``).
+            source_reading: ``r(S)`` ``(B|1,motion_dim)`` of :meth:`source_reading` (required with a
+                relative reader, else None): taken out of ``A_D`` (absolute mode) or ``A_S``.
 
         Returns:
-            ``(B,latent_dim)``: ``z_S + D(A_D)`` or ``z_S + D(A_D) - D(A_D0) + D(A_S)``.
+            ``(B,latent_dim)``: ``z_S + D(A_D)`` or ``z_S + D(A_D) - D(A_D0) + D(A_S)`` (with a
+            relative reader ``A_D - r(S)`` or ``A_S - r(S)`` in their place).
         """
+        if (source_reading is None) == self.config.motion_reader_relative:
+            raise ValueError("source_reading is needed exactly when the model's motion reader is relative"
+                             " (model.source_reading(source))")
         if alpha_ref is None:
+            if source_reading is not None:
+                alpha_driving = alpha_driving - source_reading
             return z_source + self.motion(alpha_driving)
         if alpha_source is None:
             raise ValueError("relative mode needs alpha_source (the source's own motion magnitudes)")
+        if source_reading is not None:
+            alpha_source = alpha_source - source_reading
         return z_source + self.motion(alpha_driving) - self.motion(alpha_ref) + self.motion(alpha_source)
 
     def decode(self, source: Tensor, feats: list[Tensor], latent: Tensor) -> dict[str, Any]:
@@ -155,7 +173,8 @@ class RGBDAnimator(nn.Module):
                 _, _, alpha_s = self.encode(source_ref)
         elif source_ref is not None:
             raise ValueError("source_ref is only used in relative mode (with driving_ref)")
-        latent = self.compose_latent(z_s, alpha_d, alpha_r, alpha_s)
+        reading = self.source_reading(source_ref if source_ref is not None else source)
+        latent = self.compose_latent(z_s, alpha_d, alpha_r, alpha_s, reading)
         out = self.decode(source, feats, latent)
         out["alpha_source"], out["alpha_driving"] = alpha_s, alpha_d
         return out
