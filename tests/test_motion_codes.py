@@ -317,3 +317,37 @@ def test_relative_motion_reader_enters_only_as_a_difference(tmp_path):
     assert "motion_reader_relative" not in dataclasses.replace(cfg, motion_reader_relative=False).to_dict()
     with pytest.raises(ValueError, match="motion_reader_relative needs a motion_reader"):
         dataclasses.replace(base.config, motion_reader_relative=True)
+
+
+def test_init_takes_over_a_reader_or_its_composition_and_refuses_other_changes(tmp_path):
+    """``load_pretrained(path, config)`` (what ``vfa train --init`` calls) builds the configured model
+    when it differs from the checkpoint's only by a motion reader the checkpoint lacks (which starts
+    at zero: the same frames) or by ``motion_reader_relative``; any other difference is refused in
+    one line naming the file."""
+    import dataclasses
+
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import load_pretrained, save_model
+    from vfa.errors import InputError
+
+    torch.manual_seed(0)
+    base = RGBDAnimator("tiny-64").eval()
+    save_model(base, tmp_path / "base.safetensors")
+    rel = dataclasses.replace(base.config, motion_reader=(8, 8, 16), motion_reader_relative=True)
+    m = load_pretrained(tmp_path / "base.safetensors", rel).eval()
+    assert m.config == rel
+    x = torch.rand(2, 4, 64, 64) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(m(x, x.flip(0))["rgbd"], base(x, x.flip(0))["rgbd"], rtol=0, atol=0)
+        torch.nn.init.normal_(m.encoder.reader.out.weight, std=0.1)
+    save_model(m, tmp_path / "rel.safetensors")
+    absolute = dataclasses.replace(rel, motion_reader_relative=False)
+    back = load_pretrained(tmp_path / "rel.safetensors", absolute)
+    assert back.config == absolute
+    torch.testing.assert_close(back.encoder.reader.out.weight, m.encoder.reader.out.weight)
+    for other in (dataclasses.replace(rel, motion_reader=(8, 16, 16)), dataclasses.replace(base.config, motion_dim=8)):
+        with pytest.raises(InputError, match="differs from the configured") as err:
+            load_pretrained(tmp_path / "rel.safetensors", other)
+        assert "rel.safetensors" in str(err.value)
+    with pytest.raises(InputError, match="differs from the configured"):  # a reader is not dropped
+        load_pretrained(tmp_path / "rel.safetensors", base.config)

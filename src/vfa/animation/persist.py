@@ -36,6 +36,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -193,8 +194,8 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
             ``model.safetensors``), a trainer checkpoint ``step-*.pt`` (its ``model`` and
             ``model_config``), or a LIA checkpoint (``vox.pt``: RGB parts imported, depth layers
             and dense flow initialised). Torch files are read weights-only (:mod:`vfa.safeload`).
-        model_config: when given, the checkpoint's config must equal it (a LIA import is built
-            with it).
+        model_config: when given, the checkpoint's config must equal it, up to a motion reader
+            it lacks or ``motion_reader_relative`` (taken over; a LIA import is built with it).
         map_location: device of the returned model.
         log: called with one line about a LIA import (what was loaded and initialised).
 
@@ -234,10 +235,22 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
 
 
 def _config_checked(model: nn.Module, want, path) -> nn.Module:
-    if want is not None and model.config != want:
-        raise InputError(f"the checkpoint's model config {model.config} differs from the "
-                         f"configured {want}", path)
-    return model
+    """``model`` if its config is ``want`` (or ``want`` is None). Two differences that keep every
+    trained weight's meaning are taken over: a motion reader the checkpoint lacks (added, its
+    output layer at zero: the model animates as it did) and ``motion_reader_relative`` (how the
+    reader's term is composed); any other raises ``InputError``."""
+    if want is None or model.config == want:
+        return model
+    have = model.config
+    if isinstance(have, ModelConfig) and isinstance(want, ModelConfig):
+        same = dataclasses.replace(have, motion_reader=want.motion_reader,
+                                   motion_reader_relative=want.motion_reader_relative) == want
+        if same and have.motion_reader in ((), want.motion_reader):
+            new = build_model(want)
+            missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
+            if not unexpected and all(k.startswith("encoder.reader.") for k in missing):
+                return new.to(next(model.parameters()).device)
+    raise InputError(f"the checkpoint's model config {have} differs from the configured {want}", path)
 
 
 # -- LIA import ---------------------------------------------------------------------------------
