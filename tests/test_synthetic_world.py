@@ -2,6 +2,7 @@
 on disk agree with their ground truth, are reproducible, resumable, and look like faces."""
 
 import hashlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -198,6 +199,7 @@ def test_mediapipe_detection_rate_over_a_larger_world(tmp_path):
     (["--expressive-per-s", "-1"], "between 0 and 10"),
     (["--expressive-per-s", "many"], "expected a number"),
     (["--head-motion", "-0.5"], "between 0 and 10"),
+    (["--expressions", "smiling"], "invalid choice"),
 ])
 def test_cli_rejects_out_of_range_arguments(tmp_path, args, message):
     proc = subprocess.run([sys.executable, "-m", "vfa.cli", "synth", "--out", str(tmp_path / "o"), *args],
@@ -272,3 +274,38 @@ def test_head_motion_zero_keeps_the_head_still_and_the_expressions(tmp_path):
     np.testing.assert_allclose(p2, 0.5 * p0, rtol=1e-6, atol=1e-9)
     with pytest.raises(ValueError, match="head_motion"):
         synthesize(tmp_path / "bad", head_motion=-1.0, **kw)
+
+
+def test_single_expressions_come_one_at_a_time_from_neutral(tmp_path):
+    """``TrajectoryConfig(style="single")`` (``vfa synth --expressions single``): at most one
+    expression moves in any frame (a blink's two eyes count as one), every one of them comes in
+    some clip, each returns to neutral before the next starts, and the head moves exactly as a
+    talking clip of the same seed; the style reaches the world's clips and an unknown one is
+    refused."""
+    from vfa.synthetic.expressions import EXPRESSIONS, TrajectoryConfig, talking_trajectory
+
+    groups = [[EXPRESSIONS.index(k)] for k in EXPRESSIONS if not k.startswith("blink")]
+    groups.append([EXPRESSIONS.index("blink_right"), EXPRESSIONS.index("blink_left")])
+    seen = set()
+    for seed in range(40):
+        e, p = talking_trajectory(60, seed, TrajectoryConfig(fps=10.0, style="single"))
+        active = np.stack([np.abs(e[:, g]).max(1) > 0 for g in groups], axis=1)  # (T, groups)
+        assert active.sum(1).max() <= 1
+        which = np.where(active.any(1), active.argmax(1), -1)
+        change = np.nonzero((which[1:] != which[:-1]) & (which[1:] >= 0) & (which[:-1] >= 0))[0]
+        assert len(change) == 0  # one expression never turns into another without neutral between
+        seen |= set(which[which >= 0].tolist())
+        assert np.all(e >= -1) and np.all(e <= 1)
+        np.testing.assert_array_equal(p, talking_trajectory(60, seed, TrajectoryConfig(fps=10.0))[1])
+    assert seen == set(range(len(groups)))
+    with pytest.raises(ValueError, match="style"):
+        talking_trajectory(10, 0, TrajectoryConfig(style="smiling"))
+    kw = dict(people=1, clips_per_person=1, frames=20, size=64, seed=3, test_people=0, n_vertices=2000,
+              progress=False, fps=10.0)
+    synthesize(tmp_path / "single", style="single", **kw)
+    meta = json.loads(next((tmp_path / "single").glob("*/*/meta/*.json")).read_text())
+    assert meta["synthetic"]["trajectory"]["style"] == "single"
+    with np.load(next((tmp_path / "single").glob("*/*/gt/*.npz"))) as g:
+        assert (np.abs(g["expression"]) > 0).sum(1).max() <= 2
+    with pytest.raises(ValueError, match="style"):
+        synthesize(tmp_path / "bad", style="smiling", **kw)

@@ -47,6 +47,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--head-motion", type=float_range(0, 10, ""), default=None, metavar="SCALE",
                    help="a factor on the head's pose ranges (default 1; 0: a still head, the expression "
                         "alone moves)")
+    p.add_argument("--expressions", choices=("talking", "single"), default=None,
+                   help="talking (default): speech, slow affect, blinks and --expressive-per-s events; "
+                        "single: a neutral face making one expression at a time (jaw, smile, pucker, "
+                        "brows, a blink or wink, ...), each from neutral and back")
     p.add_argument("--photos", default=None, metavar="DIR",
                    help="take the identities from the face photos in DIR (quality-filtered, split "
                         "train/test by person; written to OUT/photos.json); default: the two "
@@ -110,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
                      n_vertices=args.vertices, progress=not args.quiet,
                      blink_interval_s=args.blink_every, photos=photos, randomize=args.randomize,
                      shard=args.shard, expressive_per_s=args.expressive_per_s,
-                     head_motion=args.head_motion)
+                     head_motion=args.head_motion, style=args.expressions)
     print(f"vfa synth: {res['written']} clips written, {res['skipped']} already complete, "
           f"{res['clips']} in all, under {args.out}")
     return 0

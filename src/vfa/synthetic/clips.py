@@ -133,7 +133,8 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
                test_people: int | None = None, fps: float = 30.0, n_vertices: int = DEFAULT_VERTICES,
                progress: bool = True, blink_interval_s: tuple | None = None, photos=None,
                randomize: bool = False, shard: tuple[int, int] = (0, 1),
-               expressive_per_s: float | None = None, head_motion: float | None = None) -> dict:
+               expressive_per_s: float | None = None, head_motion: float | None = None,
+               style: str | None = None) -> dict:
     """Write a whole synthetic world under ``out``; clips already complete are skipped (resume).
 
     ``blink_interval_s``: ``(min, max)`` seconds between blinks (default: the world's 2-6 s).
@@ -146,6 +147,8 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
     (default: 0, or :data:`RANDOM_TRAJECTORY`'s with ``randomize``).
     ``head_motion``: a factor on the head's pose ranges (yaw, pitch, roll, translations) of the
     clips written now (default 1; 0 keeps the head still, so that the expression alone moves).
+    ``style``: :attr:`TrajectoryConfig.style` of the clips written now (default ``"talking"``;
+    ``"single"``: one expression at a time from a neutral face).
     ``shard``: ``(i, n)`` writes only the clips whose index in the world's plan is ``i`` mod ``n``
     (n processes with i = 0..n-1 write the whole world between them, each clip once).
 
@@ -180,6 +183,10 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
         default = TrajectoryConfig()
         for k in ("yaw_deg", "pitch_deg", "roll_deg", "txy_m", "tz_m"):
             extra_traj[k] = extra_traj.get(k, getattr(default, k)) * float(head_motion)
+    if style is not None:
+        if style not in ("talking", "single"):
+            raise ValueError(f"style should be 'talking' or 'single', got {style!r}")
+        extra_traj["style"] = style
     written = skipped = 0
     bar = tqdm(specs, desc="vfa synth", unit="clip", disable=not progress)
     for spec in bar:

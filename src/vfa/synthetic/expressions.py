@@ -314,6 +314,11 @@ class TrajectoryConfig:
     #: strength and fall, wide and rare combinations beyond talking; a blink event is both eyes
     #: or a wink of one (the rig's only one-sided motion: its other expressions are symmetric)
     expressive_per_s: float = 0.0
+    #: ``"talking"`` (the default: speech, slow affect, blinks, expressive events) or ``"single"``:
+    #: a neutral face making one expression at a time (jaw, smile, frown, pucker, lip press, brows
+    #: up or down, a blink or wink, cheek puff), each rising from neutral to a random strength and
+    #: falling back before the next, as a performer's isolated expressions come; the head as above
+    style: str = "talking"
 
 
 #: Names of the entries of :func:`motion_code`: every expression, then the pose.
@@ -389,6 +394,31 @@ def _expressive_events(e: dict, t: np.ndarray, dur: float, rng, rate: float) -> 
     e["cheek_puff"] *= 1 - e["jaw_open"]
 
 
+def _single_expressions(e: dict, t: np.ndarray, dur: float, rng) -> None:
+    """:attr:`TrajectoryConfig.style` ``"single"``: one expression at a time on the zero curves
+    ``e`` (in place), each a pulse of 0.5-1.4 s (a blink of both eyes or a wink 0.2-0.6 s) from
+    neutral to a strength of 0.4-1.0 (brows up or down), 0.2-0.6 s of neutral between them, the
+    first starting within 0.3 s of the clip's start or before it."""
+    names = [k for k in EXPRESSIONS if k != "blink_left"]  # 'blink_right' stands for a wink/blink
+    time = rng.uniform(-0.5, 0.3)
+    while time < dur:
+        k = names[int(rng.integers(len(names)))]
+        length = rng.uniform(0.2, 0.6) if k == "blink_right" else rng.uniform(0.5, 1.4)
+        amp = rng.uniform(0.4, 1.0)
+        if k == "brow":
+            amp *= rng.choice([-1.0, 1.0])
+        bump = amp * _pulse(t, time, length, rng.uniform(0.3, 0.6))
+        if k == "blink_right":
+            side = rng.random()
+            e["blink_right"] += bump * (1.0 if side < 0.66 else 0.0)
+            e["blink_left"] += bump * (1.0 if side < 0.33 or side >= 0.66 else 0.0)
+        else:
+            e[k] += bump
+        time += length + rng.uniform(0.2, 0.6)
+    for k, (lo, hi) in EXPRESSION_RANGE.items():
+        e[k] = np.clip(e[k], lo, hi)
+
+
 def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = TrajectoryConfig()):
     """Seeded smooth trajectory that looks like talking.
 
@@ -400,6 +430,8 @@ def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = Traj
     """
     if n_frames < 1:
         raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    if config.style not in ("talking", "single"):
+        raise ValueError(f"style should be 'talking' or 'single', got {config.style!r}")
     rng = np.random.default_rng(seed)
     fps = config.fps
     t = np.arange(n_frames) / fps
@@ -460,6 +492,10 @@ def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = Traj
     lim = np.array([config.yaw_deg, config.pitch_deg, config.roll_deg, config.txy_m, config.txy_m,
                     config.tz_m]) * 1.6
     pose = np.where(lim > 0, lim * np.tanh(pose / np.where(lim > 0, lim, 1.0)), 0.0)  # a range 0: still
+    if config.style == "single":  # drawn after the rest: the head moves as a talking clip's would
+        e = {k: np.zeros(n_frames) for k in EXPRESSIONS}
+        _single_expressions(e, t, dur, rng)
+        return np.stack([e[k] for k in EXPRESSIONS], axis=1), pose
     if config.expressive_per_s > 0:  # drawn last: the rest of the trajectory stays as without them
         _expressive_events(e, t, dur, rng, config.expressive_per_s)
         expr = np.stack([e[k] for k in EXPRESSIONS], axis=1)
