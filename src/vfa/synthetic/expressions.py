@@ -371,6 +371,17 @@ def _pulse(t: np.ndarray, t0: float, dur: float, rise: float = 0.4) -> np.ndarra
     return 0.5 - 0.5 * np.cos(np.pi * y)
 
 
+def _add_event(e: dict, k: str, bump: np.ndarray, rng) -> None:
+    """Add the curve ``bump`` to expression ``k`` of ``e`` in place; ``k == "blink_right"`` stands
+    for an event of the eyes: a blink of both (a third of the draws) or a wink of either eye."""
+    if k == "blink_right":
+        side = rng.random()
+        e["blink_right"] += bump * (1.0 if side < 0.66 else 0.0)
+        e["blink_left"] += bump * (1.0 if side < 0.33 or side >= 0.66 else 0.0)
+    else:
+        e[k] += bump
+
+
 def _expressive_events(e: dict, t: np.ndarray, dur: float, rng, rate: float) -> None:
     """Add :attr:`TrajectoryConfig.expressive_per_s` events to the expression curves ``e`` in place
     and clip every curve to :data:`EXPRESSION_RANGE`."""
@@ -381,13 +392,7 @@ def _expressive_events(e: dict, t: np.ndarray, dur: float, rng, rate: float) -> 
             amp = rng.uniform(0.4, 1.0)
             if k == "brow":
                 amp *= rng.choice([-1.0, 1.0])
-            bump = amp * _pulse(t, t0 + rng.uniform(0, 0.15), length, rng.uniform(0.2, 0.5))
-            if k == "blink_right":  # a blink, or a wink of either eye
-                side = rng.random()
-                e["blink_right"] += bump * (1.0 if side < 0.66 else 0.0)
-                e["blink_left"] += bump * (1.0 if side < 0.33 or side >= 0.66 else 0.0)
-            else:
-                e[k] += bump
+            _add_event(e, k, amp * _pulse(t, t0 + rng.uniform(0, 0.15), length, rng.uniform(0.2, 0.5)), rng)
     for k, (lo, hi) in EXPRESSION_RANGE.items():
         e[k] = np.clip(e[k], lo, hi)
     e["lip_press"] *= 1 - e["jaw_open"]
@@ -407,13 +412,7 @@ def _single_expressions(e: dict, t: np.ndarray, dur: float, rng) -> None:
         amp = rng.uniform(0.4, 1.0)
         if k == "brow":
             amp *= rng.choice([-1.0, 1.0])
-        bump = amp * _pulse(t, time, length, rng.uniform(0.3, 0.6))
-        if k == "blink_right":
-            side = rng.random()
-            e["blink_right"] += bump * (1.0 if side < 0.66 else 0.0)
-            e["blink_left"] += bump * (1.0 if side < 0.33 or side >= 0.66 else 0.0)
-        else:
-            e[k] += bump
+        _add_event(e, k, amp * _pulse(t, time, length, rng.uniform(0.3, 0.6)), rng)
         time += length + rng.uniform(0.2, 0.6)
     for k, (lo, hi) in EXPRESSION_RANGE.items():
         e[k] = np.clip(e[k], lo, hi)
