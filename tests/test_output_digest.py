@@ -11,9 +11,9 @@ A change that is *meant* to change the outputs (a new filter, another default) r
 
 and says so in its commit. Digests are of one machine's arithmetic: another CPU or BLAS may differ
 in the last bit (a new build machine did: the same commit's demo positions differed), so the file
-records the torch and numpy versions, the CPU (model and vector extensions) and the geodesic
-solver's thread count (the cores the process may use, at most 4: the same commit's outputs under
-``taskset -c 1`` differ from those on two cores) and the test skips with that reason elsewhere.
+records the torch and numpy versions, the CPU (model and vector extensions) and the cores the
+process may use (the same commit's outputs under ``taskset -c 1`` differ from those on two cores),
+and the test skips with that reason elsewhere.
 """
 
 from __future__ import annotations
@@ -48,13 +48,14 @@ def _machine() -> dict:
                 break
     except OSError:
         pass
-    from vfa.geometry.geodesic import default_threads
-
     vector = sorted(f for f in flags if f.startswith(("avx", "amx", "fma", "sse4")))
-    # the geometry's parallel runs follow the usable cores (at most 4), and the same commit's
-    # outputs on one core differ from those on two (seen, cause not traced)
+    try:  # the same commit's outputs on one core differ from those on two (seen; cause not traced:
+        # not the weights' k-label runs (1 or 2 threads: equal) nor MediaPipe on a demo frame)
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
     return {"torch": torch.__version__, "numpy": np.__version__, "cpu": cpu, "cpu_vector": vector,
-            "machine": platform.machine(), "geodesic_threads": default_threads()}
+            "machine": platform.machine(), "cores": cores}
 
 
 def _sha(data: bytes) -> str:
