@@ -47,6 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--head-motion", type=float_range(0, 10, ""), default=None, metavar="SCALE",
                    help="a factor on the head's pose ranges (default 1; 0: a still head, the expression "
                         "alone moves)")
+    # vfa.synthetic.expressions.TRAJECTORY_STYLES, not imported here (0.3 s at every command's start)
     p.add_argument("--expressions", choices=("talking", "single"), default=None,
                    help="talking (default): speech, slow affect, blinks and --expressive-per-s events; "
                         "single: a neutral face making one expression at a time (jaw, smile, pucker, "

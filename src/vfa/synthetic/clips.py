@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vfa.synthetic.expressions import EXPRESSIONS, POSE_NAMES, TrajectoryConfig, talking_trajectory
+from vfa.synthetic.expressions import EXPRESSIONS, POSE_NAMES, TrajectoryConfig, check_style, talking_trajectory
 from vfa.synthetic.identity import sample_identity, stream_seed
 from vfa.synthetic.world import DEFAULT_VERTICES, build_head
 
@@ -184,8 +184,7 @@ def synthesize(out, people: int, clips_per_person: int, frames: int, size: int =
         for k in ("yaw_deg", "pitch_deg", "roll_deg", "txy_m", "tz_m"):
             extra_traj[k] = extra_traj.get(k, getattr(default, k)) * float(head_motion)
     if style is not None:
-        if style not in ("talking", "single"):
-            raise ValueError(f"style should be 'talking' or 'single', got {style!r}")
+        check_style(style)  # before any clip is written
         extra_traj["style"] = style
     written = skipped = 0
     bar = tqdm(specs, desc="vfa synth", unit="clip", disable=not progress)

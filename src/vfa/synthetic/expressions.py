@@ -321,6 +321,12 @@ class TrajectoryConfig:
     style: str = "talking"
 
 
+#: the values of :attr:`TrajectoryConfig.style`
+TRAJECTORY_STYLES = ("talking", "single")
+#: what an expressive or single event draws from: every expression, ``blink_right`` standing for
+#: an event of the eyes (a blink or a wink, :func:`_add_event`)
+_EVENT_NAMES = tuple(k for k in EXPRESSIONS if k != "blink_left")
+
 #: Names of the entries of :func:`motion_code`: every expression, then the pose.
 MOTION_CODE_NAMES = EXPRESSIONS + POSE_NAMES
 #: Pose units of :func:`motion_code`: the default trajectory's ranges (degrees, metres).
@@ -385,7 +391,7 @@ def _add_event(e: dict, k: str, bump: np.ndarray, rng) -> None:
 def _expressive_events(e: dict, t: np.ndarray, dur: float, rng, rate: float) -> None:
     """Add :attr:`TrajectoryConfig.expressive_per_s` events to the expression curves ``e`` in place
     and clip every curve to :data:`EXPRESSION_RANGE`."""
-    names = [k for k in EXPRESSIONS if k != "blink_left"]  # 'blink_right' stands for a wink/blink
+    names = list(_EVENT_NAMES)
     for _ in range(rng.poisson(dur * rate)):
         t0, length = rng.uniform(-0.3, dur), rng.uniform(0.5, 1.6)
         for k in rng.choice(names, size=int(rng.integers(1, 4)), replace=False):
@@ -404,10 +410,9 @@ def _single_expressions(e: dict, t: np.ndarray, dur: float, rng) -> None:
     ``e`` (in place), each a pulse of 0.5-1.4 s (a blink of both eyes or a wink 0.2-0.6 s) from
     neutral to a strength of 0.4-1.0 (brows up or down), 0.2-0.6 s of neutral between them, the
     first starting within 0.3 s of the clip's start or before it."""
-    names = [k for k in EXPRESSIONS if k != "blink_left"]  # 'blink_right' stands for a wink/blink
     time = rng.uniform(-0.5, 0.3)
     while time < dur:
-        k = names[int(rng.integers(len(names)))]
+        k = _EVENT_NAMES[int(rng.integers(len(_EVENT_NAMES)))]
         length = rng.uniform(0.2, 0.6) if k == "blink_right" else rng.uniform(0.5, 1.4)
         amp = rng.uniform(0.4, 1.0)
         if k == "brow":
@@ -416,6 +421,12 @@ def _single_expressions(e: dict, t: np.ndarray, dur: float, rng) -> None:
         time += length + rng.uniform(0.2, 0.6)
     for k, (lo, hi) in EXPRESSION_RANGE.items():
         e[k] = np.clip(e[k], lo, hi)
+
+
+def check_style(style: str) -> None:
+    """Raise ``ValueError`` unless ``style`` is one of :data:`TRAJECTORY_STYLES`."""
+    if style not in TRAJECTORY_STYLES:
+        raise ValueError(f"style should be one of {TRAJECTORY_STYLES}, got {style!r}")
 
 
 def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = TrajectoryConfig()):
@@ -429,8 +440,7 @@ def talking_trajectory(n_frames: int, seed: int, config: TrajectoryConfig = Traj
     """
     if n_frames < 1:
         raise ValueError(f"n_frames must be >= 1, got {n_frames}")
-    if config.style not in ("talking", "single"):
-        raise ValueError(f"style should be 'talking' or 'single', got {config.style!r}")
+    check_style(config.style)
     rng = np.random.default_rng(seed)
     fps = config.fps
     t = np.arange(n_frames) / fps
