@@ -351,3 +351,104 @@ def test_init_takes_over_a_reader_or_its_composition_and_refuses_other_changes(t
         assert "rel.safetensors" in str(err.value)
     with pytest.raises(InputError, match="differs from the configured"):  # a reader is not dropped
         load_pretrained(tmp_path / "rel.safetensors", base.config)
+
+
+def test_reader_code_term_numbers():
+    """``ReaderCodeTerm`` (not in the paper): the mean over valid samples of
+    ``mean_k ((r_D - r_S) - (g(c_D) - g(c_S)))^2``, checked against g computed by hand; zero when
+    the readings differ exactly as g of the codes; a reading that changes with nothing but the
+    pose (same codes) is penalised by its own square; bad shapes refused."""
+    from vfa.training.losses import ReaderCodeTerm
+
+    torch.manual_seed(0)
+    t = ReaderCodeTerm(motion_dim=5, code_dim=3, hidden=4, seed=1)
+    c_s, c_d = torch.rand(6, 3), torch.rand(6, 3)
+    r_s, r_d = torch.randn(6, 5), torch.randn(6, 5)
+
+    def g(c):  # by hand
+        h = c @ t.hidden.weight.T + t.hidden.bias
+        h = torch.where(h > 0, h, 0.2 * h)
+        return h @ t.out.weight.T + t.out.bias
+
+    with torch.no_grad():
+        want = (((r_d - r_s) - (g(c_d) - g(c_s))) ** 2).mean(1)
+        torch.testing.assert_close(t.loss(r_s, r_d, c_s, c_d), want.mean())
+        valid = torch.tensor([True, False, True, True, False, False])
+        torch.testing.assert_close(t.loss(r_s, r_d, c_s, c_d, valid), want[valid].mean())
+        assert float(t.loss(r_s, r_s + g(c_d) - g(c_s), c_s, c_d)) == pytest.approx(0.0, abs=1e-10)
+        same = c_s.clone()  # the expression did not change: the readings' whole difference counts
+        torch.testing.assert_close(t.loss(r_s, r_d, same, same), ((r_d - r_s) ** 2).mean())
+        assert float(t.loss(r_s, r_d, c_s, c_d, torch.zeros(6, dtype=torch.bool))) == 0.0
+    # gradients reach the readings and g
+    r_d.requires_grad_(True)
+    t.loss(r_s, r_d, c_s, c_d).backward()
+    assert r_d.grad.abs().sum() > 0 and t.out.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="expected readings"):
+        t.loss(r_s[:, :4], r_d[:, :4], c_s, c_d)
+    with pytest.raises(ValueError, match="expected codes"):
+        t.loss(r_s, r_d, c_s[:, :2], c_d[:, :2])
+
+
+def test_forward_returns_the_readers_readings():
+    import dataclasses
+
+    from vfa.animation.model import RGBDAnimator
+
+    torch.manual_seed(0)
+    base = RGBDAnimator("tiny-64").eval()
+    for relative in (False, True):
+        m = RGBDAnimator(dataclasses.replace(base.config, motion_reader=(8, 8, 16),
+                                             motion_reader_relative=relative)).eval()
+        torch.nn.init.normal_(m.encoder.reader.out.weight, std=0.1)
+        s, d = torch.rand(1, 4, 64, 64) * 2 - 1, torch.rand(3, 4, 64, 64) * 2 - 1
+        with torch.no_grad():
+            out = m(s, d, readings=True)
+            torch.testing.assert_close(out["reading_source"], m.encoder.reader(s))
+            torch.testing.assert_close(out["reading_driving"], m.encoder.reader(d))
+            torch.testing.assert_close(out["rgbd"], m(s, d)["rgbd"])  # the frames are the same
+            out = m(s, d, driving_ref=d[:1], source_ref=d[2:], readings=True)
+            torch.testing.assert_close(out["reading_source"], m.encoder.reader(d[2:]))
+    with pytest.raises(ValueError, match="motion reader"):
+        base(s, d, readings=True)
+
+
+def test_trainer_reader_code_term(tmp_path, tiny_world):
+    """``lambda_reader_code``: logged, g trained at its own lr and carried in the checkpoint and on
+    resume; refused without a reader, outside the generator stage, and on a resume that changes it."""
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer, load_checkpoint
+
+    over = {"motion_reader": [8, 8, 16], "motion_reader_relative": True}
+    cfg = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_reader_code=10.0,
+                         overrides=over, lambda_vgg=0.0, log_every=1, image_every=0, pairs_per_clip=4,
+                         ckpt_every=1, train_only=["encoder.reader"])
+    tr = Trainer(cfg, out_dir=tmp_path / "runs")
+    tr.setup()
+    g0 = tr.stage.reader_code.out.weight.detach().clone()
+    res = tr.run()
+    logged = [json.loads(l) for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines()
+              if "loss/reader_code" in l]
+    assert len(logged) == 2 and all(np.isfinite(r["loss/reader_code"]) for r in logged)
+    assert [g["lr"] for g in tr.optimizer.param_groups] == pytest.approx([cfg.optim.lr, 10 * cfg.optim.lr])
+    assert not torch.equal(tr.stage.reader_code.out.weight, g0)  # g is trained
+    ckpt = load_checkpoint(res["checkpoint"])
+    assert ckpt["motion_probe"] is None
+    torch.testing.assert_close(ckpt["reader_code"]["out.weight"], tr.stage.reader_code.out.weight.detach())
+    tr3 = Trainer(cfg.replace(steps=3), out_dir=tmp_path / "runs", resume=res["checkpoint"])
+    tr3.setup()
+    torch.testing.assert_close(tr3.stage.reader_code.out.weight, tr.stage.reader_code.out.weight)
+    with pytest.raises(InputError, match="trained with lambda_reader_code"):
+        Trainer(cfg.replace(lambda_reader_code=0.0), out_dir=tmp_path / "runs", resume=res["checkpoint"]).setup()
+    Trainer(cfg.replace(lambda_reader_code=0.0, steps=1), out_dir=tmp_path / "runs2").run()
+    plain = next((tmp_path / "runs2").glob("*/checkpoints/step-*.pt"))
+    with pytest.raises(InputError, match="trained without lambda_reader_code"):
+        Trainer(cfg.replace(steps=2), out_dir=tmp_path / "runs2", resume=plain).setup()
+    with pytest.raises(InputError, match="the model has none"):
+        TrainConfig.of(model="tiny-64", lambda_reader_code=1.0).validate()
+    with pytest.raises(InputError, match="stage 'generator' only"):
+        TrainConfig.of(model="tiny-64", lambda_reader_code=1.0, overrides=over, stage="flow", init="x.pt").validate()
+    with pytest.raises(InputError, match="lambda_reader_code"):
+        TrainConfig.of(lambda_reader_code=-1.0).validate()
+    with pytest.raises(InputError, match="reader_code_lr_mul"):
+        TrainConfig.of(reader_code_lr_mul=0.0).validate()

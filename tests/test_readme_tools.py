@@ -258,3 +258,67 @@ def test_fitted_motion_refuses_a_missing_photos_json(tmp_path):
              tmp_path / "none.json")
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [f"fitted_motion: {tmp_path / 'none.json'}: no such file"]
+
+
+def test_reader_rigid_subspace_rigid_share_and_projection():
+    """benchmarks/reader_rigid_subspace.py: an affine field is all rigid, a field orthogonal to
+    the affine ones none (against a least-squares fit by hand); the generalised eigenvectors find
+    the rigid direction of two mixed ones; the projection removes it, is a projector, and folded
+    into the reader's last layer multiplies the reading by it."""
+    import dataclasses
+
+    import torch
+
+    rs = _benchmark("reader_rigid_subspace")
+    H = W = 12
+    fg = torch.zeros(H, W, dtype=torch.bool)
+    fg[2:10, 1:11] = True
+    y, x = torch.meshgrid(torch.linspace(-1, 1, H, dtype=torch.float64),
+                          torch.linspace(-1, 1, W, dtype=torch.float64), indexing="ij")
+    affine = torch.stack([0.3 + 2 * x - y, -1 + 0.5 * y, 0.2 * x], -1)
+    g = torch.Generator().manual_seed(0)
+    bumpy = torch.randn(H, W, 3, generator=g, dtype=torch.float64)
+    # by hand: the residual of a per-channel least-squares fit by 1, x, y on the foreground
+    B = torch.stack([torch.ones_like(x), x, y], -1)[fg]
+    coef = torch.linalg.lstsq(B, bumpy[fg]).solution
+    resid = bumpy.clone()
+    resid[fg] = bumpy[fg] - B @ coef
+    J = torch.stack([affine, resid, affine + resid])[:, None]  # (K=3, B=1, H, W, 3)
+    M_all, M_rig = rs.accumulate(J, fg[None])
+    share = (torch.diag(M_rig) / torch.diag(M_all)).numpy()
+    np.testing.assert_allclose(share[:2], [1.0, 0.0], atol=1e-10)
+    np.testing.assert_allclose(share[2], float((affine[fg] ** 2).sum() / (affine[fg] ** 2 + resid[fg] ** 2).sum()),
+                               rtol=1e-10)
+    # two directions, one mixing rigid and non-rigid: the eigenvectors separate them
+    J2 = torch.stack([affine + resid, resid])[:, None]
+    M_all, M_rig = rs.accumulate(J2, fg[None])
+    lam, E = rs.rigid_directions(M_all.numpy(), M_rig.numpy())
+    np.testing.assert_allclose(lam, [0.0, 1.0], atol=1e-10)
+    P = rs.projection(lam, E, 0.5)
+    np.testing.assert_allclose(P @ P, P, atol=1e-10)
+    # magnitudes (1, 0) draw affine + resid; P keeps the part that draws resid alone: (1, -1) -> (0, 1)
+    np.testing.assert_allclose(P @ np.array([1.0, 0.0]), [0.0, 1.0], atol=1e-10)
+    np.testing.assert_allclose(P @ np.array([0.0, 1.0]), [0.0, 1.0], atol=1e-10)
+
+    from vfa.animation.model import RGBDAnimator
+
+    torch.manual_seed(0)
+    base = RGBDAnimator("tiny-64")
+    m = RGBDAnimator(dataclasses.replace(base.config, motion_reader=(8, 8, 16))).eval()
+    torch.nn.init.normal_(m.encoder.reader.out.weight, std=0.1)
+    torch.nn.init.normal_(m.encoder.reader.out.bias, std=0.1)
+    K = m.config.motion_dim
+    Pk = torch.linalg.qr(torch.randn(K, 3))[0]
+    Pk = Pk @ Pk.T  # a projector of rank 3
+    folded = rs.fold_projection(m, Pk)
+    x = torch.rand(2, 4, 64, 64) * 2 - 1
+    with torch.no_grad():
+        torch.testing.assert_close(folded.encoder.reader(x), m.encoder.reader(x) @ Pk.T, atol=1e-5, rtol=1e-5)
+
+
+def test_reader_rigid_subspace_refuses_a_model_without_reader(tmp_path):
+    r = _run("benchmarks/reader_rigid_subspace.py", "src/vfa/assets/checkpoints/default-small-128", "--data",
+             tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "reader_rigid_subspace: src/vfa/assets/checkpoints/default-small-128: the model has no motion reader"]

@@ -131,7 +131,7 @@ class RGBDAnimator(nn.Module):
 
     # -- training forward -----------------------------------------------------------------------
     def forward(self, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,
-                source_ref: Tensor | None = None) -> dict[str, Any]:
+                source_ref: Tensor | None = None, readings: bool = False) -> dict[str, Any]:
         """Animate ``source`` with the motion of ``driving``.
 
         Args:
@@ -141,6 +141,7 @@ class RGBDAnimator(nn.Module):
                 clip); given, the latent is relative: ``z_S + D(A_D) - D(A_D0) + D(A_S)``.
             source_ref: ``(B|1,C_img,H,W)`` frame whose motion stands for ``A_S`` in relative mode
                 (default: the source itself). Only valid with ``driving_ref``.
+            readings: also return the motion reader's readings (a model with a reader only).
 
         Returns:
             dict with
@@ -155,7 +156,9 @@ class RGBDAnimator(nn.Module):
               ``betas`` list of depth-dictionary magnitudes ``(B,M,r,r)``, ``latent (B,latent_dim)``
               ``z_{S->D}``, ``source (B,C_img,H,W)`` (broadcast source), ``alpha_source
               (B|1,motion_dim)`` / ``alpha_driving (B,motion_dim)`` the motion magnitudes ``A_S``
-              (of ``source_ref`` when given) and ``A_D``.
+              (of ``source_ref`` when given) and ``A_D``;
+            * with ``readings``: ``reading_source (B|1,motion_dim)`` / ``reading_driving
+              (B,motion_dim)``, the reader's terms ``r(S)`` (of ``source_ref`` when given) and ``r(D)``.
         """
         cfg = self.config
         check_frames("source", source, cfg)
@@ -173,10 +176,16 @@ class RGBDAnimator(nn.Module):
                 _, _, alpha_s = self.encode(source_ref)
         elif source_ref is not None:
             raise ValueError("source_ref is only used in relative mode (with driving_ref)")
+        if readings and self.encoder.reader is None:
+            raise ValueError("readings=True needs a model with a motion reader (ModelConfig.motion_reader)")
         reading = self.source_reading(source_ref if source_ref is not None else source)
         latent = self.compose_latent(z_s, alpha_d, alpha_r, alpha_s, reading)
         out = self.decode(source, feats, latent)
         out["alpha_source"], out["alpha_driving"] = alpha_s, alpha_d
+        if readings:
+            out["reading_source"] = reading if reading is not None else self.encoder.reader(
+                source_ref if source_ref is not None else source)
+            out["reading_driving"] = self.encoder.reader(driving)
         return out
 
     def dense_flow(self, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,

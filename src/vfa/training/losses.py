@@ -193,6 +193,60 @@ class MotionCodeProbe(nn.Module):
         return err[v].mean() if bool(v.any()) else err.sum() * 0
 
 
+class ReaderCodeTerm(nn.Module):
+    """Holds a motion reader's difference to what the expression changed, and its loss.
+
+    Not in the paper (off by default; ``TrainConfig.lambda_reader_code``). A relative motion
+    reader (``ModelConfig.motion_reader_relative``) adds ``r(D) - r(S)`` to the motion magnitudes;
+    trained on the image losses alone it also reads a head's turn or shift as a change (measured:
+    the animated frame moves with the head, and a still head moves). With synthetic data each
+    frame's expression code ``c`` (the first ``len(EXPRESSIONS)`` entries of
+    :data:`vfa.synthetic.expressions.MOTION_CODE_NAMES`, no pose) is known; the term asks the
+    difference to be a function of the expression codes alone:
+
+        ``mean_k ((r(D) - r(S)) - (g(c_D) - g(c_S)))^2``,
+
+    ``g`` a small MLP (``code_dim -> hidden -> motion_dim``) learned with it, so whatever of the
+    difference the pose (or the person) changes and the expression does not is penalised. ``g`` is a
+    training-time module: it lives in the trainer and its checkpoints, not in the model.
+
+    Shapes: readings ``(B,M)`` (``M = motion_dim``), codes ``(B,K)``, ``valid (B,)`` bool.
+    """
+
+    def __init__(self, motion_dim: int, code_dim: int, hidden: int = 64, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.hidden = nn.Linear(code_dim, hidden)
+        self.out = nn.Linear(hidden, motion_dim)
+        with torch.no_grad():
+            for lin in (self.hidden, self.out):
+                bound = 1.0 / lin.in_features ** 0.5
+                lin.weight.copy_(torch.empty_like(lin.weight).uniform_(-bound, bound, generator=g))
+                lin.bias.zero_()
+
+    def forward(self, code: torch.Tensor) -> torch.Tensor:
+        """``g(code)``: ``(B,K) -> (B,M)``."""
+        return self.out(torch.nn.functional.leaky_relu(self.hidden(code.float()), 0.2))
+
+    def loss(self, read_s: torch.Tensor, read_d: torch.Tensor, code_s: torch.Tensor, code_d: torch.Tensor,
+             valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean over the valid samples of ``mean_k ((read_d - read_s) - (g(code_d) - g(code_s)))^2``
+        (0, with zero gradients, when no sample is valid)."""
+        if read_s.shape != read_d.shape or read_s.ndim != 2 or read_s.shape[1] != self.out.out_features:
+            raise ValueError(f"expected readings (B,{self.out.out_features}), got {tuple(read_s.shape)} "
+                             f"and {tuple(read_d.shape)}")
+        if code_s.shape != code_d.shape or code_s.shape != (read_s.shape[0], self.hidden.in_features):
+            raise ValueError(f"expected codes (B,{self.hidden.in_features}) with B={read_s.shape[0]}, got "
+                             f"{tuple(code_s.shape)} and {tuple(code_d.shape)}")
+        dev = read_s.device
+        err = ((read_d.float() - read_s.float()) - (self(code_d.to(dev)) - self(code_s.to(dev)))) ** 2
+        err = err.mean(dim=1)
+        if valid is None:
+            return err.mean()
+        v = valid.to(dev, torch.bool).view(-1)
+        return err[v].mean() if bool(v.any()) else err.sum() * 0
+
+
 @dataclass(frozen=True)
 class LossWeights:
     """``L = vgg * L_vgg + rec * L_rec + sm * L_sm + sp * L_sp`` (paper: 1, 200, 200, 50),

@@ -25,7 +25,10 @@ from torch import Tensor, nn
 from vfa.errors import InputError
 from vfa.training.config import TrainConfig
 
-__all__ = ["Stage", "GeneratorStage", "FlowStage", "make_stage"]
+__all__ = ["AUX_MODULES", "Stage", "GeneratorStage", "FlowStage", "make_stage"]
+
+# the loss's own trained modules, by trainer-checkpoint key (None there: the run had it off)
+AUX_MODULES = ("motion_probe", "reader_code")
 
 
 class Stage:
@@ -36,6 +39,12 @@ class Stage:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         self.motion_probe: nn.Module | None = None
+        self.reader_code: nn.Module | None = None
+
+    def aux_modules(self) -> dict[str, nn.Module]:
+        """The training-time modules of the loss that are trained beside the model, by their
+        checkpoint key (:data:`AUX_MODULES`): the motion-code read-out, the reader's code function."""
+        return {n: m for n in AUX_MODULES if (m := getattr(self, n)) is not None}
 
     def trained(self, model: nn.Module) -> list[nn.Parameter]:
         raise NotImplementedError
@@ -111,6 +120,13 @@ class GeneratorStage(Stage):
         if c.loss.lambda_motion > 0:
             self.motion_probe = self._motion_probe(model, dataset).to(params[0].device)
             groups.append({"params": list(self.motion_probe.parameters()), "lr_mul": c.loss.motion_probe_lr_mul})
+        if c.loss.lambda_reader_code > 0:
+            from vfa.synthetic.expressions import EXPRESSIONS
+            from vfa.training.losses import ReaderCodeTerm
+
+            self.reader_code = ReaderCodeTerm(model.config.motion_dim, len(EXPRESSIONS),
+                                              seed=c.run.seed).to(params[0].device)
+            groups.append({"params": list(self.reader_code.parameters()), "lr_mul": c.loss.reader_code_lr_mul})
         return groups
 
     def _motion_probe(self, model, dataset):
@@ -134,7 +150,7 @@ class GeneratorStage(Stage):
         hd = batch["has_depth"].to(src.device)
         tps = None
         if self.keypoint_loss is None:
-            out = net(src, drv)
+            out = net(src, drv, readings=True) if self.reader_code is not None else net(src, drv)
         else:  # a baseline: the random warp of the driving frame goes through the same forward
             tps = self.keypoint_loss.sample_transform(drv.shape[0], drv.device)
             out = net(src, drv) if tps is None else net(src, drv, transformed=tps.transform_frame(drv.float()))
@@ -146,7 +162,26 @@ class GeneratorStage(Stage):
             loss = loss + kl
         if self.motion_probe is not None:
             loss, terms = self._with_motion_loss(loss, terms, out, batch)
+        if self.reader_code is not None:
+            loss, terms = self._with_reader_code_loss(loss, terms, out, batch)
         return loss, terms, out["rgbd"]
+
+    def _with_reader_code_loss(self, loss, terms, out, batch):
+        """``loss + lambda_reader_code * ReaderCodeTerm.loss`` over the pair's readings and
+        expression codes."""
+        if "motion" not in batch:
+            raise InputError("lambda_reader_code > 0 needs ground-truth motion codes: a dataset made with "
+                             "motion_targets=True (synthetic clips with gt/<clip>.npz)")
+        from vfa.synthetic.expressions import EXPRESSIONS
+
+        lam = self.cfg.loss.lambda_reader_code
+        code = batch["motion"].to(loss.device)[:, :, :len(EXPRESSIONS)]
+        read_d = out["reading_driving"]
+        read_s = out["reading_source"].expand_as(read_d)
+        rl = self.reader_code.loss(read_s, read_d, code[:, 0], code[:, 1], batch["motion_valid"].to(loss.device))
+        terms = dict(terms, reader_code=rl.detach())
+        terms["total"] = terms["total"] + lam * terms["reader_code"]
+        return loss + lam * rl, terms
 
     def _with_motion_loss(self, loss, terms, out, batch):
         """``loss + lambda_motion * MotionCodeProbe.loss`` over the source and driving magnitudes."""

@@ -42,7 +42,7 @@ from vfa.animation.persist import TRAIN_CHECKPOINT_FORMAT as CKPT_FORMAT
 from vfa.animation.factory import arch_of_config
 from vfa.errors import InputError, atomic_path
 from vfa.training.config import TrainConfig
-from vfa.training.stages import make_stage
+from vfa.training.stages import AUX_MODULES, make_stage
 
 CKPT_VERSION = 1
 MODEL_FILE = "model.safetensors"
@@ -247,7 +247,8 @@ class Trainer:
                            pairs_per_clip=cfg.data.pairs_per_clip, max_frame_gap=cfg.data.max_frame_gap,
                            augment=cfg.data.augment, flip_p=cfg.data.flip_p, jitter=cfg.data.jitter,
                            seed=cfg.run.seed, flow_targets=cfg.loss.lambda_flow > 0,
-                           motion_targets=cfg.loss.lambda_motion > 0, landmark_flows=cfg.data.landmark_flows)
+                           motion_targets=cfg.loss.lambda_motion > 0 or cfg.loss.lambda_reader_code > 0,
+                           landmark_flows=cfg.data.landmark_flows)
 
     def _build_model(self):
         from vfa.animation.factory import build_model
@@ -312,6 +313,7 @@ class Trainer:
                              f"batch_size or raise pairs_per_clip")
         groups = self.stage.param_groups(self.model, self.train_params, self.dataset)
         self.motion_probe = self.stage.motion_probe
+        self.aux = self.stage.aux_modules()
         self.optimizer = torch.optim.Adam(groups, lr=cfg.optim.lr, betas=cfg.optim.betas, weight_decay=cfg.optim.weight_decay)
         self.ddp = None
         if self.distributed:
@@ -371,14 +373,17 @@ class Trainer:
             raise InputError("checkpoint model config differs from the configured model",
                              self.resume_path)
         load_state_checked(self.model, ckpt["model"], self.resume_path)
-        if self.motion_probe is not None:
-            if ckpt.get("motion_probe") is None:
-                raise InputError("checkpoint was trained without lambda_motion; resume it without, or "
+        setting = {"motion_probe": "lambda_motion", "reader_code": "lambda_reader_code"}
+        for name in AUX_MODULES:
+            have, saved = self.aux.get(name), ckpt.get(name)
+            if have is not None and saved is None:
+                raise InputError(f"checkpoint was trained without {setting[name]}; resume it without, or "
                                  "start a new run from it with --init", self.resume_path)
-            self.motion_probe.load_state_dict(ckpt["motion_probe"])
-        elif ckpt.get("motion_probe") is not None:
-            raise InputError("checkpoint was trained with lambda_motion > 0; resume it with the same "
-                             "setting", self.resume_path)
+            if have is None and saved is not None:
+                raise InputError(f"checkpoint was trained with {setting[name]} > 0; resume it with the same "
+                                 "setting", self.resume_path)
+            if have is not None:
+                have.load_state_dict(saved)
         self.optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("scaler"):
             self.scaler.load_state_dict(ckpt["scaler"])
@@ -407,7 +412,7 @@ class Trainer:
             "model_arch": arch_of_config(self.model_config),
             "model_config": self.model_config.to_dict(), "train_config": self.cfg.to_dict(),
             "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-            "motion_probe": self.motion_probe.state_dict() if self.motion_probe is not None else None,
+            **{n: (self.aux[n].state_dict() if n in self.aux else None) for n in AUX_MODULES},
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
             "rng": states,
         }
@@ -563,8 +568,8 @@ class Trainer:
             self.micro_done += 1
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v) / cfg.optim.grad_accum
-        if self.motion_probe is not None and self.distributed:  # not inside DDP: average by hand
-            for q in self.motion_probe.parameters():
+        if self.aux and self.distributed:  # not inside DDP: average by hand
+            for q in (q for m in self.aux.values() for q in m.parameters()):
                 if q.grad is not None:
                     dist.all_reduce(q.grad)
                     q.grad /= self.world
