@@ -452,3 +452,57 @@ def test_trainer_reader_code_term(tmp_path, tiny_world):
         TrainConfig.of(lambda_reader_code=-1.0).validate()
     with pytest.raises(InputError, match="reader_code_lr_mul"):
         TrainConfig.of(reader_code_lr_mul=0.0).validate()
+
+
+def test_reader_pose_loss_numbers():
+    """``reader_pose_loss`` (not in the paper): ``w * mean_k (r_D - r_S)^2`` with ``w =
+    exp(-|c_D - c_S|^2 / sigma^2)``, averaged over valid pairs, against a loop by hand; a pair
+    whose expression changed much is free, one whose expression did not change pays its whole
+    difference; bad input refused."""
+    from vfa.training.losses import reader_pose_loss
+
+    g = torch.Generator().manual_seed(0)
+    r_s, r_d = torch.randn(5, 4, generator=g), torch.randn(5, 4, generator=g)
+    c_s = torch.rand(5, 9, generator=g)
+    c_d = c_s + torch.tensor([0.0, 0.05, 0.1, 0.3, 2.0])[:, None] * torch.ones(9) / 3
+    want = []
+    for b in range(5):
+        dc2 = sum(float(c_d[b, k] - c_s[b, k]) ** 2 for k in range(9))
+        want.append(np.exp(-dc2 / 0.1**2) * np.mean([float(r_d[b, m] - r_s[b, m]) ** 2 for m in range(4)]))
+    assert float(reader_pose_loss(r_s, r_d, c_s, c_d, 0.1)) == pytest.approx(np.mean(want), rel=1e-5)
+    valid = torch.tensor([True, False, True, False, True])
+    assert float(reader_pose_loss(r_s, r_d, c_s, c_d, 0.1, valid)) == pytest.approx(
+        np.mean([want[0], want[2], want[4]]), rel=1e-5)
+    # the unchanged expression pays in full, the changed one (|dc| = 2 x 3 / 3) not at all
+    assert want[0] == pytest.approx(float(((r_d[0] - r_s[0]) ** 2).mean()), rel=1e-6) and want[4] < 1e-30
+    assert float(reader_pose_loss(r_s, r_d, c_s, c_d, 0.1, torch.zeros(5, dtype=torch.bool))) == 0.0
+    with pytest.raises(ValueError, match="expected readings"):
+        reader_pose_loss(r_s, r_d[:, :3], c_s, c_d, 0.1)
+    with pytest.raises(ValueError, match="expected codes"):
+        reader_pose_loss(r_s, r_d, c_s[:4], c_d[:4], 0.1)
+    with pytest.raises(ValueError, match="sigma"):
+        reader_pose_loss(r_s, r_d, c_s, c_d, 0.0)
+
+
+def test_trainer_reader_pose_term(tmp_path, tiny_world):
+    from vfa.errors import InputError
+    from vfa.training.config import TrainConfig
+    from vfa.training.trainer import Trainer, load_checkpoint
+
+    over = {"motion_reader": [8, 8, 16], "motion_reader_relative": True}
+    cfg = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=2, batch_size=2, lambda_reader_pose=10.0,
+                         reader_pose_sigma=0.5, overrides=over, lambda_vgg=0.0, log_every=1, image_every=0,
+                         pairs_per_clip=4, ckpt_every=1, train_only=["encoder.reader"])
+    res = Trainer(cfg, out_dir=tmp_path / "runs").run()
+    logged = [json.loads(l) for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines()
+              if "loss/reader_pose" in l]
+    assert len(logged) == 2 and all(np.isfinite(r["loss/reader_pose"]) for r in logged)
+    assert all("loss/reader_code" not in r for r in logged)
+    ckpt = load_checkpoint(res["checkpoint"])  # no trained module of its own
+    assert ckpt["reader_code"] is None and ckpt["motion_probe"] is None
+    with pytest.raises(InputError, match="the model has none"):
+        TrainConfig.of(model="tiny-64", lambda_reader_pose=1.0).validate()
+    with pytest.raises(InputError, match="reader_pose_sigma"):
+        TrainConfig.of(reader_pose_sigma=0.0).validate()
+    with pytest.raises(InputError, match="lambda_reader_pose trains the motion reader"):
+        TrainConfig.of(model="tiny-64", lambda_reader_pose=1.0, overrides=over, stage="flow", init="x.pt").validate()

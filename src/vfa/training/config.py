@@ -106,6 +106,9 @@ class LossOptions:
     lambda_reader_code: float = 0.0  # a motion reader's difference r(D) - r(S) against a learned
     #                                  function of the expression codes (synthetic data only; not in the paper)
     reader_code_lr_mul: float = 10.0  # lambda_reader_code: the code function's lr as a multiple of lr
+    lambda_reader_pose: float = 0.0  # a motion reader's difference between frames whose expression
+    #                                  codes hardly differ (synthetic data only; not in the paper)
+    reader_pose_sigma: float = 0.1  # lambda_reader_pose: expression-code distance of weight 1/e
     sp_window: int = 5
     vgg_weights: str | None = None
     vgg_fallback: str = "off"  # no ImageNet weights: "off" (L_vgg = 0) or "random" (fixed seed)
@@ -224,19 +227,21 @@ class TrainConfig:
         need(d.max_frame_gap is None or d.max_frame_gap >= 1,
              f"max_frame_gap should be >= 1 or null, got {d.max_frame_gap}")
         for name in ("rec_depth_weight", "flow_motion_weight", "flow_expression_weight", "lambda_flow",
-                     "lambda_motion", "lambda_reader_code"):
+                     "lambda_motion", "lambda_reader_code", "lambda_reader_pose"):
             need(getattr(lo, name) >= 0, f"{name} should be >= 0, got {getattr(lo, name)}")
         for name, value in (("motion_code_scale", lo.motion_code_scale), ("encoder_lr_mul", o.encoder_lr_mul),
                             ("motion_probe_lr_mul", lo.motion_probe_lr_mul),
-                            ("reader_code_lr_mul", lo.reader_code_lr_mul)):
+                            ("reader_code_lr_mul", lo.reader_code_lr_mul),
+                            ("reader_pose_sigma", lo.reader_pose_sigma)):
             need(value > 0, f"{name} should be > 0, got {value}")
         need(lo.lambda_motion == 0 or r.stage == "generator", "lambda_motion trains the encoder: stage 'generator' only")
-        need(lo.lambda_reader_code == 0 or r.stage == "generator",
-             "lambda_reader_code trains the motion reader: stage 'generator' only")
+        for name in ("lambda_reader_code", "lambda_reader_pose"):
+            need(getattr(lo, name) == 0 or r.stage == "generator", f"{name} trains the motion reader: stage 'generator' only")
         need(r.stage != "flow" or self.model.init, "stage 'flow' needs init: a trained generator checkpoint to distil from")
         mc = self.model_config()
-        need(lo.lambda_reader_code == 0 or bool(getattr(mc, "motion_reader", None)),
-             "lambda_reader_code trains a motion reader: the model has none (set overrides.motion_reader)")
+        for name in ("lambda_reader_code", "lambda_reader_pose"):
+            need(getattr(lo, name) == 0 or bool(getattr(mc, "motion_reader", None)),
+                 f"{name} trains a motion reader: the model has none (set overrides.motion_reader)")
         from vfa.animation.factory import arch_of_config
 
         arch = arch_of_config(mc)

@@ -247,6 +247,33 @@ class ReaderCodeTerm(nn.Module):
         return err[v].mean() if bool(v.any()) else err.sum() * 0
 
 
+def reader_pose_loss(read_s: torch.Tensor, read_d: torch.Tensor, code_s: torch.Tensor, code_d: torch.Tensor,
+                     sigma: float, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """A motion reader's difference where the expression did not change: the mean over the valid
+    pairs of ``w * mean_k (r(D) - r(S))^2``, ``w = exp(-|c_D - c_S|^2 / sigma^2)`` of the pair's
+    expression codes ``c (B,K)`` (no pose). Not in the paper (``TrainConfig.lambda_reader_pose``).
+
+    Between two frames of one clip that differ in head pose and hardly in expression, whatever the
+    reader reads is its answer to the pose, and is penalised; pairs whose expression changed
+    (``|c_D - c_S| >> sigma``) are left free, so the reading of an expression is not. Readings
+    ``(B,M)``; ``valid (B,)`` bool (0, with zero gradients, when no pair is valid)."""
+    if read_s.shape != read_d.shape or read_s.ndim != 2:
+        raise ValueError(f"expected readings (B,M), got {tuple(read_s.shape)} and {tuple(read_d.shape)}")
+    if code_s.shape != code_d.shape or code_s.ndim != 2 or code_s.shape[0] != read_s.shape[0]:
+        raise ValueError(f"expected codes (B,K) with B={read_s.shape[0]}, got {tuple(code_s.shape)} and "
+                         f"{tuple(code_d.shape)}")
+    if not sigma > 0:
+        raise ValueError(f"sigma should be > 0, got {sigma}")
+    dev = read_s.device
+    dc = (code_d.to(dev).float() - code_s.to(dev).float()).pow(2).sum(1)
+    w = torch.exp(-dc / sigma**2)
+    err = w * (read_d.float() - read_s.float()).pow(2).mean(1)
+    if valid is None:
+        return err.mean()
+    v = valid.to(dev, torch.bool).view(-1)
+    return err[v].mean() if bool(v.any()) else err.sum() * 0
+
+
 @dataclass(frozen=True)
 class LossWeights:
     """``L = vgg * L_vgg + rec * L_rec + sm * L_sm + sp * L_sp`` (paper: 1, 200, 200, 50),

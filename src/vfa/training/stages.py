@@ -150,7 +150,7 @@ class GeneratorStage(Stage):
         hd = batch["has_depth"].to(src.device)
         tps = None
         if self.keypoint_loss is None:
-            out = net(src, drv, readings=True) if self.reader_code is not None else net(src, drv)
+            out = net(src, drv, readings=True) if self._reads() else net(src, drv)
         else:  # a baseline: the random warp of the driving frame goes through the same forward
             tps = self.keypoint_loss.sample_transform(drv.shape[0], drv.device)
             out = net(src, drv) if tps is None else net(src, drv, transformed=tps.transform_frame(drv.float()))
@@ -162,26 +162,40 @@ class GeneratorStage(Stage):
             loss = loss + kl
         if self.motion_probe is not None:
             loss, terms = self._with_motion_loss(loss, terms, out, batch)
-        if self.reader_code is not None:
-            loss, terms = self._with_reader_code_loss(loss, terms, out, batch)
+        if self._reads():
+            loss, terms = self._with_reader_losses(loss, terms, out, batch)
         return loss, terms, out["rgbd"]
 
-    def _with_reader_code_loss(self, loss, terms, out, batch):
-        """``loss + lambda_reader_code * ReaderCodeTerm.loss`` over the pair's readings and
-        expression codes."""
-        if "motion" not in batch:
-            raise InputError("lambda_reader_code > 0 needs ground-truth motion codes: a dataset made with "
-                             "motion_targets=True (synthetic clips with gt/<clip>.npz)")
-        from vfa.synthetic.expressions import EXPRESSIONS
+    def _reads(self) -> bool:
+        """Whether a term of the loss needs the motion reader's readings."""
+        return self.reader_code is not None or self.cfg.loss.lambda_reader_pose > 0
 
-        lam = self.cfg.loss.lambda_reader_code
+    def _with_reader_losses(self, loss, terms, out, batch):
+        """``loss + lambda_reader_code * ReaderCodeTerm.loss + lambda_reader_pose * reader_pose_loss``
+        over the pair's readings and expression codes."""
+        if "motion" not in batch:
+            raise InputError("lambda_reader_code / lambda_reader_pose > 0 need ground-truth motion codes: a "
+                             "dataset made with motion_targets=True (synthetic clips with gt/<clip>.npz)")
+        from vfa.synthetic.expressions import EXPRESSIONS
+        from vfa.training.losses import reader_pose_loss
+
+        lo = self.cfg.loss
         code = batch["motion"].to(loss.device)[:, :, :len(EXPRESSIONS)]
+        valid = batch["motion_valid"].to(loss.device)
         read_d = out["reading_driving"]
         read_s = out["reading_source"].expand_as(read_d)
-        rl = self.reader_code.loss(read_s, read_d, code[:, 0], code[:, 1], batch["motion_valid"].to(loss.device))
-        terms = dict(terms, reader_code=rl.detach())
-        terms["total"] = terms["total"] + lam * terms["reader_code"]
-        return loss + lam * rl, terms
+        terms = dict(terms)
+        if self.reader_code is not None:
+            rl = self.reader_code.loss(read_s, read_d, code[:, 0], code[:, 1], valid)
+            terms["reader_code"] = rl.detach()
+            terms["total"] = terms["total"] + lo.lambda_reader_code * terms["reader_code"]
+            loss = loss + lo.lambda_reader_code * rl
+        if lo.lambda_reader_pose > 0:
+            pl = reader_pose_loss(read_s, read_d, code[:, 0], code[:, 1], lo.reader_pose_sigma, valid)
+            terms["reader_pose"] = pl.detach()
+            terms["total"] = terms["total"] + lo.lambda_reader_pose * terms["reader_pose"]
+            loss = loss + lo.lambda_reader_pose * pl
+        return loss, terms
 
     def _with_motion_loss(self, loss, terms, out, batch):
         """``loss + lambda_motion * MotionCodeProbe.loss`` over the source and driving magnitudes."""

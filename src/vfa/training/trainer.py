@@ -247,7 +247,8 @@ class Trainer:
                            pairs_per_clip=cfg.data.pairs_per_clip, max_frame_gap=cfg.data.max_frame_gap,
                            augment=cfg.data.augment, flip_p=cfg.data.flip_p, jitter=cfg.data.jitter,
                            seed=cfg.run.seed, flow_targets=cfg.loss.lambda_flow > 0,
-                           motion_targets=cfg.loss.lambda_motion > 0 or cfg.loss.lambda_reader_code > 0,
+                           motion_targets=max(cfg.loss.lambda_motion, cfg.loss.lambda_reader_code,
+                                              cfg.loss.lambda_reader_pose) > 0,
                            landmark_flows=cfg.data.landmark_flows)
 
     def _build_model(self):
