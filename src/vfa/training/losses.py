@@ -141,6 +141,15 @@ def flow_loss(flows, gt_flow: torch.Tensor, valid: torch.Tensor, motion_weight: 
     return total / max(n, 1)
 
 
+def valid_mean(err: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    """Mean of the per-sample errors ``err (B,)`` over ``valid (B,)`` bool (None: all); 0, with zero
+    gradients, when no sample is valid."""
+    if valid is None:
+        return err.mean()
+    v = valid.to(err.device, torch.bool).view(-1)
+    return err[v].mean() if bool(v.any()) else err.sum() * 0
+
+
 class MotionCodeProbe(nn.Module):
     """A linear read-out of ground-truth motion codes from the motion magnitudes, and its loss.
 
@@ -187,10 +196,7 @@ class MotionCodeProbe(nn.Module):
             raise ValueError(f"this probe maps {self.weight.shape[1]} magnitudes to {self.weight.shape[0]} "
                              f"codes, got alpha {tuple(alpha.shape)} and code {tuple(code.shape)}")
         err = (((self(alpha) - code.to(alpha.device).float()) / self.code_std) ** 2).mean(dim=1)
-        if valid is None:
-            return err.mean()
-        v = valid.to(err.device, torch.bool).view(-1)
-        return err[v].mean() if bool(v.any()) else err.sum() * 0
+        return valid_mean(err, valid)
 
 
 class ReaderCodeTerm(nn.Module):
@@ -240,11 +246,7 @@ class ReaderCodeTerm(nn.Module):
                              f"{tuple(code_s.shape)} and {tuple(code_d.shape)}")
         dev = read_s.device
         err = ((read_d.float() - read_s.float()) - (self(code_d.to(dev)) - self(code_s.to(dev)))) ** 2
-        err = err.mean(dim=1)
-        if valid is None:
-            return err.mean()
-        v = valid.to(dev, torch.bool).view(-1)
-        return err[v].mean() if bool(v.any()) else err.sum() * 0
+        return valid_mean(err.mean(dim=1), valid)
 
 
 def reader_pose_loss(read_s: torch.Tensor, read_d: torch.Tensor, code_s: torch.Tensor, code_d: torch.Tensor,
@@ -267,11 +269,7 @@ def reader_pose_loss(read_s: torch.Tensor, read_d: torch.Tensor, code_s: torch.T
     dev = read_s.device
     dc = (code_d.to(dev).float() - code_s.to(dev).float()).pow(2).sum(1)
     w = torch.exp(-dc / sigma**2)
-    err = w * (read_d.float() - read_s.float()).pow(2).mean(1)
-    if valid is None:
-        return err.mean()
-    v = valid.to(dev, torch.bool).view(-1)
-    return err[v].mean() if bool(v.any()) else err.sum() * 0
+    return valid_mean(w * (read_d.float() - read_s.float()).pow(2).mean(1), valid)
 
 
 @dataclass(frozen=True)

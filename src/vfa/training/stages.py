@@ -27,8 +27,9 @@ from vfa.training.config import TrainConfig
 
 __all__ = ["AUX_MODULES", "Stage", "GeneratorStage", "FlowStage", "make_stage"]
 
-# the loss's own trained modules, by trainer-checkpoint key (None there: the run had it off)
-AUX_MODULES = ("motion_probe", "reader_code")
+# the loss's own trained modules: trainer-checkpoint key (None there: the run had it off) -> the
+# setting that turns it on
+AUX_MODULES = {"motion_probe": "lambda_motion", "reader_code": "lambda_reader_code"}
 
 
 class Stage:

@@ -374,14 +374,13 @@ class Trainer:
             raise InputError("checkpoint model config differs from the configured model",
                              self.resume_path)
         load_state_checked(self.model, ckpt["model"], self.resume_path)
-        setting = {"motion_probe": "lambda_motion", "reader_code": "lambda_reader_code"}
-        for name in AUX_MODULES:
+        for name, setting in AUX_MODULES.items():
             have, saved = self.aux.get(name), ckpt.get(name)
             if have is not None and saved is None:
-                raise InputError(f"checkpoint was trained without {setting[name]}; resume it without, or "
+                raise InputError(f"checkpoint was trained without {setting}; resume it without, or "
                                  "start a new run from it with --init", self.resume_path)
             if have is None and saved is not None:
-                raise InputError(f"checkpoint was trained with {setting[name]} > 0; resume it with the same "
+                raise InputError(f"checkpoint was trained with {setting} > 0; resume it with the same "
                                  "setting", self.resume_path)
             if have is not None:
                 have.load_state_dict(saved)
