@@ -15,7 +15,9 @@ generalised eigenvectors ``E`` (``M_rigid e = lam M_all e``): ``lam`` is the rig
 output change along ``e``, 0 = pure expression, 1 = pure head motion.
 
 Printed: ``lam``, and the rigid share of each of the dictionary's own directions; for ``--pairs``
-pairs (source, driving) of each world, how the reader's term ``r(D) - r(S)`` spreads over the
+pairs (source, driving) of each world (at most one per clip), the reader's difference's mean square per magnitude
+(split by whether the pair's expression codes differ by less than 0.05: what it answers to the pose
+alone), and how the reader's term ``r(D) - r(S)`` spreads over the
 directions ``E`` (the share of its output change ``c_e^2`` per ``lam`` band, ``c = E^-1 (r(D) -
 r(S))``; ``sum_e lam_e c_e^2 / sum_e c_e^2`` its rigid share), against the encoder's own
 ``fc(z_D) - fc(z_S)``. With ``--out``: for each ``--threshold``, the model with the reader's output layer
@@ -102,16 +104,22 @@ def projection(lam, E, threshold: float) -> np.ndarray:
 
 
 def batches(data, split, n, size, batch, seed):
+    """``n`` pairs spread over the worlds ``data``: ``(root, source (B,C,H,W), driving, change)``,
+    ``change (B,)`` the pair's expression-code distance ``|c_D - c_S|`` (NaN: no ground truth)."""
     from vfa.data.datasets import PairDataset
+    from vfa.synthetic.expressions import EXPRESSIONS
 
     per = max(1, n // len(data))
     for root in data:
-        ds = PairDataset(root, size, split=split, pairs_per_clip=1, augment=False, seed=seed)
+        ds = PairDataset(root, size, split=split, pairs_per_clip=1, augment=False, seed=seed, motion_targets=True)
         rng = np.random.default_rng(seed)
         pick = rng.choice(len(ds), min(per, len(ds)), replace=False)
         for s in range(0, len(pick), batch):
             items = [ds[int(i)] for i in pick[s:s + batch]]
-            yield root, torch.stack([it["source"] for it in items]), torch.stack([it["driving"] for it in items])
+            change = torch.tensor([float((it["motion"][1, :len(EXPRESSIONS)] - it["motion"][0, :len(EXPRESSIONS)]).norm())
+                                   if bool(it["motion_valid"]) else float("nan") for it in items])
+            yield (root, torch.stack([it["source"] for it in items]), torch.stack([it["driving"] for it in items]),
+                   change)
 
 
 def fold_projection(model, P: torch.Tensor):
@@ -159,10 +167,9 @@ def main(argv=None) -> int:
     M_rig = torch.zeros(K, K, dtype=torch.float64)
     n = 0
     with torch.no_grad():
-        for root, src, _ in batches(a.data, "train", a.sources, size, 8, a.seed):
-            z_s, feats, a_s = model.encode(src)
-            reading = model.source_reading(src)
-            base = a_s - reading if reading is not None else a_s - model.encoder.reader(src)
+        for root, src, _, _ in batches(a.data, "train", a.sources, size, 8, a.seed):
+            z_s, feats = model.encoder(src)
+            base = model.encoder.fc(z_s)  # the source's own magnitudes, its reading taken out
             J = output_fields(model, z_s, feats, base, a.eps, half_range_m)
             fg = src[:, 3] > -0.975
             m_all, m_rig = accumulate(J, fg)
@@ -182,13 +189,18 @@ def main(argv=None) -> int:
     bands = [(0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 1.01)]
     with torch.no_grad():
         for root in a.data:
-            rd, ed = [], []
-            for _, src, drv in batches([root], "train", a.pairs, size, 8, a.seed + 1):
-                r = (model.encoder.reader(drv) - model.encoder.reader(src)).double().numpy()
-                _, _, a_s = model.encode(src)
-                _, _, a_d = model.encode(drv)
-                rd.append(r)
-                ed.append((a_d - a_s).double().numpy() - r)
+            rd, ed, ch = [], [], []
+            for _, src, drv, change in batches([root], "train", a.pairs, size, 8, a.seed + 1):
+                enc = model.encoder
+                rd.append((enc.reader(drv) - enc.reader(src)).double().numpy())
+                ed.append((enc.fc(enc(drv)[0]) - enc.fc(enc(src)[0])).double().numpy())
+                ch.append(change.numpy())
+            ms, ch = (np.concatenate(rd) ** 2).mean(1), np.concatenate(ch)
+            still = ch < 0.05
+            split = (f"; pairs whose expression codes differ by < 0.05 ({int(still.sum())}) {ms[still].mean():.4f}, "
+                     f"the others ({int((ch >= 0.05).sum())}) {ms[ch >= 0.05].mean():.4f}"
+                     if still.any() and (ch >= 0.05).any() else "")
+            print(f"  {root}: reader r(D)-r(S): mean square per magnitude {ms.mean():.4f} over {len(ms)} pairs{split}")
             for name, d in (("reader r(D)-r(S)", np.concatenate(rd)), ("encoder fc(z_D)-fc(z_S)", np.concatenate(ed))):
                 c2 = (d @ E_inv.T) ** 2  # (pairs, K): output energy along each direction
                 tot = c2.sum(1).mean()
