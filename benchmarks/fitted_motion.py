@@ -202,6 +202,9 @@ def main(argv=None) -> int:
                 reading = model.source_reading(source)
                 if reading is not None:  # a relative reader: its reading of the source taken out
                     a_d = a_d - reading
+                term = model.landmark_term(source, driving)  # a landmark motion term (MediaPipe here)
+                if term is not None:
+                    a_d = a_d + term
                 enc_flow = model.generator(z_s + model.motion(a_d), feats)["flows"][-1]
             ident = identity_grid(*gt.shape[1:3], dtype=gt.dtype).expand_as(gt)
             flows = {"still": ident, "encoder": enc_flow}

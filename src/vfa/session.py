@@ -262,6 +262,9 @@ class DrivingSession:
             "retarget": {k: int(v) for k, v in self.retargeter.stats.items()},
             "eyes": None if self.eyes is None else self.eyes.stats,
             "head": None if self.head is None else self.head.stats,
+            # a network with a landmark motion term (not in the paper): frames MediaPipe found no face on
+            "landmark_motion": ({"frames_without_face": self._session.landmark_misses}
+                                if getattr(self._session, "landmarks", False) else None),
             "controllers": len(self.retargeter.controllers),
             "avatar_frame": s.frame.to_dict(), "vertices": len(s.mesh.source_vertices),
             "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.opts).items()},

@@ -64,6 +64,11 @@ class ModelConfig:
             ``z_S + D(A_D) - D(A_D0) + D(A_S - r(S))``. A frame's state that the frozen encoder
             does not read (a source already smiling) then cancels instead of making the target
             of the driving frame's reading depend on the source.
+        motion_landmarks: **not in the paper** (0, the default: off). Width of
+            :class:`~vfa.animation.landmark_motion.LandmarkMotion`, an MLP from the pose-free change
+            of MediaPipe's 478 landmarks between the reference frame and the driving frame to a term
+            added to the driving frame's ``A`` (its last layer starts at zero). The model's
+            callers then pass that change (:func:`~vfa.animation.landmark_motion.landmark_features`).
     """
 
     size: int = 256
@@ -78,6 +83,7 @@ class ModelConfig:
     image_channels: int = 4
     motion_reader: tuple[int, ...] = ()
     motion_reader_relative: bool = False
+    motion_landmarks: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -120,6 +126,8 @@ class ModelConfig:
                              f"of them, got {self.motion_reader}")
         if self.motion_reader_relative and not self.motion_reader:
             raise ValueError("motion_reader_relative needs a motion_reader (its widths)")
+        if int(self.motion_landmarks) != self.motion_landmarks or self.motion_landmarks < 0:
+            raise ValueError(f"motion_landmarks should be a width >= 0 (0: off), got {self.motion_landmarks}")
 
     # -- derived sizes -------------------------------------------------------------------------
     @property
@@ -153,6 +161,8 @@ class ModelConfig:
             del d["motion_reader"]
         if not self.motion_reader_relative:
             del d["motion_reader_relative"]
+        if not self.motion_landmarks:
+            del d["motion_landmarks"]
         return d
 
     @classmethod

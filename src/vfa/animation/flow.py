@@ -82,7 +82,8 @@ class DenseFlowGenerator(nn.Module):
 
 
 def distillation_targets(model: nn.Module, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,
-                         source_ref: Tensor | None = None, flow_generator: nn.Module | None = None) -> dict[str, Any]:
+                         source_ref: Tensor | None = None, flow_generator: nn.Module | None = None,
+                         landmarks=None) -> dict[str, Any]:
     """One distillation forward: the frozen generator's frame (teacher) and the dense flow's (student).
 
     The encoder and generator run under ``torch.no_grad`` (they are the frozen teacher); gradients
@@ -94,13 +95,15 @@ def distillation_targets(model: nn.Module, source: Tensor, driving: Tensor, driv
         driving_ref, source_ref: as in :meth:`RGBDAnimator.forward`.
         flow_generator: the module to run as the student (default ``model.flow_generator``; the
             trainer passes its DDP wrapper).
+        landmarks: as in :meth:`RGBDAnimator.forward` (a model with a landmark motion term).
 
     Returns:
         dict with ``target (B,C_img,H,W)`` (teacher frame, detached), ``student (B,C_img,H,W)``,
         ``flow (B,H,W,2)``, ``mask (B,1,H,W)``, ``warped (B,C_img,H,W)`` (student's warped source).
     """
     with torch.no_grad():
-        teacher = model(source, driving, driving_ref=driving_ref, source_ref=source_ref)
+        extra = {} if landmarks is None else {"landmarks": landmarks}
+        teacher = model(source, driving, driving_ref=driving_ref, source_ref=source_ref, **extra)
     source_b = teacher["source"]
     student = model.flow_generator if flow_generator is None else flow_generator
     out = student(source_b, teacher["flow_logits"].detach(), teacher["latent"].detach())

@@ -163,6 +163,11 @@ class AnimationSession:
         self.src = animator._prep("source", source)
         self.keypoint_model = not isinstance(m, RGBDAnimator)  # a baseline: dense_flow per batch
         self.ref = None
+        # a landmark motion term (not in the paper): MediaPipe's landmarks of the reference frame,
+        # found once; frames where no face is found get no term and are counted
+        self.landmarks = (not self.keypoint_model) and m.landmark_motion is not None
+        self.landmarks_ref = None
+        self.landmark_misses = 0
         if not self.keypoint_model:
             self.z_s, self.feats, self.alpha_s = m.encode(self.src)
             self.reading_s = m.source_reading(self.src)
@@ -177,6 +182,25 @@ class AnimationSession:
             self.ref = ref
             if not self.keypoint_model:
                 self.alpha_r = m.encode(ref)[2]
+                if self.landmarks:
+                    self.landmarks_ref = self._frame_landmarks(ref)
+        elif self.landmarks:  # absolute mode: the motion is relative to the source, as in training
+            self.landmarks_ref = self._frame_landmarks(self.src)
+
+    @staticmethod
+    def _frame_landmarks(x: Tensor):
+        from .landmark_motion import frame_landmarks
+
+        return frame_landmarks(x)
+
+    def _landmark_term(self, d: Tensor, lm_d) -> Tensor | None:
+        if not self.landmarks:
+            return None
+        from .landmark_motion import landmark_features
+
+        feature, valid = landmark_features(self.landmarks_ref, lm_d)
+        self.landmark_misses += int((~valid).sum())
+        return self.animator.model.landmark_motion(feature, valid).to(d.dtype)
 
     @torch.no_grad()
     def animate(self, driving: Tensor) -> tuple[Tensor, Tensor]:
@@ -191,11 +215,14 @@ class AnimationSession:
             out = m.dense_flow(self.src, d, driving_ref=self.ref)
             return out["rgbd"].clamp(-1, 1), out["flow"]
         alpha_d = m.encode(d)[2]
+        lm_d = self._frame_landmarks(d) if self.landmarks else None
         if self.driving_ref == "first" and self.alpha_r is None:
             self.alpha_r = alpha_d[:1]
+            if self.landmarks:
+                self.landmarks_ref = lm_d[:1]
         relative = self.alpha_r is not None
         latent = m.compose_latent(self.z_s, alpha_d, self.alpha_r, self.alpha_s if relative else None,
-                                  self.reading_s)
+                                  self.reading_s, self._landmark_term(d, lm_d))
         out = m.decode(self.src, self.feats, latent)
         if self.animator.flow == "generator":  # ablation: the generator's own final-level flow
             return out["rgbd"].clamp(-1, 1), out["flow"]

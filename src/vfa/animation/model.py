@@ -69,6 +69,11 @@ class RGBDAnimator(nn.Module):
         self.motion = MotionDictionary(config.latent_dim, config.motion_dim)
         self.generator = Generator(config)
         self.flow_generator = DenseFlowGenerator(config)
+        self.landmark_motion = None
+        if config.motion_landmarks:  # not in the paper: a term of A read from MediaPipe's landmarks
+            from .landmark_motion import LandmarkMotion
+
+            self.landmark_motion = LandmarkMotion(config.motion_dim, config.motion_landmarks)
 
     # -- pieces ---------------------------------------------------------------------------------
     def encode(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
@@ -84,8 +89,29 @@ class RGBDAnimator(nn.Module):
             return None
         return self.encoder.reader(x)
 
+    def landmark_term(self, reference: Tensor, driving: Tensor, landmarks=None) -> Tensor | None:
+        """The :class:`~vfa.animation.landmark_motion.LandmarkMotion` term ``(B,motion_dim)`` of the
+        driving frames against the reference frame(s) ``reference (B|1,C_img,H,W)``, or None (no
+        such module). ``landmarks``: their ``(feature (B,1434), valid (B,))`` when the caller has
+        them (:func:`~vfa.animation.landmark_motion.landmark_features`); otherwise MediaPipe runs
+        on the frames here."""
+        if self.landmark_motion is None:
+            if landmarks is not None:
+                raise ValueError("landmarks were given, but the model has no landmark motion term "
+                                 "(ModelConfig.motion_landmarks)")
+            return None
+        if landmarks is None:
+            from .landmark_motion import frame_landmarks, landmark_features
+
+            landmarks = landmark_features(frame_landmarks(reference), frame_landmarks(driving))
+        feature, valid = landmarks
+        if feature.shape[0] != driving.shape[0]:
+            raise ValueError(f"landmark features have batch {feature.shape[0]}; expected {driving.shape[0]}")
+        return self.landmark_motion(feature, valid)
+
     def compose_latent(self, z_source: Tensor, alpha_driving: Tensor, alpha_ref: Tensor | None = None,
-                       alpha_source: Tensor | None = None, source_reading: Tensor | None = None) -> Tensor:
+                       alpha_source: Tensor | None = None, source_reading: Tensor | None = None,
+                       landmark_term: Tensor | None = None) -> Tensor:
         """``z_{S->D}`` from the source latent and motion magnitudes (broadcast over a batch of 1).
 
         Args:
@@ -95,6 +121,8 @@ class RGBDAnimator(nn.Module):
             alpha_source: ``A_S`` (required with ``alpha_ref``).
             source_reading: ``r(S)`` ``(B|1,motion_dim)`` of :meth:`source_reading` (required with a
                 relative reader, else None): taken out of ``A_D`` (absolute mode) or ``A_S``.
+            landmark_term: the :meth:`landmark_term` ``(B,motion_dim)`` of the driving frames
+                (required with ``ModelConfig.motion_landmarks``, else None): added to ``A_D``.
 
         Returns:
             ``(B,latent_dim)``: ``z_S + D(A_D)`` or ``z_S + D(A_D) - D(A_D0) + D(A_S)`` (with a
@@ -103,6 +131,11 @@ class RGBDAnimator(nn.Module):
         if (source_reading is None) == self.config.motion_reader_relative:
             raise ValueError("source_reading is needed exactly when the model's motion reader is relative"
                              " (model.source_reading(source))")
+        if (landmark_term is None) == (self.landmark_motion is not None):
+            raise ValueError("landmark_term is needed exactly when the model has a landmark motion term"
+                             " (model.landmark_term(reference, driving))")
+        if landmark_term is not None:
+            alpha_driving = alpha_driving + landmark_term
         if alpha_ref is None:
             if source_reading is not None:
                 alpha_driving = alpha_driving - source_reading
@@ -131,7 +164,7 @@ class RGBDAnimator(nn.Module):
 
     # -- training forward -----------------------------------------------------------------------
     def forward(self, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,
-                source_ref: Tensor | None = None, readings: bool = False) -> dict[str, Any]:
+                source_ref: Tensor | None = None, readings: bool = False, landmarks=None) -> dict[str, Any]:
         """Animate ``source`` with the motion of ``driving``.
 
         Args:
@@ -142,6 +175,9 @@ class RGBDAnimator(nn.Module):
             source_ref: ``(B|1,C_img,H,W)`` frame whose motion stands for ``A_S`` in relative mode
                 (default: the source itself). Only valid with ``driving_ref``.
             readings: also return the motion reader's readings (a model with a reader only).
+            landmarks: with ``ModelConfig.motion_landmarks``, the landmarks' ``(feature, valid)``
+                of the driving frames against ``driving_ref`` (relative mode) or ``source``
+                (:meth:`landmark_term`); None: found here by MediaPipe.
 
         Returns:
             dict with
@@ -179,7 +215,8 @@ class RGBDAnimator(nn.Module):
         if readings and self.encoder.reader is None:
             raise ValueError("readings=True needs a model with a motion reader (ModelConfig.motion_reader)")
         reading = self.source_reading(source_ref if source_ref is not None else source)
-        latent = self.compose_latent(z_s, alpha_d, alpha_r, alpha_s, reading)
+        term = self.landmark_term(driving_ref if driving_ref is not None else source, driving, landmarks)
+        latent = self.compose_latent(z_s, alpha_d, alpha_r, alpha_s, reading, term)
         out = self.decode(source, feats, latent)
         out["alpha_source"], out["alpha_driving"] = alpha_s, alpha_d
         if readings:
@@ -189,7 +226,7 @@ class RGBDAnimator(nn.Module):
         return out
 
     def dense_flow(self, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,
-                   source_ref: Tensor | None = None) -> dict[str, Any]:
+                   source_ref: Tensor | None = None, landmarks=None) -> dict[str, Any]:
         """Generator + dense flow generator: what the retargeter consumes.
 
         Same arguments as :meth:`forward`. Returns a dict with ``flow (B,H,W,2)`` the dense flow
@@ -198,13 +235,13 @@ class RGBDAnimator(nn.Module):
         is what the retargeter unprojects), ``reconstruction (B,C_img,H,W)`` the dense flow
         generator's own frame ``m * f_w(S, Phi) + (1-m) * inpaint``, and ``warped`` ``f_w(S, Phi)``.
         """
-        out = self.forward(source, driving, driving_ref=driving_ref, source_ref=source_ref)
+        out = self.forward(source, driving, driving_ref=driving_ref, source_ref=source_ref, landmarks=landmarks)
         df = self.flow_generator(out["source"], out["flow_logits"], out["latent"])
         return {"flow": df["flow"], "mask": df["mask"], "rgbd": out["rgbd"], "reconstruction": df["rgbd"],
                 "warped": df["warped"]}
 
     def distill(self, source: Tensor, driving: Tensor, driving_ref: Tensor | None = None,
-                source_ref: Tensor | None = None) -> dict[str, Any]:
+                source_ref: Tensor | None = None, landmarks=None) -> dict[str, Any]:
         """Distillation forward of the dense flow generator against the frozen generator.
 
         See :func:`vfa.animation.flow.distillation_targets`: returns ``target`` (teacher frame,
@@ -212,7 +249,8 @@ class RGBDAnimator(nn.Module):
         """
         from .flow import distillation_targets
 
-        return distillation_targets(self, source, driving, driving_ref=driving_ref, source_ref=source_ref)
+        return distillation_targets(self, source, driving, driving_ref=driving_ref, source_ref=source_ref,
+                                    landmarks=landmarks)
 
     # -- parameter groups -----------------------------------------------------------------------
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -227,12 +265,16 @@ class RGBDAnimator(nn.Module):
             "generator_rgb": gen_rgb,
             "generator_depth": gen_depth,
             "dense_flow": list(self.flow_generator.parameters()),
+            **({"landmark_motion": list(self.landmark_motion.parameters())} if self.landmark_motion is not None
+               else {}),
         }
 
     def animation_parameters(self) -> Iterator[nn.Parameter]:
         """Parameters trained with the animation losses (everything but the dense flow generator)."""
         for name in ("encoder", "motion", "generator"):
             yield from getattr(self, name).parameters()
+        if self.landmark_motion is not None:
+            yield from self.landmark_motion.parameters()
 
     def dense_flow_parameters(self) -> Iterator[nn.Parameter]:
         """Parameters trained by distillation (the dense flow generator)."""

@@ -195,7 +195,8 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
             ``model_config``), or a LIA checkpoint (``vox.pt``: RGB parts imported, depth layers
             and dense flow initialised). Torch files are read weights-only (:mod:`vfa.safeload`).
         model_config: when given, the checkpoint's config must equal it, up to a motion reader
-            it lacks or ``motion_reader_relative`` (taken over; a LIA import is built with it).
+            it lacks, a landmark motion term it lacks, or ``motion_reader_relative`` (taken over; a
+            LIA import is built with it).
         map_location: device of the returned model.
         log: called with one line about a LIA import (what was loaded and initialised).
 
@@ -244,11 +245,13 @@ def _config_checked(model: nn.Module, want, path) -> nn.Module:
     have = model.config
     if isinstance(have, ModelConfig) and isinstance(want, ModelConfig):
         same = dataclasses.replace(have, motion_reader=want.motion_reader,
-                                   motion_reader_relative=want.motion_reader_relative) == want
-        if same and have.motion_reader in ((), want.motion_reader):
+                                   motion_reader_relative=want.motion_reader_relative,
+                                   motion_landmarks=want.motion_landmarks) == want
+        if (same and have.motion_reader in ((), want.motion_reader)
+                and have.motion_landmarks in (0, want.motion_landmarks)):
             new = build_model(want)
             missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
-            if not unexpected and all(k.startswith("encoder.reader.") for k in missing):
+            if not unexpected and all(k.startswith(("encoder.reader.", "landmark_motion.")) for k in missing):
                 return new.to(next(model.parameters()).device)
     raise InputError(f"the checkpoint's model config {have} differs from the configured {want}", path)
 

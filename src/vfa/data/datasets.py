@@ -321,6 +321,10 @@ class PairDataset(torch.utils.data.Dataset):
     source and driving frames (:func:`vfa.synthetic.expressions.motion_code`: expression
     parameters and scaled pose, mirrored with a flipped pair), and ``motion_valid`` bool (False,
     codes zero, for clips without ``gt/<clip>.npz``).
+
+    ``landmarks=True`` adds ``landmarks (2,478,3)`` float32, MediaPipe's landmarks of the source and
+    driving frames as returned (after the flip; :func:`vfa.animation.landmark_motion.frame_landmarks`),
+    NaN where no face is found; found once per clip frame and flip and kept (per worker).
     """
 
     def __init__(self, root, size: int, data_format: str = "auto", split: str | None = "train",
@@ -328,8 +332,10 @@ class PairDataset(torch.utils.data.Dataset):
                  remove_background: bool | None = None, pairs_per_clip: int = 16,
                  max_frame_gap: int | None = None, augment: bool = True, flip_p: float = 0.5,
                  jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0, flow_targets: bool = False,
-                 motion_targets: bool = False, landmark_flows: bool = False):
+                 motion_targets: bool = False, landmark_flows: bool = False, landmarks: bool = False):
         self.size = int(size)
+        self.landmarks = bool(landmarks)
+        self._landmarks: dict[tuple[int, int, bool], np.ndarray] = {}
         self.flow_targets = bool(flow_targets)
         self.landmark_flows = bool(landmark_flows)
         self.motion_targets = bool(motion_targets)
@@ -443,6 +449,9 @@ class PairDataset(torch.utils.data.Dataset):
                 expression = expression[:, ::-1].copy()
             item["flow"], item["flow_valid"] = torch.from_numpy(flow), torch.from_numpy(valid)
             item["flow_expression"] = torch.from_numpy(expression)
+        if self.landmarks:
+            item["landmarks"] = torch.from_numpy(np.stack([self._frame_landmarks(k, f, self.augment and flip, x)
+                                                           for f, x in ((i, src), (j, drv))]))
         if self.motion_targets:
             codes = self.motion_codes(k, self.augment and flip)
             if codes is None:
@@ -459,6 +468,14 @@ class PairDataset(torch.utils.data.Dataset):
         """Frames ``indices`` of clip ``k`` as the network sees them, without augmentation:
         ``(T,4,S,S)`` float32 in [-1, 1]."""
         return torch.stack([self._prep[k].tensor(c, d) for c, d in read_clip_frames(self.clips[k], list(indices))])
+
+    def _frame_landmarks(self, k: int, frame: int, flipped: bool, x: torch.Tensor) -> np.ndarray:
+        key = (k, frame, flipped)
+        if key not in self._landmarks:
+            from vfa.animation.landmark_motion import frame_landmarks
+
+            self._landmarks[key] = frame_landmarks(x[None])[0].astype(np.float32)
+        return self._landmarks[key]
 
     def motion_codes(self, k: int, mirror: bool):
         """Motion codes ``(T,K)`` of every frame of clip ``k`` (mirrored for flipped pairs), or None."""

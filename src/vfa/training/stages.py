@@ -151,7 +151,8 @@ class GeneratorStage(Stage):
         hd = batch["has_depth"].to(src.device)
         tps = None
         if self.keypoint_loss is None:
-            out = net(src, drv, readings=True) if self._reads() else net(src, drv)
+            extra = _landmark_kwargs(batch)
+            out = net(src, drv, readings=True, **extra) if self._reads() else net(src, drv, **extra)
         else:  # a baseline: the random warp of the driving frame goes through the same forward
             tps = self.keypoint_loss.sample_transform(drv.shape[0], drv.device)
             out = net(src, drv) if tps is None else net(src, drv, transformed=tps.transform_frame(drv.float()))
@@ -240,9 +241,20 @@ class FlowStage(Stage):
     def forward_loss(self, model, net, loss_fn, batch, src, drv, gt):
         from vfa.animation.flow import distillation_targets
 
-        d = distillation_targets(model, src, drv, flow_generator=net)
+        d = distillation_targets(model, src, drv, flow_generator=net, **_landmark_kwargs(batch))
         loss, terms = loss_fn(d["student"], d["target"], flow=d["flow"], **gt)
         return loss, terms, d["student"]
+
+
+def _landmark_kwargs(batch: dict) -> dict:
+    """``{"landmarks": (feature, valid)}`` of the batch's MediaPipe landmarks (source -> driving)
+    for a model with a landmark motion term (the dataset adds them then), else ``{}``."""
+    if "landmarks" not in batch:
+        return {}
+    from vfa.animation.landmark_motion import landmark_features
+
+    lm = batch["landmarks"].cpu().numpy()
+    return {"landmarks": landmark_features(lm[:, 0], lm[:, 1])}
 
 
 _STAGES = {s.name: s for s in (GeneratorStage, FlowStage)}

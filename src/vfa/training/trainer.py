@@ -249,7 +249,8 @@ class Trainer:
                            seed=cfg.run.seed, flow_targets=cfg.loss.lambda_flow > 0,
                            motion_targets=max(cfg.loss.lambda_motion, cfg.loss.lambda_reader_code,
                                               cfg.loss.lambda_reader_pose) > 0,
-                           landmark_flows=cfg.data.landmark_flows)
+                           landmark_flows=cfg.data.landmark_flows,
+                           landmarks=bool(getattr(self.model_config, "motion_landmarks", 0)))
 
     def _build_model(self):
         from vfa.animation.factory import build_model
