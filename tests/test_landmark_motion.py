@@ -108,11 +108,12 @@ def test_landmark_motion_starts_at_zero_and_is_zero_without_change():
     torch.manual_seed(0)
     g = LandmarkMotion(20, 16)
     f = torch.randn(3, FEATURE_DIM)
-    assert float(g(f).abs().max()) == 0
+    with torch.no_grad():
+        assert float(g(f).abs().max()) == 0
     torch.nn.init.normal_(g.net[-1].weight)
     out = g(f, torch.tensor([True, False, True]))
-    assert float(out[0].abs().max()) > 0 and float(out[1].abs().max()) == 0
-    assert float(g(torch.zeros(2, FEATURE_DIM)).abs().max()) < 1e-6
+    assert float(out[0].detach().abs().max()) > 0 and float(out[1].detach().abs().max()) == 0
+    assert float(g(torch.zeros(2, FEATURE_DIM)).detach().abs().max()) < 1e-6
     out.sum().backward()
     assert g.net[0].weight.grad.abs().max() > 0
     with pytest.raises(ValueError, match="landmark feature"):
@@ -170,6 +171,10 @@ def test_model_adds_the_term_to_the_driving_magnitudes(tmp_path, monkeypatch):
         got = torch.cat([session.animate(d[:2])[0], session.animate(d[2:])[0]])
         torch.testing.assert_close(got, rel["rgbd"].clamp(-1, 1), rtol=0, atol=1e-5)
         assert session.landmark_misses == 1
+        # vfa animate --expression network: the term held at zero, the frames of the model without it
+        off = Animator(m, device="cpu", batch_size=2, landmark_motion=False)
+        torch.testing.assert_close(off.animate(s[0], d, driving_ref=d[0])[0],
+                                   Animator(base, device="cpu").animate(s[0], d, driving_ref=d[0])[0], rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="landmark_term"):
         m.compose_latent(z_s, fc_d)
     with pytest.raises(ValueError, match="landmark_term"):

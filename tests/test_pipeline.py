@@ -348,3 +348,40 @@ def test_demo_runs_on_the_bundled_data_and_checkpoint(tmp_path):
     assert summary["frames"] == 6 and summary["frames_network"] == 6
     assert summary["checkpoint"].endswith("default-small-128")
     assert "animation.glb" in proc.stdout and "preview.mp4" not in proc.stdout
+
+
+def test_expression_option_with_a_landmark_motion_checkpoint(world, tmp_path):
+    """A checkpoint with a landmark motion term (not in the paper): ``--expression landmarks`` (the
+    default) runs MediaPipe on the driving crops and reports the frames without a face,
+    ``--expression network`` leaves the term out and reports nothing; a checkpoint without one reports
+    nothing either way; anything else is a clear error."""
+    import dataclasses
+
+    import torch
+
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import save_model
+    from vfa.errors import InputError
+    from vfa.pipeline import AnimateOptions, animate
+
+    torch.manual_seed(0)
+    base = RGBDAnimator("tiny-64")
+    m = RGBDAnimator(dataclasses.replace(base.config, motion_landmarks=8))
+    torch.nn.init.normal_(m.landmark_motion.net[-1].weight)
+    ckpt = save_model(m, tmp_path / "lm.vfa")
+    res = {}
+    for expr in ("landmarks", "network"):
+        res[expr] = animate(world["avatar"], world["clip"], tmp_path / expr,
+                            AnimateOptions(checkpoint=str(ckpt), expression=expr, preview=False, max_frames=4),
+                            progress=False)
+    on, off = res["landmarks"], res["network"]
+    assert off["landmark_motion"] is None and off["options"]["expression"] == "network"
+    assert 0 <= on["landmark_motion"]["frames_without_face"] <= on["frames_network"]
+    plain = animate(world["avatar"], world["clip"], tmp_path / "plain",
+                    AnimateOptions(checkpoint=str(world["ckpt"]), preview=False, max_frames=2), progress=False)
+    assert plain["landmark_motion"] is None
+    with pytest.raises(InputError, match="--expression must be"):
+        animate(world["avatar"], world["clip"], tmp_path / "bad", AnimateOptions(expression="both"))
+    proc = _vfa("animate", "--avatar", world["avatar"], "--driving", world["clip"], "--out", tmp_path / "cli",
+                "--expression", "both")
+    assert proc.returncode == 2 and "--expression" in proc.stderr and "Traceback" not in proc.stderr

@@ -24,7 +24,7 @@ from vfa.errors import InputError, atomic_path
 DEFAULT_CHECKPOINT = "default-small-128"
 ANIMATE_OUTPUTS = ("animation.glb", "animation.pc2", "animation.npz", "preview.mp4", "summary.json")
 _CHOICES = {"motion": ("vfa", "landmarks"), "eyes": ("landmarks", "network"), "head": ("depth", "depth-landmarks", "network"),
-            "flow": ("dense", "generator")}
+            "flow": ("dense", "generator"), "expression": ("landmarks", "network")}
 
 
 @dataclass
@@ -37,6 +37,8 @@ class AnimateOptions:
     head: str = "depth"  # --motion vfa: rigid head motion from the driving depth ('depth': landmarks + ICP;
     # 'depth-landmarks': the landmark fit alone) or the network's ('network')
     flow: str = "dense"  # --motion vfa: the distilled dense flow ('dense', the paper's) or the generator's own
+    expression: str = "landmarks"  # --motion vfa, a checkpoint with a landmark motion term: its term on
+    # ('landmarks', not in the paper) or off ('network': the paper's encoder alone); no effect on other checkpoints
     weights: str = "geodesic"  # or 'euclidean' (the paper's ablation)
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
     yaw_deg: float = 0.0
@@ -105,7 +107,8 @@ def load_animator(opts: AnimateOptions):
     if not Path(ckpt).exists():
         raise InputError("no such checkpoint", ckpt)
     try:  # a save_model file/directory, a trainer checkpoint step-*.pt, or LIA's vox.pt
-        return Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size, flow=opts.flow)
+        return Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size, flow=opts.flow,
+                                        landmark_motion=opts.expression == "landmarks")
     except InputError:
         raise
     except Exception as err:  # a broken or foreign file

@@ -38,12 +38,14 @@ class Animator:
     """
 
     def __init__(self, model: RGBDAnimator, device: torch.device | str | None = None, batch_size: int = 8,
-                 flow: str = "dense"):
+                 flow: str = "dense", landmark_motion: bool = True):
         if batch_size < 1:
             raise ValueError(f"batch_size should be >= 1, got {batch_size}")
         if flow not in FLOW_SOURCES:
             raise ValueError(f"flow should be one of {FLOW_SOURCES}, got {flow!r}")
         self.flow = flow
+        # a model with a landmark motion term (not in the paper): False runs it without (the paper's encoder alone)
+        self.landmark_motion = bool(landmark_motion)
         if device is not None:
             model = model.to(device)
         self.model = model.eval()
@@ -52,11 +54,12 @@ class Animator:
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, device: torch.device | str | None = None,
-                        batch_size: int = 8, flow: str = "dense") -> "Animator":
+                        batch_size: int = 8, flow: str = "dense", landmark_motion: bool = True) -> "Animator":
         """Load any checkpoint :func:`vfa.animation.persist.load_pretrained` reads: a
         :func:`~vfa.animation.persist.save_model` file or directory, a trainer checkpoint, a LIA
         checkpoint. Raises :class:`vfa.errors.InputError` for what it cannot read."""
-        return cls(load_pretrained(path, map_location="cpu"), device=device, batch_size=batch_size, flow=flow)
+        return cls(load_pretrained(path, map_location="cpu"), device=device, batch_size=batch_size, flow=flow,
+                   landmark_motion=landmark_motion)
 
     @property
     def device(self) -> torch.device:
@@ -165,7 +168,9 @@ class AnimationSession:
         self.ref = None
         # a landmark motion term (not in the paper): MediaPipe's landmarks of the reference frame,
         # found once; frames where no face is found get no term and are counted
-        self.landmarks = (not self.keypoint_model) and m.landmark_motion is not None
+        has_term = (not self.keypoint_model) and m.landmark_motion is not None
+        self.landmarks = has_term and animator.landmark_motion
+        self._no_term = has_term and not animator.landmark_motion  # the term held at zero
         self.landmarks_ref = None
         self.landmark_misses = 0
         if not self.keypoint_model:
@@ -194,6 +199,8 @@ class AnimationSession:
         return frame_landmarks(x)
 
     def _landmark_term(self, d: Tensor, lm_d) -> Tensor | None:
+        if self._no_term:
+            return d.new_zeros(d.shape[0], self.animator.config.motion_dim)
         if not self.landmarks:
             return None
         from .landmark_motion import landmark_features

@@ -255,7 +255,8 @@ class RGBDAnimator(nn.Module):
     # -- parameter groups -----------------------------------------------------------------------
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         """Named groups: ``encoder``, ``motion_dictionary``, ``generator_rgb`` (LIA's decoder),
-        ``generator_depth`` (to-depth layers and depth dictionaries), ``dense_flow``."""
+        ``generator_depth`` (to-depth layers and depth dictionaries), ``dense_flow``, and
+        ``landmark_motion`` for a model with a landmark motion term."""
         gen_depth = [p for n, p in self.generator.named_parameters() if n.startswith(("to_depths", "depth_dicts"))]
         ids = {id(p) for p in gen_depth}
         gen_rgb = [p for p in self.generator.parameters() if id(p) not in ids]

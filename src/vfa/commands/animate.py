@@ -24,6 +24,11 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="--motion vfa: landmarks (default) adds MediaPipe's eyelid motion, relative to "
                         "the eye corners, to the network's on the eyelid controllers (not in the paper: "
                         "the bundled network does not carry blinks); network: the flow alone")
+    p.add_argument("--expression", choices=["landmarks", "network"], default="landmarks",
+                   help="--motion vfa, a checkpoint with a landmark motion term (not in the paper): landmarks "
+                        "(default) adds its term, read from MediaPipe's landmarks of the driving crop, to the "
+                        "network's motion magnitudes; network: the paper's encoder alone. No effect on a "
+                        "checkpoint without one")
     p.add_argument("--head", choices=["depth", "depth-landmarks", "network"], default="depth",
                    help="--motion vfa: the head's rigid motion from the driving depth (default; robust fit "
                         "of depth-lifted MediaPipe landmarks on the skull refined by ICP on the upper face's "
@@ -78,7 +83,7 @@ def options_from(args):
 
     extra = {} if args.smooth_frames is None else {"smooth_frames": args.smooth_frames}
     return AnimateOptions(**extra, checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, head=args.head,
-                          flow=args.flow,
+                          flow=args.flow, expression=args.expression,
                           weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
                           front=args.front, up=args.up, units=args.units, max_frames=args.max_frames,
