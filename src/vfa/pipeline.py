@@ -34,11 +34,9 @@ class AnimateOptions:
     checkpoint: str | None = None
     motion: str = "vfa"  # 'vfa' (network flow + depth) or 'landmarks' (baseline)
     eyes: str = "landmarks"  # --motion vfa: eyelids also from MediaPipe ('landmarks') or the flow alone ('network')
-    head: str = "depth"  # --motion vfa: rigid head motion from the driving depth ('depth': landmarks + ICP;
-    # 'depth-landmarks': the landmark fit alone) or the network's ('network')
+    head: str = "depth"  # rigid head motion from the depth ('depth': landmarks + ICP; 'depth-landmarks') or 'network'
     flow: str = "dense"  # --motion vfa: the distilled dense flow ('dense', the paper's) or the generator's own
-    expression: str = "landmarks"  # --motion vfa, a checkpoint with a landmark motion term: its term on
-    # ('landmarks', not in the paper) or off ('network': the paper's encoder alone); no effect on other checkpoints
+    expression: str = "landmarks"  # a checkpoint's landmark motion term on (not in the paper) or off ('network')
     weights: str = "geodesic"  # or 'euclidean' (the paper's ablation)
     controllers: str | None = None  # landmarks file instead of MediaPipe on the render
     yaw_deg: float = 0.0
@@ -107,8 +105,7 @@ def load_animator(opts: AnimateOptions):
     if not Path(ckpt).exists():
         raise InputError("no such checkpoint", ckpt)
     try:  # a save_model file/directory, a trainer checkpoint step-*.pt, or LIA's vox.pt
-        return Animator.from_pretrained(ckpt, device=opts.device, batch_size=opts.batch_size, flow=opts.flow,
-                                        landmark_motion=opts.expression == "landmarks")
+        return Animator.from_pretrained(ckpt, opts.device, opts.batch_size, opts.flow, opts.expression == "landmarks")
     except InputError:
         raise
     except Exception as err:  # a broken or foreign file
