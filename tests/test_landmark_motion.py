@@ -187,7 +187,7 @@ def test_model_adds_the_term_to_the_driving_magnitudes(tmp_path, monkeypatch):
     assert "motion_landmarks" not in base.config.to_dict()
     save_model(base, tmp_path / "base.safetensors")
     grown = load_pretrained(tmp_path / "base.safetensors", cfg)
-    assert grown.config == cfg and float(grown.landmark_motion.net[-1].weight.abs().max()) == 0
+    assert grown.config == cfg and float(grown.landmark_motion.net[-1].weight.detach().abs().max()) == 0
     with pytest.raises(ValueError, match="motion_landmarks"):
         dataclasses.replace(base.config, motion_landmarks=-1)
 
