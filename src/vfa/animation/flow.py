@@ -102,7 +102,7 @@ def distillation_targets(model: nn.Module, source: Tensor, driving: Tensor, driv
         ``flow (B,H,W,2)``, ``mask (B,1,H,W)``, ``warped (B,C_img,H,W)`` (student's warped source).
     """
     with torch.no_grad():
-        extra = {} if landmarks is None else {"landmarks": landmarks}
+        extra = {} if landmarks is None else {"landmarks": landmarks}  # the baselines' forward has no such argument
         teacher = model(source, driving, driving_ref=driving_ref, source_ref=source_ref, **extra)
     source_b = teacher["source"]
     student = model.flow_generator if flow_generator is None else flow_generator

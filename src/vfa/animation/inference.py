@@ -23,6 +23,7 @@ from typing import Iterable, Iterator
 import torch
 from torch import Tensor
 
+from .landmark_motion import frame_landmarks, landmark_features
 from .model import RGBDAnimator, check_frames
 from .persist import load_pretrained
 
@@ -188,23 +189,15 @@ class AnimationSession:
             if not self.keypoint_model:
                 self.alpha_r = m.encode(ref)[2]
                 if self.landmarks:
-                    self.landmarks_ref = self._frame_landmarks(ref)
+                    self.landmarks_ref = frame_landmarks(ref)
         elif self.landmarks:  # absolute mode: the motion is relative to the source, as in training
-            self.landmarks_ref = self._frame_landmarks(self.src)
-
-    @staticmethod
-    def _frame_landmarks(x: Tensor):
-        from .landmark_motion import frame_landmarks
-
-        return frame_landmarks(x)
+            self.landmarks_ref = frame_landmarks(self.src)
 
     def _landmark_term(self, d: Tensor, lm_d) -> Tensor | None:
         if self._no_term:
             return d.new_zeros(d.shape[0], self.animator.config.motion_dim)
         if not self.landmarks:
             return None
-        from .landmark_motion import landmark_features
-
         feature, valid = landmark_features(self.landmarks_ref, lm_d)
         self.landmark_misses += int((~valid).sum())
         return self.animator.model.landmark_motion(feature, valid).to(d.dtype)
@@ -222,7 +215,7 @@ class AnimationSession:
             out = m.dense_flow(self.src, d, driving_ref=self.ref)
             return out["rgbd"].clamp(-1, 1), out["flow"]
         alpha_d = m.encode(d)[2]
-        lm_d = self._frame_landmarks(d) if self.landmarks else None
+        lm_d = frame_landmarks(d) if self.landmarks else None
         if self.driving_ref == "first" and self.alpha_r is None:
             self.alpha_r = alpha_d[:1]
             if self.landmarks:

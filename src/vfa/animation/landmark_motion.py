@@ -30,11 +30,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from vfa.retarget.rigid import STABLE_LANDMARKS
+
 __all__ = ["N_LANDMARKS", "FEATURE_DIM", "frame_landmarks", "similarity", "landmark_feature",
            "landmark_features", "LandmarkMotion"]
 
 N_LANDMARKS = 478  # MediaPipe FaceMesh with refined eyes and irises
 FEATURE_DIM = 3 * N_LANDMARKS
+_SKULL = np.asarray(STABLE_LANDMARKS)  # the landmarks the pose is fitted on
 
 
 def frame_landmarks(frames: Tensor, detector=None) -> np.ndarray:
@@ -78,17 +81,14 @@ def landmark_feature(ref: np.ndarray, cur: np.ndarray) -> np.ndarray | None:
     """The pose-free change of the landmarks from ``ref`` to ``cur`` (each ``(478,3)``): ``cur``
     mapped onto ``ref`` by the similarity of their skull landmarks, minus ``ref``, over the
     reference face's size; ``(1434,)`` float32, or None where either frame has no face (NaN)."""
-    from vfa.retarget.rigid import STABLE_LANDMARKS
-
     ref = np.asarray(ref, dtype=np.float64)
     cur = np.asarray(cur, dtype=np.float64)
     if ref.shape != (N_LANDMARKS, 3) or cur.shape != (N_LANDMARKS, 3):
         raise ValueError(f"landmarks should be ({N_LANDMARKS}, 3), got {ref.shape} and {cur.shape}")
     if not (np.isfinite(ref).all() and np.isfinite(cur).all()):
         return None
-    st = np.asarray(STABLE_LANDMARKS)
-    s, R, t = similarity(cur[st], ref[st])
-    spread = float(np.sqrt(((ref[st] - ref[st].mean(0)) ** 2).sum(1).mean()))
+    s, R, t = similarity(cur[_SKULL], ref[_SKULL])
+    spread = float(np.sqrt(((ref[_SKULL] - ref[_SKULL].mean(0)) ** 2).sum(1).mean()))
     if not spread > 0:
         return None
     return ((s * cur @ R.T + t - ref) / spread).reshape(-1).astype(np.float32)

@@ -27,6 +27,7 @@ from .config import ModelConfig
 from .encoder import Encoder
 from .flow import DenseFlowGenerator
 from .generator import Generator
+from .landmark_motion import LandmarkMotion, frame_landmarks, landmark_features
 from .layers import warp
 from .motion import MotionDictionary
 
@@ -71,8 +72,6 @@ class RGBDAnimator(nn.Module):
         self.flow_generator = DenseFlowGenerator(config)
         self.landmark_motion = None
         if config.motion_landmarks:  # not in the paper: a term of A read from MediaPipe's landmarks
-            from .landmark_motion import LandmarkMotion
-
             self.landmark_motion = LandmarkMotion(config.motion_dim, config.motion_landmarks)
 
     # -- pieces ---------------------------------------------------------------------------------
@@ -101,8 +100,6 @@ class RGBDAnimator(nn.Module):
                                  "(ModelConfig.motion_landmarks)")
             return None
         if landmarks is None:
-            from .landmark_motion import frame_landmarks, landmark_features
-
             landmarks = landmark_features(frame_landmarks(reference), frame_landmarks(driving))
         feature, valid = landmarks
         if feature.shape[0] != driving.shape[0]:
