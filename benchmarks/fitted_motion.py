@@ -73,8 +73,9 @@ def fit(model, feats, z_s, init_a, gt, weight, steps: int, free_latent: bool):
 
 def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test", phase: float = 0.5,
                     look: str = "plain", seed: int = 0, identity: str = "template"):
-    """Batches ``(source, driving, gt (B,H,W,2), mask (B,H,W), weight, names)`` of the held-out
-    people's still-head clips: neutral source, each expression's peak and 3 talking frames.
+    """Batches ``(source, driving, gt (B,H,W,2), mask (B,H,W), still (B,H,W), weight, names)`` of the
+    held-out people's still-head clips: neutral source, each expression's peak and 3 talking frames;
+    ``mask``: the pixels that move by more than 0.5 px, ``still``: the other valid ones.
     ``look="random"``: each clip rendered with a random look of a ``vfa synth --randomize`` world
     (framing, field of view, light, colour, sensor-like depth), drawn from ``seed``; ``"plain"``:
     as ``benchmarks/heldout_people.py`` renders it. ``identity="sampled"``: each person's head
@@ -118,11 +119,13 @@ def heldout_batches(photos_json, people: int, size: int, tmp, split: str = "test
         moved = ((gt - identity_grid(size, size)) * (size / 2)).norm(dim=-1)
         mask = valid & (moved > 0.5)
         weight = valid.float() * (1 + 2 * moved)
-        yield frames[:1].expand(len(picks), -1, -1, -1), frames[1:], gt, mask, weight, [n for n, _ in picks]
+        yield (frames[:1].expand(len(picks), -1, -1, -1), frames[1:], gt, mask, valid & (moved <= 0.5), weight,
+               [n for n, _ in picks])
 
 
 def world_batches(data, split: str, pairs: int, size: int, batch: int, seed: int):
-    """The same from a synthetic world's pairs; names: the dominant expression change."""
+    """The same from a synthetic world's pairs; names: the dominant expression change; ``still``: the
+    pixels the expression moves by at most 0.25 px (the head's pose may move them)."""
     from vfa.data.datasets import PairDataset
     from vfa.synthetic.expressions import EXPRESSIONS
 
@@ -139,7 +142,8 @@ def world_batches(data, split: str, pairs: int, size: int, batch: int, seed: int
         b = {k: v[keep] for k, v in b.items()}
         change = (b["motion"][:, 1, :len(EXPRESSIONS)] - b["motion"][:, 0, :len(EXPRESSIONS)]).abs()
         weight = b["flow_valid"].float() * (1 + 2 * b["flow_expression"])
-        yield (b["source"], b["driving"], b["flow"], mask[keep], weight,
+        still = b["flow_valid"] & (b["flow_expression"] <= 0.25)
+        yield (b["source"], b["driving"], b["flow"], mask[keep], still, weight,
                [EXPRESSIONS[int(j)] for j in change.argmax(1)])
 
 
@@ -188,42 +192,52 @@ def main(argv=None) -> int:
     for p in model.parameters():
         p.requires_grad_(False)
     size = model.config.size
-    rows = {k: [] for k in ("still", "encoder", "fitted A", "fitted z")}
+    rows = {k: [] for k in ("still", "encoder", "dense flow", "fitted A", "fitted z")}
+    still_rows = {k: [] for k in ("encoder", "dense flow")}
     groups = []
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="vfa-fitted-") as tmp:
         batches = (heldout_batches(a.photos_json, a.people, size, tmp, a.split, a.phase, a.look, a.seed,
                                    a.identity) if a.photos_json
                    else world_batches(a.data, a.split, a.pairs, size, a.batch, a.seed))
-        for source, driving, gt, mask, weight, names in batches:
+        for source, driving, gt, mask, still_mask, weight, names in batches:
             with torch.no_grad():
                 z_s, feats, _ = model.encode(source)
                 _, _, a_d = model.encode(driving)
-                reading = model.source_reading(source)
-                if reading is not None:  # a relative reader: its reading of the source taken out
+                # a relative reader's reading of the source and a landmark motion term (MediaPipe here)
+                reading, term = model.source_reading(source), model.landmark_term(source, driving)
+                latent = model.compose_latent(z_s, a_d, source_reading=reading, landmark_term=term)
+                if reading is not None:  # the fits start from the magnitudes the latent was drawn from
                     a_d = a_d - reading
-                term = model.landmark_term(source, driving)  # a landmark motion term (MediaPipe here)
-                if term is not None:
+                if term is not None and not model.config.motion_landmarks_latent:
                     a_d = a_d + term
-                enc_flow = model.generator(z_s + model.motion(a_d), feats)["flows"][-1]
+                gen = model.generator(latent, feats)
+                enc_flow = gen["flows"][-1]
+                # what vfa animate retargets: the distilled dense flow generator on the same latent
+                dense = model.flow_generator(source, gen["flow_logits"], latent)["flow"]
             ident = identity_grid(*gt.shape[1:3], dtype=gt.dtype).expand_as(gt)
-            flows = {"still": ident, "encoder": enc_flow}
+            flows = {"still": ident, "encoder": enc_flow, "dense flow": dense}
             if a.steps:
                 flows["fitted A"] = fit(model, feats, z_s, a_d, gt, weight, a.steps, False)
                 flows["fitted z"] = fit(model, feats, z_s, a_d, gt, weight, a.steps, True)
             for name, f in flows.items():
                 rows[name].append(epe_on(f, gt, mask))
+            for name in still_rows:
+                still_rows[name].append(epe_on(flows[name], gt, still_mask))
             groups += names
             print(f"{len(groups)} pairs ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     epe = {k: torch.cat(v).numpy() for k, v in rows.items() if v}
-    columns = [k for k in ("encoder", "fitted A", "fitted z") if k in epe]
+    still_epe = {k: torch.cat(v).numpy() for k, v in still_rows.items()}
+    columns = [k for k in ("encoder", "dense flow", "fitted A", "fitted z") if k in epe]
     groups = np.array(groups)
     who = "held-out" if a.split == "test" else "training"
     where = f"the {who} people of {a.photos_json}, still head" if a.photos_json else f"{a.data} ({a.split})"
     print(f"{a.model} on {where}: {len(groups)} pairs; EPE px (mean) / explained, 1 - EPE/EPE_still "
-          f"(median over pairs)" + (f", fits of {a.steps} Adam steps" if a.steps else ""))
-    print("| expression | pairs | still EPE | " + " | ".join(columns) + " |")
-    print("|---|---|---|" + "---|" * len(columns))
+          f"(median over pairs)" + (f", fits of {a.steps} Adam steps" if a.steps else "")
+          + "; last columns: EPE px (mean) on the pixels the expression leaves still")
+    print("| expression | pairs | still EPE | " + " | ".join(columns) + " | still pixels: "
+          + " | ".join(still_rows) + " |")
+    print("|---|---|---|" + "---|" * (len(columns) + len(still_rows)))
     for g in ["all"] + list(dict.fromkeys(groups)):
         sel = np.ones(len(groups), bool) if g == "all" else groups == g
         still = epe["still"][sel]
@@ -231,6 +245,7 @@ def main(argv=None) -> int:
         for k in columns:
             expl = 1 - epe[k][sel] / np.maximum(still, 1e-6)
             cells.append(f"{epe[k][sel].mean():.2f} / {100 * np.median(expl):.0f} %")
+        cells += [f"{still_epe[k][sel].mean():.3f}" for k in still_rows]
         print(f"| {g} | {int(sel.sum())} | {still.mean():.2f} | " + " | ".join(cells) + " |")
     return 0
 

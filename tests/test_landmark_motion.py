@@ -231,3 +231,59 @@ def test_trainer_trains_the_landmark_term_from_the_pairs_landmarks(tmp_path, tin
                           batch_size=2, lambda_vgg=0.0, image_every=0, pairs_per_clip=4, stage="flow",
                           init=str(res["checkpoint"]), num_workers=0)
     Trainer(flow, out_dir=tmp_path / "flow").run()
+
+def test_latent_landmark_term_is_added_to_the_latent(tmp_path, monkeypatch):
+    """With ``motion_landmarks_latent`` the term is ``latent_dim`` wide and added to the composed
+    latent outside the dictionary: ``z_S + D(A_D) + g`` (absolute) and ``z_S + D(A_D) - D(A_D0) +
+    D(A_S) + g`` (relative), by hand; the streaming session gives the forward's frames, the term
+    held at zero gives the model without it; a checkpoint without a term grows one at zero, one
+    with a magnitudes term is refused, and the flag alone is refused."""
+    from vfa.animation.config import ModelConfig
+    from vfa.animation.inference import Animator
+    from vfa.animation.model import RGBDAnimator
+    from vfa.animation.persist import load_pretrained, save_model
+    from vfa.errors import InputError
+    import vfa.retarget.controllers as controllers
+
+    torch.manual_seed(1)
+    base = RGBDAnimator("tiny-64").eval()
+    cfg = dataclasses.replace(base.config, motion_landmarks=8, motion_landmarks_latent=True)
+    m = RGBDAnimator(cfg).eval()
+    m.load_state_dict(base.state_dict(), strict=False)
+    assert m.landmark_dim == cfg.latent_dim and m.landmark_motion.net[-1].out_features == cfg.latent_dim
+    torch.nn.init.normal_(m.landmark_motion.net[-1].weight, std=0.5)
+    rng = np.random.default_rng(3)
+    face = _face(rng)
+    s, d = torch.rand(1, 4, 64, 64) * 2 - 1, torch.rand(3, 4, 64, 64) * 2 - 1
+    marks = {}
+    for x in torch.cat([s, d]):
+        img = ((x[:3].permute(1, 2, 0) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8).numpy()
+        marks[img.tobytes()] = face + rng.normal(0, 2, face.shape)
+    monkeypatch.setattr(controllers, "detect_landmarks", lambda img: marks[np.ascontiguousarray(img).tobytes()])
+    lm_s, lm_d = frame_landmarks(s), frame_landmarks(d)
+    with torch.no_grad():
+        z_s, z_d = m.encoder(s)[0], m.encoder(d)[0]
+        fc_s, fc_d = m.encoder.fc(z_s), m.encoder.fc(z_d)
+        g_abs = m.landmark_motion(*landmark_features(lm_s, lm_d))
+        assert g_abs.shape == (3, cfg.latent_dim) and float(g_abs.abs().min(1).values.max()) > 0
+        out = m(s, d)
+        torch.testing.assert_close(out["latent"], z_s + m.motion(fc_d) + g_abs)
+        g_rel = m.landmark_motion(*landmark_features(lm_d[:1], lm_d))
+        rel = m(s, d, driving_ref=d[:1])
+        torch.testing.assert_close(rel["latent"], z_s + m.motion(fc_d) - m.motion(fc_d[:1]) + m.motion(fc_s) + g_rel)
+        session = Animator(m, device="cpu", batch_size=2).session(s, "first")
+        got = torch.cat([session.animate(d[:2])[0], session.animate(d[2:])[0]])
+        torch.testing.assert_close(got, rel["rgbd"].clamp(-1, 1), rtol=0, atol=1e-5)
+        off = Animator(m, device="cpu", batch_size=2, landmark_motion=False)
+        torch.testing.assert_close(off.animate(s[0], d, driving_ref=d[0])[0],
+                                   Animator(base, device="cpu").animate(s[0], d, driving_ref=d[0])[0], rtol=0, atol=1e-6)
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    assert "motion_landmarks_latent" not in dataclasses.replace(cfg, motion_landmarks_latent=False).to_dict()
+    save_model(base, tmp_path / "base.safetensors")
+    grown = load_pretrained(tmp_path / "base.safetensors", cfg)
+    assert grown.config == cfg and float(grown.landmark_motion.net[-1].weight.detach().abs().max()) == 0
+    save_model(RGBDAnimator(dataclasses.replace(cfg, motion_landmarks_latent=False)), tmp_path / "a.safetensors")
+    with pytest.raises(InputError, match="differs from the configured"):
+        load_pretrained(tmp_path / "a.safetensors", cfg)
+    with pytest.raises(ValueError, match="motion_landmarks_latent needs"):
+        dataclasses.replace(base.config, motion_landmarks_latent=True)
