@@ -209,7 +209,7 @@ def main(argv=None) -> int:
                 latent = model.compose_latent(z_s, a_d, source_reading=reading, landmark_term=term)
                 if reading is not None:  # the fits start from the magnitudes the latent was drawn from
                     a_d = a_d - reading
-                if term is not None and not model.config.motion_landmarks_latent:
+                if term is not None:
                     a_d = a_d + term
                 gen = model.generator(latent, feats)
                 enc_flow = gen["flows"][-1]

@@ -69,10 +69,6 @@ class ModelConfig:
             of MediaPipe's 478 landmarks between the reference frame and the driving frame to a term
             added to the driving frame's ``A`` (its last layer starts at zero). The model's
             callers then pass that change (:func:`~vfa.animation.landmark_motion.landmark_features`).
-        motion_landmarks_latent: **not in the paper** (False: the landmark term is a term of
-            ``A``, ``motion_dim`` wide, drawn through the motion dictionary). True: the term is
-            ``latent_dim`` wide and added to the composed latent ``z_{S->D}`` itself, outside the
-            dictionary's ``motion_dim`` directions.
     """
 
     size: int = 256
@@ -88,7 +84,6 @@ class ModelConfig:
     motion_reader: tuple[int, ...] = ()
     motion_reader_relative: bool = False
     motion_landmarks: int = 0
-    motion_landmarks_latent: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -133,8 +128,6 @@ class ModelConfig:
             raise ValueError("motion_reader_relative needs a motion_reader (its widths)")
         if int(self.motion_landmarks) != self.motion_landmarks or self.motion_landmarks < 0:
             raise ValueError(f"motion_landmarks should be a width >= 0 (0: off), got {self.motion_landmarks}")
-        if self.motion_landmarks_latent and not self.motion_landmarks:
-            raise ValueError("motion_landmarks_latent needs a landmark motion term (motion_landmarks, its width)")
 
     # -- derived sizes -------------------------------------------------------------------------
     @property
@@ -170,8 +163,6 @@ class ModelConfig:
             del d["motion_reader_relative"]
         if not self.motion_landmarks:
             del d["motion_landmarks"]
-        if not self.motion_landmarks_latent:
-            del d["motion_landmarks_latent"]
         return d
 
     @classmethod

@@ -195,7 +195,7 @@ class AnimationSession:
 
     def _landmark_term(self, d: Tensor, lm_d) -> Tensor | None:
         if self._no_term:
-            return d.new_zeros(d.shape[0], self.animator.model.landmark_dim)
+            return d.new_zeros(d.shape[0], self.animator.config.motion_dim)
         if not self.landmarks:
             return None
         feature, valid = landmark_features(self.landmarks_ref, lm_d)

@@ -72,13 +72,7 @@ class RGBDAnimator(nn.Module):
         self.flow_generator = DenseFlowGenerator(config)
         self.landmark_motion = None
         if config.motion_landmarks:  # not in the paper: a term of A read from MediaPipe's landmarks
-            self.landmark_motion = LandmarkMotion(self.landmark_dim, config.motion_landmarks)
-
-    @property
-    def landmark_dim(self) -> int:
-        """Width of the landmark motion term: ``latent_dim`` (``motion_landmarks_latent``, added to
-        the latent) or ``motion_dim`` (added to ``A_D``)."""
-        return self.config.latent_dim if self.config.motion_landmarks_latent else self.config.motion_dim
+            self.landmark_motion = LandmarkMotion(config.motion_dim, config.motion_landmarks)
 
     # -- pieces ---------------------------------------------------------------------------------
     def encode(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
@@ -95,7 +89,7 @@ class RGBDAnimator(nn.Module):
         return self.encoder.reader(x)
 
     def landmark_term(self, reference: Tensor, driving: Tensor, landmarks=None) -> Tensor | None:
-        """The :class:`~vfa.animation.landmark_motion.LandmarkMotion` term ``(B,landmark_dim)`` of the
+        """The :class:`~vfa.animation.landmark_motion.LandmarkMotion` term ``(B,motion_dim)`` of the
         driving frames against the reference frame(s) ``reference (B|1,C_img,H,W)``, or None (no
         such module). ``landmarks``: their ``(feature (B,1434), valid (B,))`` when the caller has
         them (:func:`~vfa.animation.landmark_motion.landmark_features`); otherwise MediaPipe runs
@@ -124,9 +118,8 @@ class RGBDAnimator(nn.Module):
             alpha_source: ``A_S`` (required with ``alpha_ref``).
             source_reading: ``r(S)`` ``(B|1,motion_dim)`` of :meth:`source_reading` (required with a
                 relative reader, else None): taken out of ``A_D`` (absolute mode) or ``A_S``.
-            landmark_term: the :meth:`landmark_term` ``(B,landmark_dim)`` of the driving frames
-                (required with ``ModelConfig.motion_landmarks``, else None): added to ``A_D``, or
-                with ``motion_landmarks_latent`` to the latent this returns.
+            landmark_term: the :meth:`landmark_term` ``(B,motion_dim)`` of the driving frames
+                (required with ``ModelConfig.motion_landmarks``, else None): added to ``A_D``.
 
         Returns:
             ``(B,latent_dim)``: ``z_S + D(A_D)`` or ``z_S + D(A_D) - D(A_D0) + D(A_S)`` (with a
@@ -138,21 +131,17 @@ class RGBDAnimator(nn.Module):
         if (landmark_term is None) == (self.landmark_motion is not None):
             raise ValueError("landmark_term is needed exactly when the model has a landmark motion term"
                              " (model.landmark_term(reference, driving))")
-        offset = 0
         if landmark_term is not None:
-            if self.config.motion_landmarks_latent:
-                offset = landmark_term
-            else:
-                alpha_driving = alpha_driving + landmark_term
+            alpha_driving = alpha_driving + landmark_term
         if alpha_ref is None:
             if source_reading is not None:
                 alpha_driving = alpha_driving - source_reading
-            return z_source + self.motion(alpha_driving) + offset
+            return z_source + self.motion(alpha_driving)
         if alpha_source is None:
             raise ValueError("relative mode needs alpha_source (the source's own motion magnitudes)")
         if source_reading is not None:
             alpha_source = alpha_source - source_reading
-        return z_source + self.motion(alpha_driving) - self.motion(alpha_ref) + self.motion(alpha_source) + offset
+        return z_source + self.motion(alpha_driving) - self.motion(alpha_ref) + self.motion(alpha_source)
 
     def decode(self, source: Tensor, feats: list[Tensor], latent: Tensor) -> dict[str, Any]:
         """Run the generator for ``latent (B,latent_dim)`` on the source features (batch 1 broadcasts).

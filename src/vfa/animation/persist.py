@@ -236,21 +236,19 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
 
 
 def _config_checked(model: nn.Module, want, path) -> nn.Module:
-    """``model`` if its config is ``want`` (or ``want`` is None). Differences that keep every
-    trained weight's meaning are taken over: a motion reader or a landmark motion term the
-    checkpoint lacks (added, its output layer at zero: the model animates as it did) and
-    ``motion_reader_relative`` (how the reader's term is composed); any other raises ``InputError``."""
+    """``model`` if its config is ``want`` (or ``want`` is None). Two differences that keep every
+    trained weight's meaning are taken over: a motion reader the checkpoint lacks (added, its
+    output layer at zero: the model animates as it did) and ``motion_reader_relative`` (how the
+    reader's term is composed); any other raises ``InputError``."""
     if want is None or model.config == want:
         return model
     have = model.config
     if isinstance(have, ModelConfig) and isinstance(want, ModelConfig):
         same = dataclasses.replace(have, motion_reader=want.motion_reader,
                                    motion_reader_relative=want.motion_reader_relative,
-                                   motion_landmarks=want.motion_landmarks,
-                                   motion_landmarks_latent=want.motion_landmarks_latent) == want
-        same_term = (not have.motion_landmarks or (have.motion_landmarks == want.motion_landmarks
-                                                   and have.motion_landmarks_latent == want.motion_landmarks_latent))
-        if same and same_term and have.motion_reader in ((), want.motion_reader):
+                                   motion_landmarks=want.motion_landmarks) == want
+        if (same and have.motion_reader in ((), want.motion_reader)
+                and have.motion_landmarks in (0, want.motion_landmarks)):
             new = build_model(want)
             missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
             if not unexpected and all(k.startswith(("encoder.reader.", "landmark_motion.")) for k in missing):
