@@ -11,7 +11,8 @@
 # Needs the worlds of the README (runs/photos128 for the held-out people and the reconstruction
 # table; `vfa synth` recipes in checkpoints/photos-r1/README.md) and, for the real-video strips,
 # ../shared/data/faces/videos (jobs whose data is missing are skipped and say so).
-# Knobs: LANES="0 1" (cores), VIDEOS (folder of the real RGB videos), JOBS (subset, e.g. "heldout demo").
+# Knobs: LANES="0 1" (cores), VIDEOS (folder of the real RGB videos), JOBS (subset, e.g. "heldout demo"),
+# PHOTOS (the held-out split: a photo world's photos.json, e.g. checkpoints/photos-r1/photos.json).
 #
 # The picture and strip jobs write docs-ready files into OUT (not into docs/): copy what you keep.
 set -uo pipefail
@@ -23,7 +24,7 @@ cd "$(dirname "$0")/.."
 mkdir -p "$OUT" || exit 2
 read -r -a LANE <<< "${LANES:-0 1}"
 VIDEOS=${VIDEOS:-../shared/data/faces/videos}
-PHOTOS=runs/photos128/photos.json
+PHOTOS=${PHOTOS:-runs/photos128/photos.json}
 JOBS=${JOBS:-"heldout heldout_headnet retarget_a retarget_b surface surface_paper evaluate latent demo demo_stylised real"}
 export OMP_NUM_THREADS=1
 

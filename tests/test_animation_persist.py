@@ -336,6 +336,26 @@ def test_lia_import_copies_rgb_parts(tmp_path):
     assert len(report["loaded"]) == n_loadable
 
 
+def test_checkpoint_model_config_of_each_format(tmp_path):
+    """checkpoint_model_config: the saved config of a save_model file and folder and of a trainer
+    checkpoint, None for LIA (it has none), and load_pretrained's errors for a missing or foreign file."""
+    from vfa.animation.persist import checkpoint_model_config
+
+    model = RGBDAnimator("tiny-64")
+    save_model(model, tmp_path / "m.safetensors")
+    save_model(model, tmp_path / "folder")
+    torch.save({"model": model.state_dict(), "model_config": model.config.to_dict()}, tmp_path / "step.pt")
+    for p in ("m.safetensors", "folder", "step.pt"):
+        assert checkpoint_model_config(tmp_path / p) == model.config
+    _write_lia_checkpoint(tmp_path / "vox.pt")
+    assert checkpoint_model_config(tmp_path / "vox.pt") is None
+    with pytest.raises(InputError, match="not found"):
+        checkpoint_model_config(tmp_path / "none.safetensors")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match="neither a vfa trainer checkpoint nor a LIA"):
+        checkpoint_model_config(tmp_path / "other.pt")
+
+
 @pytest.mark.parametrize("relative", [False, True])
 def test_lia_import_reproduces_lia_forward(tmp_path, relative):
     gen = _write_lia_checkpoint(tmp_path / "vox.pt", seed=3)

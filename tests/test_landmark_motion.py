@@ -195,7 +195,8 @@ def test_model_adds_the_term_to_the_driving_magnitudes(tmp_path, monkeypatch):
 def test_trainer_trains_the_landmark_term_from_the_pairs_landmarks(tmp_path, tiny_world, monkeypatch):
     """``overrides={"motion_landmarks": H}`` with ``train_only=["landmark_motion."]``: the dataset adds
     each pair's landmarks (found once per frame), the generator stage's steps move only the
-    landmark term's weights, and the distillation stage runs on the same pairs."""
+    landmark term's weights, and the distillation stage runs on the same pairs; ``--init`` from
+    that checkpoint without the override keeps the term."""
     import vfa.retarget.controllers as controllers
     from vfa.data.datasets import PairDataset
     from vfa.training.config import TrainConfig
@@ -231,3 +232,10 @@ def test_trainer_trains_the_landmark_term_from_the_pairs_landmarks(tmp_path, tin
                           batch_size=2, lambda_vgg=0.0, image_every=0, pairs_per_clip=4, stage="flow",
                           init=str(res["checkpoint"]), num_workers=0)
     Trainer(flow, out_dir=tmp_path / "flow").run()
+    # --init from a checkpoint with the term, no overrides: the term is kept (and the pairs' landmarks found)
+    plain = TrainConfig.of(model="tiny-64", data=str(tiny_world), steps=1, batch_size=2, lambda_vgg=0.0,
+                           image_every=0, pairs_per_clip=4, init=str(res["checkpoint"]), num_workers=0)
+    kept = Trainer(plain, out_dir=tmp_path / "kept")
+    kept.setup(dry_run=True)
+    assert kept.model_config.motion_landmarks == 8 and kept.dataset.landmarks
+    torch.testing.assert_close(kept.model.landmark_motion.net[-1].weight, tr.model.landmark_motion.net[-1].weight)

@@ -184,6 +184,28 @@ def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu"
     return model.eval()
 
 
+def checkpoint_model_config(path: str | os.PathLike):
+    """The model config a checkpoint :func:`load_pretrained` reads was saved with (None for a LIA
+    checkpoint, which has none); the same ``InputError`` as :func:`load_pretrained` otherwise."""
+    from ..safeload import is_safetensors, load_torch_file, looks_like_torch_file
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError("model checkpoint not found", path)
+    if path.is_file() and not is_safetensors(path) and looks_like_torch_file(path):
+        obj = load_torch_file(path)
+        if isinstance(obj, dict) and "gen" in obj:
+            return None
+        if not (isinstance(obj, dict) and "model_config" in obj):
+            raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
+                             "checkpoint (no 'model'/'model_config' or 'gen')", path)
+        try:
+            return config_from_dict(obj.get("model_arch", VFA_ARCH), obj["model_config"])
+        except (ValueError, TypeError) as err:
+            raise InputError(f"invalid model config: {err}", path) from None
+    return read_checkpoint(path)[0]
+
+
 def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = None,
                     map_location: torch.device | str = "cpu", log=None) -> nn.Module:
     """An :class:`RGBDAnimator` (or a baseline, by the checkpoint's arch) from any checkpoint VFA

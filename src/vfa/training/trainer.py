@@ -24,6 +24,7 @@ continues exactly where the interrupted one stopped.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import random
@@ -136,6 +137,23 @@ def set_rng_state(s: dict) -> None:
     torch.set_rng_state(s["torch"])
     if "cuda" in s and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(s["cuda"])
+
+
+
+def _with_init_terms(config, init):
+    """``config`` with the landmark motion term of the ``--init`` checkpoint when the configured
+    model has none: training from a checkpoint with such a term (the bundled one) keeps it
+    without ``--set overrides``."""
+    from vfa.animation.config import ModelConfig
+    from vfa.animation.persist import checkpoint_model_config
+
+    if not init or not isinstance(config, ModelConfig) or config.motion_landmarks:
+        return config
+    have = checkpoint_model_config(init)
+    if isinstance(have, ModelConfig) and have.motion_landmarks:
+        _log(f"--init {init}: keeps its landmark motion term (motion_landmarks={have.motion_landmarks})")
+        return dataclasses.replace(config, motion_landmarks=have.motion_landmarks)
+    return config
 
 
 class _SkipSampler(torch.utils.data.Sampler):
@@ -300,7 +318,7 @@ class Trainer:
     def setup(self, dry_run: bool = False) -> dict:
         """Build everything; returns a summary dict. With ``dry_run`` nothing is written."""
         cfg = self.cfg
-        self.model_config = cfg.model_config()
+        self.model_config = _with_init_terms(cfg.model_config(), cfg.model.init)
         self.stage = make_stage(cfg)
         self._setup_device()
         self._setup_dist()
