@@ -184,26 +184,34 @@ def load_model(path: str | os.PathLike, map_location: torch.device | str = "cpu"
     return model.eval()
 
 
+def _torch_checkpoint(path: Path) -> tuple[Any, Any] | None:
+    """``(obj, config)`` of a torch checkpoint file at ``path``: a LIA checkpoint (``config`` None)
+    or a trainer checkpoint (its model config); None for a :func:`save_model` file or directory.
+    Raises ``InputError`` for a missing path or a foreign torch file."""
+    from ..safeload import is_safetensors, load_torch_file, looks_like_torch_file
+
+    if not path.exists():
+        raise InputError("model checkpoint not found", path)
+    if not (path.is_file() and not is_safetensors(path) and looks_like_torch_file(path)):
+        return None
+    obj = load_torch_file(path)  # weights only: a pickle naming anything else is refused unread
+    if isinstance(obj, dict) and "gen" in obj:  # LIA (vox.pt): the paper's warm start
+        return obj, None
+    if not (isinstance(obj, dict) and "model" in obj and "model_config" in obj):
+        raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
+                         "checkpoint (no 'model'/'model_config' or 'gen')", path)
+    try:  # the arch: key 'model_arch' (absent in checkpoints from before the baselines: VFA)
+        return obj, config_from_dict(obj.get("model_arch", VFA_ARCH), obj["model_config"])
+    except (ValueError, TypeError) as err:
+        raise InputError(f"invalid model config: {err}", path) from None
+
+
 def checkpoint_model_config(path: str | os.PathLike):
     """The model config a checkpoint :func:`load_pretrained` reads was saved with (None for a LIA
     checkpoint, which has none); the same ``InputError`` as :func:`load_pretrained` otherwise."""
-    from ..safeload import is_safetensors, load_torch_file, looks_like_torch_file
-
     path = Path(path)
-    if not path.exists():
-        raise InputError("model checkpoint not found", path)
-    if path.is_file() and not is_safetensors(path) and looks_like_torch_file(path):
-        obj = load_torch_file(path)
-        if isinstance(obj, dict) and "gen" in obj:
-            return None
-        if not (isinstance(obj, dict) and "model_config" in obj):
-            raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
-                             "checkpoint (no 'model'/'model_config' or 'gen')", path)
-        try:
-            return config_from_dict(obj.get("model_arch", VFA_ARCH), obj["model_config"])
-        except (ValueError, TypeError) as err:
-            raise InputError(f"invalid model config: {err}", path) from None
-    return read_checkpoint(path)[0]
+    torch_file = _torch_checkpoint(path)
+    return torch_file[1] if torch_file is not None else read_checkpoint(path)[0]
 
 
 def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = None,
@@ -225,14 +233,11 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
     Raises:
         InputError: a missing path, a foreign or broken file, weights that do not fit.
     """
-    from ..safeload import is_safetensors, load_torch_file, looks_like_torch_file
-
     path = Path(path)
-    if not path.exists():
-        raise InputError("model checkpoint not found", path)
-    if path.is_file() and not is_safetensors(path) and looks_like_torch_file(path):
-        obj = load_torch_file(path)  # weights only: a pickle naming anything else is refused unread
-        if isinstance(obj, dict) and "gen" in obj:  # LIA (vox.pt): the paper's warm start
+    torch_file = _torch_checkpoint(path)
+    if torch_file is not None:
+        obj, config = torch_file
+        if config is None:  # LIA (vox.pt): the paper's warm start
             if model_config is not None and not isinstance(model_config, ModelConfig):
                 raise InputError("a LIA checkpoint imports into VFA's network only, not into "
                                  f"{arch_of_config(model_config)}", path)
@@ -241,13 +246,6 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
                 log(f"LIA weights from {path}: {len(report['loaded'])} tensors loaded, "
                     f"{len(report['initialised'])} initialised (depth layers, dense flow)")
             return model.to(torch.device(map_location))
-        if not (isinstance(obj, dict) and "model" in obj and "model_config" in obj):
-            raise InputError("a torch file that is neither a vfa trainer checkpoint nor a LIA "
-                             "checkpoint (no 'model'/'model_config' or 'gen')", path)
-        try:  # the arch: key 'model_arch' (absent in checkpoints from before the baselines: VFA)
-            config = config_from_dict(obj.get("model_arch", VFA_ARCH), obj["model_config"])
-        except (ValueError, TypeError) as err:
-            raise InputError(f"invalid model config: {err}", path) from None
         model = _config_checked(build_model(config), model_config, path)
         problem = state_mismatch(model, obj["model"])
         if problem:
@@ -258,10 +256,10 @@ def load_pretrained(path: str | os.PathLike, model_config: ModelConfig | None = 
 
 
 def _config_checked(model: nn.Module, want, path) -> nn.Module:
-    """``model`` if its config is ``want`` (or ``want`` is None). Two differences that keep every
-    trained weight's meaning are taken over: a motion reader the checkpoint lacks (added, its
-    output layer at zero: the model animates as it did) and ``motion_reader_relative`` (how the
-    reader's term is composed); any other raises ``InputError``."""
+    """``model`` if its config is ``want`` (or ``want`` is None). Differences that keep every
+    trained weight's meaning are taken over: a motion reader or a landmark motion term the
+    checkpoint lacks (added, its output layer at zero: the model animates as it did) and
+    ``motion_reader_relative`` (how the reader's term is composed); any other raises ``InputError``."""
     if want is None or model.config == want:
         return model
     have = model.config

@@ -139,7 +139,6 @@ def set_rng_state(s: dict) -> None:
         torch.cuda.set_rng_state_all(s["cuda"])
 
 
-
 def _with_init_terms(config, init):
     """``config`` with the landmark motion term of the ``--init`` checkpoint when the configured
     model has none: training from a checkpoint with such a term (the bundled one) keeps it
