@@ -322,3 +322,64 @@ def test_reader_rigid_subspace_refuses_a_model_without_reader(tmp_path):
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [
         "reader_rigid_subspace: src/vfa/assets/checkpoints/default-small-128: the model has no motion reader"]
+
+
+def _pose(p, s=1.3, deg=10.0, t=(5.0, -3.0, 2.0)):
+    """A similarity in the image plane (MediaPipe's z scaled with it)."""
+    a = np.radians(deg)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return s * p @ R.T + np.asarray(t)
+
+
+def test_real_video_motion_scores_against_a_hand_made_lip_motion():
+    """benchmarks/real_video_motion.py: the performer's lower lip drops by ``delta`` along the
+    outer lips' span, the network's frame by half of it; both frames with another head pose. The
+    jaw gain is 0.5, the other measures 0, and explained 1 - (1/2)^2 = 0.75; a frame without a
+    face is left out, one missing two skull landmarks is not."""
+    rv = _benchmark("real_video_motion")
+    ref = np.load(ROOT / "src/vfa/assets/face_landmarks.npz")["grace_hopper"].astype(np.float64)
+    gap = ref[17, :2] - ref[0, :2]
+    step = np.r_[gap / np.linalg.norm(gap), 0.0]
+    from vfa.retarget.rigid import STABLE_LANDMARKS
+
+    sk = list(STABLE_LANDMARKS)
+    spread = np.sqrt(((ref[sk, :2] - ref[sk, :2].mean(0)) ** 2).sum(1).mean())
+    drv, net = [], []
+    for k in (1, 2, 3):
+        delta = 0.05 * k * spread
+        d, n = ref.copy(), ref.copy()
+        d[17] += delta * step
+        n[17] += 0.5 * delta * step
+        drv.append(_pose(d))
+        net.append(_pose(n, s=0.8, deg=-5.0, t=(1.0, 2.0, 0.0)))
+    net[1][sk[:2]] = np.nan  # two skull landmarks the flow did not carry: fitted on the others
+    net.append(np.full_like(ref, np.nan))
+    drv.append(ref)
+    ex, dm, nm = rv.score(ref, np.stack(drv), np.stack(net), min_motion=0.0)
+    assert len(dm) == 3
+    np.testing.assert_allclose(dm[:, 0], [0.05, 0.10, 0.15], atol=1e-9)
+    np.testing.assert_allclose(rv.gains(dm, nm), [0.5, np.nan, np.nan, np.nan], atol=1e-9)
+    assert abs(ex - 0.75) < 1e-9
+
+
+def test_real_video_motion_carries_landmarks_through_a_translating_flow():
+    """A backward flow that samples every animated pixel 3 px to its left carries each source
+    landmark 3 px to the right (pixel centres at integers, grid_sample coordinates)."""
+    rv = _benchmark("real_video_motion")
+    import torch
+
+    from vfa.animation.layers import identity_grid
+
+    S = 64
+    grid = identity_grid(S, S, torch.device("cpu"), torch.float64)[0].numpy()  # (H,W,2)
+    flow = grid.copy()
+    flow[..., 0] -= 3 * 2 / S
+    q = np.array([[20.0, 30.0, 0.0], [40.5, 12.25, 0.0]])
+    np.testing.assert_allclose(rv.carried(q, flow), q[:, :2] + [3.0, 0.0], atol=1e-6)
+
+
+def test_real_video_motion_refuses_a_folder_without_clips(tmp_path):
+    r = _run("benchmarks/real_video_motion.py", "src/vfa/assets/checkpoints/default-small-128", "--data", tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("real_video_motion: ") and str(tmp_path) in lines[0], lines

@@ -1,0 +1,226 @@
+"""How much of a real performer's expression does the network's frame show? Real videos have no 3D
+ground truth, so MediaPipe's face mesh is the judge.
+
+    python benchmarks/real_video_motion.py --data runs/real128t CKPT [CKPT ...] [--every 4]
+        [--labels A B ...] [--threads 2]
+
+Each clip of ``--data`` (prepared captures, ``vfa prepare``: a real video with its pseudo-depth,
+as ``vfa train`` reads them, without augmentation) is reconstructed from its first frame: source =
+frame 0, driving = every ``--every``-th frame, the same person (the paper's same-identity task;
+relative mode with the first frame as the reference gives the same latent). MediaPipe's landmarks
+are found on the source and on each driving frame at the network's size
+(:func:`vfa.animation.landmark_motion.frame_landmarks`). The network's answer is read two ways:
+
+* ``flow``: the source's landmarks carried by the distilled dense flow, as the retargeter carries
+  the avatar's controllers (:func:`carried`): what moves the avatar;
+* ``gen``: MediaPipe's landmarks on the generator's frame (what the second column of
+  ``preview.mp4`` shows). A warp cannot draw an open mouth's cavity from a closed one, and at 128 px
+  the frame is blurred, so MediaPipe often reads its lips as closed where the flow opened them.
+
+Every set of landmarks is mapped onto the source's by the 2D similarity of the skull landmarks (the
+head's pose taken out, :func:`posefree`; units: the source face's size), and scored:
+
+* ``explained``: ``1 - sum |g - d|^2 / sum |d|^2`` over the image-plane change ``d`` of the
+  driving frame's mouth, eyelid and brow landmarks and ``g`` of the network's (1: they move as the
+  performer's did; 0: no better than not moving), pooled over the frames of a clip where the
+  performer's expression moved (RMS change above ``--min-motion``);
+* ``gain`` per measure, the least-squares slope through 0 of the network's change against the
+  performer's over all frames of all clips: ``jaw`` (the outer lips' span: the flow cannot part
+  the inner lips of a closed source mouth, which sit on one line), ``width`` (mouth corners: a
+  smile widens, a pucker narrows), ``lids`` (eyelid gap), ``brows`` (brow height above the eyes).
+  1: the same change, 0: none.
+
+No motion scores 0 on both; the driving frame itself 1. MediaPipe on a blurred 128 px frame is not
+perfect, so compare checkpoints with each other on the same clips rather than with 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+#: MediaPipe face mesh ids (refined, 478): lips, eyelids and brows, the landmarks an expression moves.
+LIPS = (61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291, 185, 40, 39, 37, 0, 267, 269, 270, 409,
+        78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308, 191, 80, 81, 82, 13, 312, 311, 310, 415)
+LIDS = ((159, 145), (386, 374))  # upper, lower lid midpoints: right, left eye
+EYE_CORNERS = ((33, 133), (362, 263))
+BROWS = ((70, 63, 105, 66, 107), (300, 293, 334, 296, 336))
+UPPER_LIDS = (246, 161, 160, 159, 158, 157, 173, 466, 388, 387, 386, 385, 384, 398)
+LOWER_LIDS = (7, 163, 144, 145, 153, 154, 155, 249, 390, 373, 374, 380, 381, 382)
+EXPRESSIVE = np.unique(np.r_[LIPS, UPPER_LIDS, LOWER_LIDS, np.ravel(BROWS)])
+MEASURES = ("jaw", "width", "lids", "brows")
+
+
+def similarity2d(P: np.ndarray, Q: np.ndarray):
+    """``(s, R (2,2), t (2,))`` minimising ``sum |s R p_i + t - q_i|^2`` over ``P, Q (N,2)``
+    (Umeyama, a proper rotation)."""
+    mp, mq = P.mean(0), Q.mean(0)
+    Pc, Qc = P - mp, Q - mq
+    U, S, Vt = np.linalg.svd(Qc.T @ Pc)
+    d = np.array([1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = (U * d) @ Vt
+    s = float((S * d).sum() / (Pc ** 2).sum())
+    return s, R, mq - s * R @ mp
+
+
+def posefree(ref: np.ndarray, cur: np.ndarray) -> np.ndarray | None:
+    """Image positions ``(478,2)`` of ``cur (478,>=2)`` mapped onto ``ref`` by the 2D similarity of
+    their skull landmarks (:data:`vfa.retarget.rigid.STABLE_LANDMARKS`), in units of the reference
+    face's size (RMS spread of those landmarks). The fit uses the skull landmarks ``cur`` has
+    (NaN: not found); None where ``ref`` has no face or ``cur`` lacks more than a fifth of them.
+    Other NaN landmarks stay NaN."""
+    from vfa.retarget.rigid import STABLE_LANDMARKS
+
+    ref = np.asarray(ref, dtype=np.float64)[:, :2]
+    cur = np.asarray(cur, dtype=np.float64)[:, :2]
+    sk = np.asarray(STABLE_LANDMARKS)
+    if not np.isfinite(ref).all():
+        return None
+    sk = sk[np.isfinite(cur[sk]).all(1)]
+    if len(sk) < 0.8 * len(STABLE_LANDMARKS):  # a frame without a face, or a flow that lost the skull
+        return None
+    s, R, t = similarity2d(cur[sk], ref[sk])
+    full = list(STABLE_LANDMARKS)
+    spread = float(np.sqrt(((ref[full] - ref[full].mean(0)) ** 2).sum(1).mean()))
+    return (s * cur @ R.T + t) / spread
+
+
+def carried(ref: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """The source landmarks ``ref (478,>=2)`` (pixels) carried by a backward flow ``flow (H,W,2)``
+    (animated frame -> source, ``grid_sample`` coordinates) to the animated frame ``(478,2)``, as
+    the retargeter carries its controllers (:func:`vfa.retarget.track.invert_flow_at`); NaN where
+    the inversion does not converge."""
+    from vfa.retarget.track import invert_flow_at
+
+    p, res = invert_flow_at(np.asarray(flow, dtype=np.float64), np.asarray(ref)[:, :2], grid=True)
+    p[res > 0.5] = np.nan
+    return p
+
+
+def measures(p: np.ndarray) -> np.ndarray:
+    """The four scalar measures ``(4,)`` of pose-free landmarks ``p (478,2)`` (image ``u, v``):
+    the outer lips' span (upper lip top to lower lip bottom), mouth-corner distance, mean eyelid gap, mean brow height above the eye corners."""
+    uv = p
+    jaw = np.linalg.norm(uv[0] - uv[17])
+    width = np.linalg.norm(uv[61] - uv[291])
+    lids = np.mean([np.linalg.norm(uv[a] - uv[b]) for a, b in LIDS])
+    brows = np.mean([uv[list(e)].mean(0)[1] - uv[list(b)].mean(0)[1] for b, e in zip(BROWS, EYE_CORNERS)])
+    return np.array([jaw, width, lids, brows])
+
+
+def score(ref, drv, net, min_motion: float):
+    """Scores of one clip: ``ref (478,3)`` source landmarks, ``drv``/``net`` ``(T,478,3)`` (NaN: no
+    face). Returns ``(explained | nan, d_measures (T',4), n_measures (T',4))`` over the frames where
+    both have a face."""
+    r = posefree(ref, ref)
+    num = den = 0.0
+    dm, nm = [], []
+    for d, n in zip(drv, net):
+        pd, pn = posefree(ref, d), posefree(ref, n)
+        if r is None or pd is None or pn is None:
+            continue
+        dd = (pd - r)[EXPRESSIVE]
+        dn = (pn - r)[EXPRESSIVE]
+        ok = np.isfinite(dn).all(1)  # a landmark the flow did not carry: left out of both
+        dd, dn = dd[ok], dn[ok]
+        if ok.any() and np.sqrt((dd ** 2).sum(1).mean()) >= min_motion:
+            num += ((dn - dd) ** 2).sum()
+            den += (dd ** 2).sum()
+        dm.append(measures(pd) - measures(r))
+        nm.append(measures(pn) - measures(r))
+    return (1 - num / den if den > 0 else np.nan), np.reshape(dm, (-1, 4)), np.reshape(nm, (-1, 4))
+
+
+def gains(dm: np.ndarray, nm: np.ndarray) -> np.ndarray:
+    """Least-squares slope through 0 of ``nm`` against ``dm`` per column ``(4,)`` over the rows
+    where both are finite; NaN where the performer's measure did not change (sum of squares below
+    1e-12 face sizes^2)."""
+    ok = np.isfinite(dm) & np.isfinite(nm)
+    dm, nm = np.where(ok, dm, 0.0), np.where(ok, nm, 0.0)
+    den = (dm ** 2).sum(0)
+    return np.where(den > 1e-12, (dm * nm).sum(0) / np.maximum(den, 1e-12), np.nan)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoints", nargs="+")
+    ap.add_argument("--data", required=True, help="prepared real captures (vfa prepare)")
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--labels", nargs="*")
+    ap.add_argument("--every", type=int, default=4, help="every n-th frame drives")
+    ap.add_argument("--min-motion", type=float, default=0.02,
+                    help="RMS change of the expressive landmarks (face sizes) for a frame to count in 'explained'")
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    labels = a.labels or [os.path.basename(os.path.normpath(c)) for c in a.checkpoints]
+    if len(labels) != len(a.checkpoints):
+        print("real_video_motion: --labels should name each checkpoint", file=sys.stderr)
+        return 2
+
+    from vfa.animation.landmark_motion import frame_landmarks
+    from vfa.animation.persist import load_pretrained
+    from vfa.data.datasets import PairDataset
+    from vfa.errors import InputError
+    from tqdm import tqdm
+
+    try:
+        models = [load_pretrained(c).eval() for c in a.checkpoints]
+    except (InputError, ValueError, OSError) as e:
+        print(f"real_video_motion: {e}", file=sys.stderr)
+        return 2
+    size = models[0].config.size
+    if any(m.config.size != size for m in models):
+        print("real_video_motion: the checkpoints should share one frame size", file=sys.stderr)
+        return 2
+    try:
+        ds = PairDataset(a.data, size, split=a.split, augment=False)
+    except (InputError, ValueError, OSError) as e:
+        print(f"real_video_motion: {e}", file=sys.stderr)
+        return 2
+    t0 = time.time()
+    rows = {lab: {"gen": [], "flow": []} for lab in labels}
+    meas = {lab: {"gen": ([], []), "flow": ([], [])} for lab in labels}
+    names = []
+    for k, clip in enumerate(tqdm(ds.clips, desc="real_video_motion", unit="clip")):
+        idx = list(range(0, clip.n_frames, a.every))
+        x = ds.frames(k, idx)  # (T,4,S,S)
+        lm = frame_landmarks(x)
+        names.append(clip.name)
+        src, drv = x[:1], x[1:]
+        for lab, model in zip(labels, models):
+            with torch.no_grad():
+                out = model.dense_flow(src, drv, landmarks=None)
+            flows = out["flow"].float().cpu().numpy()
+            for kind in ("gen", "flow"):
+                if kind == "gen":
+                    net = frame_landmarks(out["rgbd"].clamp(-1, 1))
+                else:
+                    net = np.stack([carried(lm[0], f) if np.isfinite(lm[0]).all() else np.full((len(lm[0]), 2), np.nan)
+                                    for f in flows])
+                ex, dm, nm = score(lm[0], lm[1:], net, a.min_motion)
+                rows[lab][kind].append(ex)
+                meas[lab][kind][0].append(dm)
+                meas[lab][kind][1].append(nm)
+    print(f"{len(ds.clips)} clips of {a.data}, source = frame 0, every {a.every}th frame drives "
+          f"({time.time() - t0:.0f} s)\n")
+    print("| checkpoint | frame | explained (median over clips) | " + " | ".join(f"gain {m}" for m in MEASURES)
+          + " | explained per clip |")
+    print("|---|---|---|" + "---|" * len(MEASURES) + "---|")
+    for lab in labels:
+        for kind in ("gen", "flow"):
+            ex = np.asarray(rows[lab][kind], dtype=float)
+            g = gains(np.concatenate(meas[lab][kind][0]), np.concatenate(meas[lab][kind][1]))
+            print(f"| {lab} | {kind} | {100 * np.nanmedian(ex):.0f} % | "
+                  + " | ".join(f"{v:.2f}" for v in g) + " | " + " ".join(f"{100 * v:.0f}" for v in ex) + " |")
+    print("\nclips: " + ", ".join(names))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
