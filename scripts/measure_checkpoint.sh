@@ -12,7 +12,8 @@
 # table; `vfa synth` recipes in checkpoints/photos-r1/README.md) and, for the real-video strips,
 # ../shared/data/faces/videos (jobs whose data is missing are skipped and say so).
 # Knobs: LANES="0 1" (cores), VIDEOS (folder of the real RGB videos), JOBS (subset, e.g. "heldout demo"),
-# PHOTOS (the held-out split: a photo world's photos.json, e.g. checkpoints/photos-r1/photos.json).
+# PHOTOS (the held-out split: a photo world's photos.json, e.g. checkpoints/photos-r1/photos.json),
+# REAL (prepared real videos held out of training, default runs/real128t: checkpoints/real-joint-r18/README.md).
 #
 # The picture and strip jobs write docs-ready files into OUT (not into docs/): copy what you keep.
 set -uo pipefail
@@ -25,7 +26,8 @@ mkdir -p "$OUT" || exit 2
 read -r -a LANE <<< "${LANES:-0 1}"
 VIDEOS=${VIDEOS:-../shared/data/faces/videos}
 PHOTOS=${PHOTOS:-runs/photos128/photos.json}
-JOBS=${JOBS:-"heldout heldout_headnet retarget_a retarget_b surface surface_paper evaluate latent demo demo_stylised real"}
+REAL=${REAL:-runs/real128t}
+JOBS=${JOBS:-"heldout heldout_headnet retarget_a retarget_b surface surface_paper evaluate latent demo demo_stylised real real_motion"}
 export OMP_NUM_THREADS=1
 
 job() {  # job NAME CMD...: one job on the lane's core, its output into OUT/NAME.log
@@ -55,6 +57,9 @@ run_job() {
       job "$1" vfa evaluate --data runs/photos128 --split test --frame-step 2 --out "$OUT/$1" \
         --checkpoint "$CKPT" --name measured ;;
     latent) job "$1" python benchmarks/motion_latent.py "$CKPT" ;;
+    real_motion)
+      [ -d $REAL ] || { echo "skip $1: no $REAL"; return; }
+      job "$1" python benchmarks/real_video_motion.py "$CKPT" --data $REAL --every 2 --threads 1 ;;
     demo) job "$1" vfa demo --out "$OUT/$1" --checkpoint "$CKPT" --threads 1 \
         && taskset -c "$CORE" python benchmarks/demo_roughness.py "$OUT/$1" >> "$OUT/$1.log" 2>&1 \
         && python scripts/frame_strip.py "$OUT/$1/preview.mp4" "$OUT/demo_strip.png" --frames 0 20 40 50 59 \
@@ -99,6 +104,7 @@ for p in "${pids[@]}"; do wait "$p"; done
   [ -f "$OUT/evaluate/evaluation.md" ] && { echo "--- evaluate"; cat "$OUT/evaluate/evaluation.md"; }
   [ -f "$OUT/latent.log" ] && { echo "--- motion latent"; tail -12 "$OUT/latent.log"; }
   [ -f "$OUT/demo.log" ] && { echo "--- demo"; grep -E "roughness" "$OUT/demo.log"; }
+  [ -f "$OUT/real_motion.log" ] && { echo "--- real videos"; grep -E "^\|" "$OUT/real_motion.log"; }
   grep -h "^rc [^0]" "$OUT"/lane*.log && echo "SOME JOBS FAILED (rc above)"
 } > "$OUT/summary.txt" 2>&1
 cat "$OUT/summary.txt"
