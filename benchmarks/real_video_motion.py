@@ -2,7 +2,7 @@
 ground truth, so MediaPipe's face mesh is the judge.
 
     python benchmarks/real_video_motion.py --data runs/real128t CKPT [CKPT ...] [--every 4]
-        [--labels A B ...] [--threads 2]
+        [--labels A B ...] [--target] [--split train] [--threads 2]
 
 Each clip of ``--data`` (prepared captures, ``vfa prepare``: a real video with its pseudo-depth,
 as ``vfa train`` reads them, without augmentation) is reconstructed from its first frame: source =
@@ -29,6 +29,12 @@ head's pose taken out, :func:`posefree`; units: the source face's size), and sco
   the inner lips of a closed source mouth, which sit on one line), ``width`` (mouth corners: a
   smile widens, a pucker narrows), ``lids`` (eyelid gap), ``brows`` (brow height above the eyes).
   1: the same change, 0: none.
+
+``--target`` adds the clips' own flow target (:meth:`vfa.data.datasets.PairDataset.target_flow`,
+carried only where it is measured): on a synthetic world's clips the exact flow, which calibrates
+the judge (on the photo world's held-out clips with head motion it reaches gains of 0.64 / 1.10 /
+0.55 / 0.79, not 1: head turns that a 2D similarity does not take out, MediaPipe's own noise); on
+prepared captures MediaPipe's mesh flow, which is not measured inside an opening mouth.
 
 No motion scores 0 on both; the driving frame itself 1. MediaPipe on a blurred 128 px frame is not
 perfect, so compare checkpoints with each other on the same clips rather than with 1.
@@ -90,15 +96,22 @@ def posefree(ref: np.ndarray, cur: np.ndarray) -> np.ndarray | None:
     return (s * cur @ R.T + t) / spread
 
 
-def carried(ref: np.ndarray, flow: np.ndarray) -> np.ndarray:
+def carried(ref: np.ndarray, flow: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
     """The source landmarks ``ref (478,>=2)`` (pixels) carried by a backward flow ``flow (H,W,2)``
     (animated frame -> source, ``grid_sample`` coordinates) to the animated frame ``(478,2)``, as
     the retargeter carries its controllers (:func:`vfa.retarget.track.invert_flow_at`); NaN where
-    the inversion does not converge."""
+    the inversion does not converge, or lands on a pixel where ``valid (H,W)`` (a flow target's
+    mask: elsewhere it is filled, not measured) is False."""
     from vfa.retarget.track import invert_flow_at
 
     p, res = invert_flow_at(np.asarray(flow, dtype=np.float64), np.asarray(ref)[:, :2], grid=True)
     p[res > 0.5] = np.nan
+    if valid is not None:
+        H, W = valid.shape
+        ok = np.isfinite(p).all(1)
+        u = np.clip(np.rint(np.nan_to_num(p[:, 0])).astype(int), 0, W - 1)
+        v = np.clip(np.rint(np.nan_to_num(p[:, 1])).astype(int), 0, H - 1)
+        p[ok & ~np.asarray(valid, bool)[v, u]] = np.nan
     return p
 
 
@@ -155,6 +168,9 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=4, help="every n-th frame drives")
     ap.add_argument("--min-motion", type=float, default=0.02,
                     help="RMS change of the expressive landmarks (face sizes) for a frame to count in 'explained'")
+    ap.add_argument("--target", action="store_true",
+                    help="also score the clips' flow target (PairDataset.target_flow): the exact flow of a "
+                         "synthetic clip, MediaPipe's mesh flow of a prepared capture (landmark_flows)")
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -179,13 +195,17 @@ def main(argv=None) -> int:
         print("real_video_motion: the checkpoints should share one frame size", file=sys.stderr)
         return 2
     try:
-        ds = PairDataset(a.data, size, split=a.split, augment=False)
+        ds = PairDataset(a.data, size, split=a.split, augment=False, flow_targets=a.target,
+                         landmark_flows=a.target)
     except (InputError, ValueError, OSError) as e:
         print(f"real_video_motion: {e}", file=sys.stderr)
         return 2
     t0 = time.time()
     rows = {lab: {"gen": [], "flow": []} for lab in labels}
     meas = {lab: {"gen": ([], []), "flow": ([], [])} for lab in labels}
+    if a.target:
+        rows["target flow"] = {"flow": []}
+        meas["target flow"] = {"flow": ([], [])}
     names = []
     for k, clip in enumerate(tqdm(ds.clips, desc="real_video_motion", unit="clip")):
         idx = list(range(0, clip.n_frames, a.every))
@@ -193,6 +213,17 @@ def main(argv=None) -> int:
         lm = frame_landmarks(x)
         names.append(clip.name)
         src, drv = x[:1], x[1:]
+        if a.target:
+            targets = [ds.target_flow(k, idx[0], j) for j in idx[1:]]
+            if all(t[1].any() for t in targets):
+                net = np.stack([carried(lm[0], t[0], t[1]) if np.isfinite(lm[0]).all()
+                                else np.full((len(lm[0]), 2), np.nan) for t in targets])
+                ex, dm, nm = score(lm[0], lm[1:], net, a.min_motion)
+            else:  # no target for this clip
+                ex, dm, nm = np.nan, np.zeros((0, 4)), np.zeros((0, 4))
+            rows["target flow"]["flow"].append(ex)
+            meas["target flow"]["flow"][0].append(dm)
+            meas["target flow"]["flow"][1].append(nm)
         for lab, model in zip(labels, models):
             with torch.no_grad():
                 out = model.dense_flow(src, drv, landmarks=None)
@@ -212,8 +243,8 @@ def main(argv=None) -> int:
     print("| checkpoint | frame | explained (median over clips) | " + " | ".join(f"gain {m}" for m in MEASURES)
           + " | explained per clip |")
     print("|---|---|---|" + "---|" * len(MEASURES) + "---|")
-    for lab in labels:
-        for kind in ("gen", "flow"):
+    for lab in rows:
+        for kind in rows[lab]:
             ex = np.asarray(rows[lab][kind], dtype=float)
             g = gains(np.concatenate(meas[lab][kind][0]), np.concatenate(meas[lab][kind][1]))
             print(f"| {lab} | {kind} | {100 * np.nanmedian(ex):.0f} % | "

@@ -364,7 +364,8 @@ def test_real_video_motion_scores_against_a_hand_made_lip_motion():
 
 def test_real_video_motion_carries_landmarks_through_a_translating_flow():
     """A backward flow that samples every animated pixel 3 px to its left carries each source
-    landmark 3 px to the right (pixel centres at integers, grid_sample coordinates)."""
+    landmark 3 px to the right (pixel centres at integers, grid_sample coordinates); one that
+    lands where a flow target's mask is False is NaN."""
     rv = _benchmark("real_video_motion")
     import torch
 
@@ -376,6 +377,10 @@ def test_real_video_motion_carries_landmarks_through_a_translating_flow():
     flow[..., 0] -= 3 * 2 / S
     q = np.array([[20.0, 30.0, 0.0], [40.5, 12.25, 0.0]])
     np.testing.assert_allclose(rv.carried(q, flow), q[:, :2] + [3.0, 0.0], atol=1e-6)
+    valid = np.ones((S, S), bool)
+    valid[30, 23] = False  # where the first landmark lands: a flow target not measured there
+    out = rv.carried(q, flow, valid)
+    assert np.isnan(out[0]).all() and np.allclose(out[1], q[1, :2] + [3.0, 0.0], atol=1e-6)
 
 
 def test_real_video_motion_refuses_a_folder_without_clips(tmp_path):

@@ -492,6 +492,12 @@ class PairDataset(torch.utils.data.Dataset):
         codes = self._codes[k]
         return None if codes is None else codes[int(mirror)]
 
+    def target_flow(self, k: int, i: int, j: int):
+        """The flow target of the pair (source frame ``i``, driving frame ``j``) of clip ``k``, as
+        ``flow_targets=True`` items carry it, without augmentation: ``(flow (S,S,2), valid (S,S),
+        expression motion (S,S))`` (all invalid where the clip has none)."""
+        return self._flow(k, i, j)
+
     def _flow(self, k: int, i: int, j: int):
         """Ground-truth flow, valid mask and expression motion (px) of pair (source ``i``, driving
         ``j``) of clip ``k``, or an all-invalid flow with zero motion."""
