@@ -219,6 +219,21 @@ def test_dataset_flow_targets_follow_a_resized_crop(tiny_world):
         assert e_flow < 0.6 * e_id
 
 
+def test_target_flow_is_the_items_flow_without_augmentation(tiny_world):
+    """PairDataset.target_flow (the benchmarks' access to a pair's flow target) gives the flow an
+    unaugmented item of the same pair carries."""
+    from vfa.data.datasets import PairDataset
+
+    ds = PairDataset(tiny_world, 32, pairs_per_clip=3, flow_targets=True, augment=False)
+    for n in range(len(ds)):
+        item = ds[n]
+        i, j = (int(v) for v in item["frames"])
+        flow, valid, expr = ds.target_flow(int(item["clip"]), i, j)
+        np.testing.assert_allclose(flow, item["flow"].numpy(), atol=1e-6)
+        np.testing.assert_array_equal(valid, item["flow_valid"].numpy())
+        np.testing.assert_allclose(expr, item["flow_expression"].numpy(), atol=1e-6)
+
+
 def test_dataset_without_ground_truth_gives_no_valid_flow(tmp_path, tiny_world):
     import shutil
 
