@@ -50,14 +50,14 @@ import time
 import numpy as np
 import torch
 
+from vfa.retarget.controllers import LOWER_LIDS, UPPER_LIDS
+
 #: MediaPipe face mesh ids (refined, 478): lips, eyelids and brows, the landmarks an expression moves.
 LIPS = (61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291, 185, 40, 39, 37, 0, 267, 269, 270, 409,
         78, 95, 88, 178, 87, 14, 317, 402, 318, 324, 308, 191, 80, 81, 82, 13, 312, 311, 310, 415)
 LIDS = ((159, 145), (386, 374))  # upper, lower lid midpoints: right, left eye
 EYE_CORNERS = ((33, 133), (362, 263))
 BROWS = ((70, 63, 105, 66, 107), (300, 293, 334, 296, 336))
-UPPER_LIDS = (246, 161, 160, 159, 158, 157, 173, 466, 388, 387, 386, 385, 384, 398)
-LOWER_LIDS = (7, 163, 144, 145, 153, 154, 155, 249, 390, 373, 374, 380, 381, 382)
 EXPRESSIVE = np.unique(np.r_[LIPS, UPPER_LIDS, LOWER_LIDS, np.ravel(BROWS)])
 MEASURES = ("jaw", "width", "lids", "brows")
 
@@ -179,11 +179,12 @@ def main(argv=None) -> int:
         print("real_video_motion: --labels should name each checkpoint", file=sys.stderr)
         return 2
 
+    from tqdm import tqdm
+
     from vfa.animation.landmark_motion import frame_landmarks
     from vfa.animation.persist import load_pretrained
     from vfa.data.datasets import PairDataset
     from vfa.errors import InputError
-    from tqdm import tqdm
 
     try:
         models = [load_pretrained(c).eval() for c in a.checkpoints]
@@ -243,9 +244,9 @@ def main(argv=None) -> int:
     print("| checkpoint | frame | explained (median over clips) | " + " | ".join(f"gain {m}" for m in MEASURES)
           + " | explained per clip |")
     print("|---|---|---|" + "---|" * len(MEASURES) + "---|")
-    for lab in rows:
-        for kind in rows[lab]:
-            ex = np.asarray(rows[lab][kind], dtype=float)
+    for lab, kinds in rows.items():
+        for kind, scores in kinds.items():
+            ex = np.asarray(scores, dtype=float)
             g = gains(np.concatenate(meas[lab][kind][0]), np.concatenate(meas[lab][kind][1]))
             print(f"| {lab} | {kind} | {100 * np.nanmedian(ex):.0f} % | "
                   + " | ".join(f"{v:.2f}" for v in g) + " | " + " ".join(f"{100 * v:.0f}" for v in ex) + " |")
