@@ -62,24 +62,13 @@ EXPRESSIVE = np.unique(np.r_[LIPS, UPPER_LIDS, LOWER_LIDS, np.ravel(BROWS)])
 MEASURES = ("jaw", "width", "lids", "brows")
 
 
-def similarity2d(P: np.ndarray, Q: np.ndarray):
-    """``(s, R (2,2), t (2,))`` minimising ``sum |s R p_i + t - q_i|^2`` over ``P, Q (N,2)``
-    (Umeyama, a proper rotation)."""
-    mp, mq = P.mean(0), Q.mean(0)
-    Pc, Qc = P - mp, Q - mq
-    U, S, Vt = np.linalg.svd(Qc.T @ Pc)
-    d = np.array([1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    R = (U * d) @ Vt
-    s = float((S * d).sum() / (Pc ** 2).sum())
-    return s, R, mq - s * R @ mp
-
-
 def posefree(ref: np.ndarray, cur: np.ndarray) -> np.ndarray | None:
-    """Image positions ``(478,2)`` of ``cur (478,>=2)`` mapped onto ``ref`` by the 2D similarity of
-    their skull landmarks (:data:`vfa.retarget.rigid.STABLE_LANDMARKS`), in units of the reference
+    """Image positions ``(478,2)`` of ``cur (478,>=2)`` mapped onto ``ref`` by the 2D similarity
+    (:func:`vfa.animation.landmark_motion.similarity`) of their skull landmarks (:data:`vfa.retarget.rigid.STABLE_LANDMARKS`), in units of the reference
     face's size (RMS spread of those landmarks). The fit uses the skull landmarks ``cur`` has
     (NaN: not found); None where ``ref`` has no face or ``cur`` lacks more than a fifth of them.
     Other NaN landmarks stay NaN."""
+    from vfa.animation.landmark_motion import similarity
     from vfa.retarget.rigid import STABLE_LANDMARKS
 
     ref = np.asarray(ref, dtype=np.float64)[:, :2]
@@ -90,7 +79,7 @@ def posefree(ref: np.ndarray, cur: np.ndarray) -> np.ndarray | None:
     sk = sk[np.isfinite(cur[sk]).all(1)]
     if len(sk) < 0.8 * len(STABLE_LANDMARKS):  # a frame without a face, or a flow that lost the skull
         return None
-    s, R, t = similarity2d(cur[sk], ref[sk])
+    s, R, t = similarity(cur[sk], ref[sk])
     full = list(STABLE_LANDMARKS)
     spread = float(np.sqrt(((ref[full] - ref[full].mean(0)) ** 2).sum(1).mean()))
     return (s * cur @ R.T + t) / spread
@@ -115,10 +104,19 @@ def carried(ref: np.ndarray, flow: np.ndarray, valid: np.ndarray | None = None) 
     return p
 
 
-def measures(p: np.ndarray) -> np.ndarray:
-    """The four scalar measures ``(4,)`` of pose-free landmarks ``p (478,2)`` (image ``u, v``):
-    the outer lips' span (upper lip top to lower lip bottom), mouth-corner distance, mean eyelid gap, mean brow height above the eye corners."""
-    uv = p
+def carried_all(ref: np.ndarray, flows, valids=None) -> np.ndarray:
+    """:func:`carried` for each flow of ``flows (T,H,W,2)`` (with ``valids (T,H,W)`` masks):
+    ``(T,478,2)``, all NaN where ``ref`` has no face."""
+    if not np.isfinite(ref).all():
+        return np.full((len(flows), len(ref), 2), np.nan)
+    valids = [None] * len(flows) if valids is None else valids
+    return np.stack([carried(ref, f, v) for f, v in zip(flows, valids)])
+
+
+def measures(uv: np.ndarray) -> np.ndarray:
+    """The four scalar measures ``(4,)`` of pose-free landmarks ``uv (478,2)`` (image ``u, v``):
+    the outer lips' span (upper lip top to lower lip bottom), mouth-corner distance, mean eyelid
+    gap, mean brow height above the eye corners."""
     jaw = np.linalg.norm(uv[0] - uv[17])
     width = np.linalg.norm(uv[61] - uv[291])
     lids = np.mean([np.linalg.norm(uv[a] - uv[b]) for a, b in LIDS])
@@ -133,9 +131,12 @@ def score(ref, drv, net, min_motion: float):
     r = posefree(ref, ref)
     num = den = 0.0
     dm, nm = [], []
+    if r is None:
+        return np.nan, np.zeros((0, 4)), np.zeros((0, 4))
+    mr = measures(r)
     for d, n in zip(drv, net):
         pd, pn = posefree(ref, d), posefree(ref, n)
-        if r is None or pd is None or pn is None:
+        if pd is None or pn is None:
             continue
         dd = (pd - r)[EXPRESSIVE]
         dn = (pn - r)[EXPRESSIVE]
@@ -144,8 +145,8 @@ def score(ref, drv, net, min_motion: float):
         if ok.any() and np.sqrt((dd ** 2).sum(1).mean()) >= min_motion:
             num += ((dn - dd) ** 2).sum()
             den += (dd ** 2).sum()
-        dm.append(measures(pd) - measures(r))
-        nm.append(measures(pn) - measures(r))
+        dm.append(measures(pd) - mr)
+        nm.append(measures(pn) - mr)
     return (1 - num / den if den > 0 else np.nan), np.reshape(dm, (-1, 4)), np.reshape(nm, (-1, 4))
 
 
@@ -202,11 +203,10 @@ def main(argv=None) -> int:
         print(f"real_video_motion: {e}", file=sys.stderr)
         return 2
     t0 = time.time()
-    rows = {lab: {"gen": [], "flow": []} for lab in labels}
-    meas = {lab: {"gen": ([], []), "flow": ([], [])} for lab in labels}
+    # (checkpoint, frame) -> one (explained, performer's measures, network's measures) per clip
+    results = {(lab, kind): [] for lab in labels for kind in ("gen", "flow")}
     if a.target:
-        rows["target flow"] = {"flow": []}
-        meas["target flow"] = {"flow": ([], [])}
+        results["target flow", "flow"] = []
     names = []
     for k, clip in enumerate(tqdm(ds.clips, desc="real_video_motion", unit="clip")):
         idx = list(range(0, clip.n_frames, a.every))
@@ -217,39 +217,27 @@ def main(argv=None) -> int:
         if a.target:
             targets = [ds.target_flow(k, idx[0], j) for j in idx[1:]]
             if all(t[1].any() for t in targets):
-                net = np.stack([carried(lm[0], t[0], t[1]) if np.isfinite(lm[0]).all()
-                                else np.full((len(lm[0]), 2), np.nan) for t in targets])
-                ex, dm, nm = score(lm[0], lm[1:], net, a.min_motion)
+                net = carried_all(lm[0], [t[0] for t in targets], [t[1] for t in targets])
+                results["target flow", "flow"].append(score(lm[0], lm[1:], net, a.min_motion))
             else:  # no target for this clip
-                ex, dm, nm = np.nan, np.zeros((0, 4)), np.zeros((0, 4))
-            rows["target flow"]["flow"].append(ex)
-            meas["target flow"]["flow"][0].append(dm)
-            meas["target flow"]["flow"][1].append(nm)
+                results["target flow", "flow"].append((np.nan, np.zeros((0, 4)), np.zeros((0, 4))))
         for lab, model in zip(labels, models):
             with torch.no_grad():
                 out = model.dense_flow(src, drv, landmarks=None)
-            flows = out["flow"].float().cpu().numpy()
-            for kind in ("gen", "flow"):
-                if kind == "gen":
-                    net = frame_landmarks(out["rgbd"].clamp(-1, 1))
-                else:
-                    net = np.stack([carried(lm[0], f) if np.isfinite(lm[0]).all() else np.full((len(lm[0]), 2), np.nan)
-                                    for f in flows])
-                ex, dm, nm = score(lm[0], lm[1:], net, a.min_motion)
-                rows[lab][kind].append(ex)
-                meas[lab][kind][0].append(dm)
-                meas[lab][kind][1].append(nm)
+            read = {"gen": frame_landmarks(out["rgbd"].clamp(-1, 1)),
+                    "flow": carried_all(lm[0], out["flow"].float().cpu().numpy())}
+            for kind, net in read.items():
+                results[lab, kind].append(score(lm[0], lm[1:], net, a.min_motion))
     print(f"{len(ds.clips)} clips of {a.data}, source = frame 0, every {a.every}th frame drives "
           f"({time.time() - t0:.0f} s)\n")
     print("| checkpoint | frame | explained (median over clips) | " + " | ".join(f"gain {m}" for m in MEASURES)
           + " | explained per clip |")
     print("|---|---|---|" + "---|" * len(MEASURES) + "---|")
-    for lab, kinds in rows.items():
-        for kind, scores in kinds.items():
-            ex = np.asarray(scores, dtype=float)
-            g = gains(np.concatenate(meas[lab][kind][0]), np.concatenate(meas[lab][kind][1]))
-            print(f"| {lab} | {kind} | {100 * np.nanmedian(ex):.0f} % | "
-                  + " | ".join(f"{v:.2f}" for v in g) + " | " + " ".join(f"{100 * v:.0f}" for v in ex) + " |")
+    for (lab, kind), per_clip in results.items():
+        ex = np.array([c[0] for c in per_clip], dtype=float)
+        g = gains(np.concatenate([c[1] for c in per_clip]), np.concatenate([c[2] for c in per_clip]))
+        print(f"| {lab} | {kind} | {100 * np.nanmedian(ex):.0f} % | "
+              + " | ".join(f"{v:.2f}" for v in g) + " | " + " ".join(f"{100 * v:.0f}" for v in ex) + " |")
     print("\nclips: " + ", ".join(names))
     return 0
 

@@ -61,16 +61,16 @@ def frame_landmarks(frames: Tensor, detector=None) -> np.ndarray:
 
 def similarity(P: np.ndarray, Q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """The similarity ``(s, R, t)`` minimising ``sum |s R p_i + t - q_i|^2`` over point pairs
-    ``P, Q (N,3)`` (Umeyama 1991; ``R`` a proper rotation). float64."""
+    ``P, Q (N,D)``, ``D`` 2 or 3 (Umeyama 1991; ``R`` a proper rotation). float64."""
     P = np.asarray(P, dtype=np.float64)
     Q = np.asarray(Q, dtype=np.float64)
-    if P.shape != Q.shape or P.ndim != 2 or P.shape[1] != 3 or len(P) < 3:
-        raise ValueError(f"similarity needs two (N>=3, 3) point sets, got {P.shape} and {Q.shape}")
+    if P.shape != Q.shape or P.ndim != 2 or P.shape[1] not in (2, 3) or len(P) < 3:
+        raise ValueError(f"similarity needs two (N>=3, 2|3) point sets, got {P.shape} and {Q.shape}")
     mp, mq = P.mean(0), Q.mean(0)
     Pc, Qc = P - mp, Q - mq
     U, S, Vt = np.linalg.svd(Qc.T @ Pc)
-    d = np.ones(3)
-    d[2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    d = np.ones(P.shape[1])
+    d[-1] = np.sign(np.linalg.det(U @ Vt)) or 1.0
     R = (U * d) @ Vt
     var = (Pc ** 2).sum()
     s = float((S * d).sum() / var) if var > 0 else 1.0
