@@ -4,8 +4,9 @@
 
 Per avatar, one line for the still head (mean / p95 mm, the upper lip while the mouth is open,
 the blink's eyelid error and, in brackets, the share of the blink carried) and one for the clip
-with head motion (mean / p95, the peak move along the camera axis against the truth's, the blink's
-share), for every method the report holds.
+with head motion (mean / p95, the peak move along the camera axis against the truth's and, with
+``--head depth``, the truth's scaled by the skulls' size ratio as that path scales the head's
+translation; the blink's share), for every method the report holds.
 """
 
 from __future__ import annotations
@@ -34,8 +35,9 @@ def rows(report: dict) -> list[str]:
         for m in POSE:
             if x := a.get("with_pose", {}).get(m):
                 e, d = x["eyelids_blink"], x["peak_depth_motion_mm"]
+                scaled = f" (x{x['head_size_ratio']:.3f}: {d['truth_size_scaled']:.1f})" if "truth_size_scaled" in d else ""
                 cells.append(f"{m}: {x['all']['mean_mm']:.2f}/{x['all']['p95_mm']:.2f} "
-                             f"depth {d['pred']:.1f}/{d['truth']:.1f} blink({e['transfer']:.2f})")
+                             f"depth {d['pred']:.1f}/{d['truth']:.1f}{scaled} blink({e['transfer']:.2f})")
         if cells:
             out.append(f"{name} POSE  | " + " | ".join(cells))
     return out

@@ -34,3 +34,12 @@ def test_train_set_without_equals_names_the_option():
     assert cfg.optim.lr == 1e-3
     with pytest.raises(InputError, match="--set expects key=value, got 'lr'"):
         TrainConfig().apply_overrides(["lr"])
+
+
+def test_no_steady_flag_reaches_the_options():
+    from vfa.cli import build_parser
+    from vfa.commands.animate import options_from
+
+    base = ["animate", "--avatar", "a.obj", "--driving", "b.mkv", "--out", "c"]
+    assert options_from(build_parser().parse_args(base)).steady is True
+    assert options_from(build_parser().parse_args(base + ["--no-steady"])).steady is False

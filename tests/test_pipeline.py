@@ -168,13 +168,22 @@ def test_head_option(world, tmp_path):
     driver = build_head(sample_identity(3, "train", 0), n_vertices=2000)
     clip = write_driving_clip(tmp_path / "drv", driver, np.zeros((n, len(EXPRESSIONS))), pose, 128, "head")
     res = {}
-    for head in ("depth", "depth-landmarks", "network"):
-        out = tmp_path / head
-        res[head] = animate(world["avatar"], clip, out,
-                            AnimateOptions(checkpoint=str(world["ckpt"]), head=head, preview=False), progress=False)
-        res[head]["positions"] = np.load(out / "animation.npz")["positions"].astype(np.float64)
+    for head, steady in (("depth", True), ("depth-landmarks", True), ("network", True), ("depth", False)):
+        name = head if steady else "depth-unsteadied"
+        out = tmp_path / name
+        res[name] = animate(world["avatar"], clip, out, AnimateOptions(checkpoint=str(world["ckpt"]), head=head,
+                                                                       steady=steady, preview=False), progress=False)
+        res[name]["positions"] = np.load(out / "animation.npz")["positions"].astype(np.float64)
     assert res["depth"]["head"]["frames"] == res["depth"]["frames_network"]
     assert res["network"]["head"] is None and res["network"]["options"]["head"] == "network"
+    # the network saw the moved frames steadied (not the reference frame, not a still head within the
+    # dead band); nothing to steady without the depth's head pose, or with steady off
+    assert res["depth"]["steady"]["frames"] == res["depth"]["frames_network"]
+    assert 0 < res["depth"]["steady"]["frames_steadied"] < res["depth"]["frames_network"]
+    assert res["network"]["steady"] is None and res["depth-unsteadied"]["steady"] is None
+    assert res["depth-unsteadied"]["head"] == res["depth"]["head"]  # the same head pose either way
+    assert np.abs(res["depth-unsteadied"]["positions"] - res["depth"]["positions"]).max() > 1e-5
+    res.pop("depth-unsteadied")
     # the default refines the landmark fit by ICP on the upper face's depth; depth-landmarks does not
     assert res["depth"]["head"]["frames_icp"] == res["depth"]["frames_network"] - 1  # all but the reference
     assert res["depth-landmarks"]["head"]["frames_icp"] == 0

@@ -38,12 +38,15 @@ def _benchmark_script(name):
     return mod
 
 
-def _method(mean, p95, lip=None, blink=(1.5, 0.3), depth=None):
+def _method(mean, p95, lip=None, blink=(1.5, 0.3), depth=None, ratio=None):
     m = {"all": {"mean_mm": mean, "p95_mm": p95}, "eyelids_blink": {"mean_mm": blink[0], "transfer": blink[1]}}
     if lip is not None:
         m["upper_lip_open"] = {"mean_mm": lip}
     if depth is not None:
         m["peak_depth_motion_mm"] = {"pred": depth[0], "truth": depth[1]}
+    if ratio is not None:
+        m["head_size_ratio"] = ratio
+        m["peak_depth_motion_mm"]["truth_size_scaled"] = depth[1] * ratio
     return m
 
 
@@ -51,7 +54,8 @@ def test_retarget_table_prints_each_avatars_still_and_moving_rows(tmp_path):
     report = {"avatars": {"remeshed": {
         "network": _method(1.976, 4.414, lip=3.71, blink=(1.57, 0.304)),
         "rest": _method(2.64, 8.0, lip=2.68, blink=(2.24, 0.0)),
-        "with_pose": {"network": _method(5.19, 10.2, blink=(0, 0.33), depth=(34.21, 34.4))},
+        "with_pose": {"network": _method(5.19, 10.2, blink=(0, 0.33), depth=(34.21, 34.4), ratio=1.031),
+                      "rest": _method(29.8, 39.2, blink=(0, 0.0), depth=(0.0, 34.4))},
     }}}
     path = tmp_path / "report.json"
     path.write_text(json.dumps(report))
@@ -60,7 +64,8 @@ def test_retarget_table_prints_each_avatars_still_and_moving_rows(tmp_path):
     lines = r.stdout.splitlines()
     assert lines[1] == ("remeshed STILL | network: 1.98/4.41 lip 3.71 blink 1.57(0.30) | "
                         "rest: 2.64/8.00 lip 2.68 blink 2.24(0.00)")
-    assert lines[2] == "remeshed POSE  | network: 5.19/10.20 depth 34.2/34.4 blink(0.33)"
+    assert lines[2] == ("remeshed POSE  | network: 5.19/10.20 depth 34.2/34.4 (x1.031: 35.5) blink(0.33) | "
+                        "rest: 29.80/39.20 depth 0.0/34.4 blink(0.00)")
 
 
 def test_retarget_table_refuses_a_file_that_is_not_a_report(tmp_path):

@@ -122,9 +122,10 @@ def test_depth_head_pose_maps_the_driving_motion_into_the_avatar_world(monkeypat
         return out[hp.tracker.ids]
 
     monkeypatch.setattr(hp.tracker, "_lift", lift)
+    assert "size_ratio" not in hp.stats  # not measured before the reference frame
     R0, t0 = hp.observe(0, None, None)
     assert np.allclose(R0, np.eye(3)) and np.allclose(t0, 0)
-    assert hp.scale == pytest.approx(2.0)
+    assert hp.scale == pytest.approx(2.0) and hp.stats["size_ratio"] == pytest.approx(2.0)
     R_w, t_w = hp.observe(1, None, None)
     # expected in the avatar camera: the driving motion about the skull centroid, its displacement x 2
     c_d, c_a = D0.mean(0), A_cam.mean(0)

@@ -3,11 +3,10 @@
 1. the animation network from its checkpoint (``--motion vfa``; none for ``--motion landmarks``);
 2. once per avatar, :func:`vfa.avatar.setup_avatar`: the mesh framed, rendered and rigged;
 3. per driving frame, :class:`vfa.session.DrivingSession`: a stream of animated frames;
-4. writers (:mod:`vfa.export.writers`) turn the stream into ``animation.pc2``, ``animation.npz``,
-   ``animation.glb``, ``preview.mp4``; then ``viewer.html`` and ``summary.json``.
+4. writers (:mod:`vfa.export.writers`): ``animation.pc2|npz|glb``, ``preview.mp4``; ``viewer.html``, ``summary.json``.
 
-The outputs are written as one unit (:class:`vfa.outputs.OutputSet`): into a scratch folder,
-moved into ``out_dir`` only when every file is complete; on failure ``out_dir`` stays as it was.
+The outputs are written as one unit (:class:`vfa.outputs.OutputSet`): into a scratch folder, moved
+into ``out_dir`` when every file is complete; on failure ``out_dir`` stays as it was.
 """
 
 from __future__ import annotations
@@ -35,6 +34,7 @@ class AnimateOptions:
     motion: str = "vfa"  # 'vfa' (network flow + depth) or 'landmarks' (baseline)
     eyes: str = "landmarks"  # --motion vfa: eyelids also from MediaPipe ('landmarks') or the flow alone ('network')
     head: str = "depth"  # rigid head motion from the depth ('depth': landmarks + ICP; 'depth-landmarks') or 'network'
+    steady: bool = True  # --head depth: the network sees the driving face steadied onto the first frame (data.steady)
     flow: str = "dense"  # --motion vfa: the distilled dense flow ('dense', the paper's) or the generator's own
     expression: str = "landmarks"  # a checkpoint's landmark motion term on (not in the paper) or off ('network')
     weights: str = "geodesic"  # or 'euclidean' (the paper's ablation)

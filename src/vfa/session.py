@@ -64,7 +64,7 @@ class DrivingSession:
         self.retargeter.fps = float(stream.fps)
         self.counts = {"frames": 0, "no_face": 0, "network_frames": 0}
         self.timings = {"network_s": 0.0, "retarget_s": 0.0, "read_s": 0.0}
-        self.baseline = self.head = self.eyes = None
+        self.baseline = self.head = self.eyes = self.steadier = None
         self._smoothing = animator is not None and bool(sigma)  # frames() smooths over time
         if animator is None:
             self._setup_baseline()
@@ -95,6 +95,10 @@ class DrivingSession:
             except ValueError as err:  # controllers from a file, or too few on the skull
                 warnings.warn(f"--head depth is off for this avatar ({err}); the network's head motion",
                               UserWarning)
+        if self.head is not None and self.opts.steady:
+            from vfa.data.steady import DrivingSteadier
+
+            self.steadier = DrivingSteadier()
         if self.opts.eyes == "landmarks" and (self.retargeter.controllers.landmark >= 0).any():
             from vfa.retarget.landmarks import EyelidDriver
 
@@ -138,14 +142,14 @@ class DrivingSession:
 
     def _frames(self) -> Iterator[AnimatedFrame]:
         """:meth:`frames` before the temporal smoothing."""
-        from vfa.data.preprocess import ClipPreprocessor, detect_face_landmarks, to_tensor
+        from vfa.data.preprocess import ClipPreprocessor, detect_face_landmarks
 
         setup, opts = self.setup, self.opts
         cap = self.frame_cap()
         pre = ClipPreprocessor.for_stream(self.stream, self.net_size, opts.crop_face, opts.crop_scale)
         self._last = setup.mesh.vertices
         self._ref_t = self._session = None
-        pending: list = []  # (frame tensor, crop colour, crop depth, crop K) waiting for a network batch
+        pending: list = []  # (frame tensor, crop colour, crop depth, (eyelids, head)) waiting for a network batch
         t_read = time.perf_counter()
         for frame in self.stream:
             self.timings["read_s"] += time.perf_counter() - t_read
@@ -163,16 +167,31 @@ class DrivingSession:
             elif self.baseline is not None:
                 yield self._baseline_frame(pre, color, depth, K_crop)
             else:
-                x = to_tensor(color, depth, pre.depth_norm)
+                x, drivers = self._network_input(pre, color, depth, K_crop)
                 if self._ref_t is None:
                     self._ref_t = x[None]
-                pending.append((x, color, depth, K_crop))
+                pending.append((x, color, depth, drivers))
                 if len(pending) >= opts.batch_size:
                     yield from self._flush(pending)
             t_read = time.perf_counter()
         yield from self._flush(pending)
         if self.counts["frames"] == 0:
             raise InputError("no frames could be animated", self.driving)
+
+    def _network_input(self, pre, color, depth, K):
+        """A face crop's network tensor (steadied with ``opts.steady``) and its ``(eyelid offsets,
+        head pose)`` for the retargeter (None where that driver is off), measured on the crop."""
+        from vfa.data.preprocess import to_tensor
+
+        t = time.perf_counter()
+        off = None if self.eyes is None else self.eyes.offsets(color, depth, K)
+        pose = None if self.head is None else self.head.observe(color, depth, K)
+        if self.steadier is not None:
+            ref = self.head.tracker.reference
+            color, depth = self.steadier(color, depth, K, self.head.driving_motion,
+                                         None if ref is None else ref[0][ref[1]])
+        self.timings["retarget_s"] += time.perf_counter() - t  # the drivers' share of retargeting
+        return to_tensor(color, depth, pre.depth_norm), (off, pose)
 
     def _crop(self, pre, frame):
         """The frame's face crop ``(color, depth, K)``; the first frame fits the crop."""
@@ -214,10 +233,8 @@ class DrivingSession:
         if self.opts.rebase and self.counts["network_frames"] == len(pending):
             # pending[0] is the reference frame: move the avatar by the change from it
             self.counts["controllers_after_rebase"] = self.retargeter.rebase(flow_np[0], rgbd_np[0, 3])
-        for i, (_, drv_color, drv_depth, drv_K) in enumerate(pending):
+        for i, (_, drv_color, _, (off, pose)) in enumerate(pending):
             t = time.perf_counter()
-            off = None if self.eyes is None else self.eyes.offsets(drv_color, drv_depth, drv_K)
-            pose = None if self.head is None else self.head.observe(drv_color, drv_depth, drv_K)
             clean = self.retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3], offsets=off, head_pose=pose)
             self.timings["retarget_s"] += time.perf_counter() - t
             color = ((rgbd_np[i, :3].transpose(1, 2, 0) + 1) * 127.5).clip(0, 255).astype(np.uint8)
@@ -262,6 +279,7 @@ class DrivingSession:
             "retarget": {k: int(v) for k, v in self.retargeter.stats.items()},
             "eyes": None if self.eyes is None else self.eyes.stats,
             "head": None if self.head is None else self.head.stats,
+            "steady": None if self.steadier is None else self.steadier.stats,
             # a network with a landmark motion term (not in the paper): frames MediaPipe found no face on
             "landmark_motion": ({"frames_without_face": self._session.landmark_misses}
                                 if getattr(self._session, "landmarks", False) else None),

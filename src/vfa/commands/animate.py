@@ -34,6 +34,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
                         "of depth-lifted MediaPipe landmarks on the skull refined by ICP on the upper face's "
                         "depth, not in the paper; depth-landmarks: the landmark fit alone) or from the "
                         "network's flow and depth alone")
+    p.add_argument("--no-steady", action="store_true",
+                   help="--head depth: give the network the driving face as it came (the paper's input) "
+                        "instead of steadied onto the first frame by a 2D similarity of its skull landmarks "
+                        "and the skull's depth change (default; not in the paper)")
     p.add_argument("--weights", choices=["geodesic", "euclidean"], default="geodesic",
                    help="controller weights (euclidean is the paper's ablation)")
     p.add_argument("--controllers", default=None,
@@ -83,7 +87,7 @@ def options_from(args):
 
     extra = {} if args.smooth_frames is None else {"smooth_frames": args.smooth_frames}
     return AnimateOptions(**extra, checkpoint=args.checkpoint, motion=args.motion, eyes=args.eyes, head=args.head,
-                          flow=args.flow, expression=args.expression,
+                          steady=not args.no_steady, flow=args.flow, expression=args.expression,
                           weights=args.weights,
                           controllers=args.controllers, yaw_deg=args.yaw, pitch_deg=args.pitch,
                           front=args.front, up=args.up, units=args.units, max_frames=args.max_frames,

@@ -403,7 +403,10 @@ def _score(P: np.ndarray, gt: np.ndarray, face: np.ndarray, upper: np.ndarray, o
 
 
 def _peak_z(P: np.ndarray, gt: np.ndarray) -> dict:
-    """Mean z-displacement of ``(T, V, 3)`` since frame 0 at the frame where the truth's is largest."""
+    """Mean z-displacement of ``(T, V, 3)`` since frame 0 at the frame where the truth's is largest.
+    (The avatar's truth moves by the performer's metric translation; ``vfa animate --head depth``
+    scales it by the ratio of the two skulls' sizes: :func:`evaluate_network` adds the truth so
+    scaled as ``truth_size_scaled``, the head's rotation scaled with it, a few degrees here.)"""
     gz = (gt[:, :, 2] - gt[:1, :, 2]).mean(1)
     t = int(np.argmax(np.abs(gz)))
     pz = (P[t, :, 2] - P[0, :, 2]).mean()
@@ -580,6 +583,10 @@ def evaluate_network(checkpoint, kinds=("same_topology", "remeshed", "dense", "s
                         raise RuntimeError(f"{kind}: animate wrote {P.shape}, ground truth is {gt.shape}")
                     r = _score(P, gt, face, upper, open_frames, fw, blink)
                     r["frames_without_face"] = summary["frames_without_face"]
+                    ratio = (summary.get("head") or {}).get("size_ratio")
+                    if ratio is not None:  # --head depth scales the head's translation by the skulls' sizes
+                        r["head_size_ratio"] = ratio
+                        r["peak_depth_motion_mm"]["truth_size_scaled"] = r["peak_depth_motion_mm"]["truth"] * ratio
                     r["timings_s"] = summary["timings_s"]
                     r["retarget_stats"] = summary["retarget"]
                     r["controllers"] = summary["controllers"]

@@ -188,7 +188,9 @@ class DepthHeadPose:
         tracker: further options of the :class:`DrivingHeadTracker` that measures the motion
             (``refine``, ``outlier_m``, ``landmarks``, ``min_icp_points``).
 
-    ``observe(color, depth_m, K) -> (R (3,3), t (3,))`` world rigid motion of the avatar from rest.
+    ``observe(color, depth_m, K) -> (R (3,3), t (3,))`` world rigid motion of the avatar from rest;
+    ``driving_motion``: the same pose in the driving camera (``X -> R X + t`` on the reference
+    frame's points, after the dead band).
     """
 
     def __init__(self, retargeter, detector=None, min_points: int = 8, dead_band: tuple | None = None,
@@ -212,13 +214,16 @@ class DepthHeadPose:
 
     @property
     def stats(self) -> dict:
-        return self.tracker.stats
+        """The tracker's counts, and ``size_ratio`` (the avatar's skull size over the performer's, by
+        which the head's translation is scaled) once the reference frame is measured."""
+        return {**self.tracker.stats, **({"size_ratio": self.scale} if self._mapped else {})}
 
     def reset(self) -> None:
         self.tracker.reset()
         self._pose = (np.eye(3), np.zeros(3))
         self._held = (np.eye(3), np.zeros(3))  # dead band: the (R_c, delta) followed so far
         self._mapped = False
+        self.driving_motion = (np.eye(3), np.zeros(3))  # the last pose in the driving camera: X -> R X + t
 
     def observe(self, color: np.ndarray, depth_m: np.ndarray, K) -> tuple[np.ndarray, np.ndarray]:
         """One driving frame (``color (H,W,3) uint8``, ``depth_m (H,W)`` metres with 0 = none,
@@ -234,6 +239,7 @@ class DepthHeadPose:
         delta = R_c @ self._c_d + t_c - self._c_d  # the driving skull centroid's displacement
         if self.dead_band is not None:
             R_c, delta = self._backlash(R_c, delta)
+        self.driving_motion = (R_c, self._c_d + delta - R_c @ self._c_d)
         R_a, t_a, c_a = self._R_a, self._t_a, self._c_a
         R_w = R_a.T @ R_c @ R_a
         t_w = R_a.T @ (R_c @ (t_a - c_a) + c_a + self.scale * delta - t_a)
