@@ -6,8 +6,9 @@ the same rule as training) turns it into a face crop and a network tensor; then 
 * ``--motion vfa``: frames are batched through the animation network
   (:class:`vfa.animation.inference.AnimationSession`: the animated RGBD frame and the dense flow
   ``Phi``), and the retargeter moves the controllers through them, with the head's rigid motion
-  from the driving depth (``--head depth``) and the eyelids from MediaPipe (``--eyes landmarks``)
-  when those are on; or
+  from the driving depth (``--head depth``, which also steadies the frames the network sees:
+  :mod:`vfa.data.steady`) and the eyelids from MediaPipe (``--eyes landmarks``) when those are
+  on; both measured on the crop as it came; or
 * ``--motion landmarks`` (the baseline): MediaPipe landmarks relative to the first frame move the
   controllers directly.
 
@@ -149,7 +150,7 @@ class DrivingSession:
         pre = ClipPreprocessor.for_stream(self.stream, self.net_size, opts.crop_face, opts.crop_scale)
         self._last = setup.mesh.vertices
         self._ref_t = self._session = None
-        pending: list = []  # (frame tensor, crop colour, crop depth, (eyelids, head)) waiting for a network batch
+        pending: list = []  # (frame tensor, crop colour, (eyelids, head)) waiting for a network batch
         t_read = time.perf_counter()
         for frame in self.stream:
             self.timings["read_s"] += time.perf_counter() - t_read
@@ -170,7 +171,7 @@ class DrivingSession:
                 x, drivers = self._network_input(pre, color, depth, K_crop)
                 if self._ref_t is None:
                     self._ref_t = x[None]
-                pending.append((x, color, depth, drivers))
+                pending.append((x, color, drivers))
                 if len(pending) >= opts.batch_size:
                     yield from self._flush(pending)
             t_read = time.perf_counter()
@@ -187,9 +188,7 @@ class DrivingSession:
         off = None if self.eyes is None else self.eyes.offsets(color, depth, K)
         pose = None if self.head is None else self.head.observe(color, depth, K)
         if self.steadier is not None:
-            ref = self.head.tracker.reference
-            color, depth = self.steadier(color, depth, K, self.head.driving_motion,
-                                         None if ref is None else ref[0][ref[1]])
+            color, depth = self.steadier(color, depth, K, self.head.driving_motion, self.head.reference_points)
         self.timings["retarget_s"] += time.perf_counter() - t  # the drivers' share of retargeting
         return to_tensor(color, depth, pre.depth_norm), (off, pose)
 
@@ -233,7 +232,7 @@ class DrivingSession:
         if self.opts.rebase and self.counts["network_frames"] == len(pending):
             # pending[0] is the reference frame: move the avatar by the change from it
             self.counts["controllers_after_rebase"] = self.retargeter.rebase(flow_np[0], rgbd_np[0, 3])
-        for i, (_, drv_color, _, (off, pose)) in enumerate(pending):
+        for i, (_, drv_color, (off, pose)) in enumerate(pending):
             t = time.perf_counter()
             clean = self.retargeter.deform_cleaned(flow_np[i], rgbd_np[i, 3], offsets=off, head_pose=pose)
             self.timings["retarget_s"] += time.perf_counter() - t

@@ -36,8 +36,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
                         "network's flow and depth alone")
     p.add_argument("--no-steady", action="store_true",
                    help="--head depth: give the network the driving face as it came (the paper's input) "
-                        "instead of steadied onto the first frame by a 2D similarity of its skull landmarks "
-                        "and the skull's depth change (default; not in the paper)")
+                        "instead of steadied: the head's motion measured from the depth undone on each "
+                        "frame, so the network sees the first frame's head with only the expression "
+                        "changed (default; not in the paper)")
     p.add_argument("--weights", choices=["geodesic", "euclidean"], default="geodesic",
                    help="controller weights (euclidean is the paper's ablation)")
     p.add_argument("--controllers", default=None,

@@ -213,6 +213,13 @@ class DepthHeadPose:
         self.reset()
 
     @property
+    def reference_points(self) -> np.ndarray | None:
+        """``(N,3)`` the reference frame's skull points with depth (driving camera, metres), where
+        :attr:`driving_motion` is measured from; None before the reference frame."""
+        ref = self.tracker.reference
+        return None if ref is None else ref[0][ref[1]]
+
+    @property
     def stats(self) -> dict:
         """The tracker's counts, and ``size_ratio`` (the avatar's skull size over the performer's, by
         which the head's translation is scaled) once the reference frame is measured."""
