@@ -19,10 +19,12 @@ def _motion(deg=(6, -2, 1), move=(0.004, -0.002, -0.03)):
     return R, c + np.asarray(move, float) - R @ c
 
 
-def _plane_render(K, n, d0, R=np.eye(3), t=np.zeros(3), size=48):
+def _plane_render(K, n, d0, R=None, t=None, size=48):
     """Ray-traced color and depth of the textured plane ``n . X = d0`` (reference pose) moved by
     ``X -> R X + t``: each pixel's ray meets the moved plane; the texture is a smooth function of
     the point taken back to the reference pose."""
+    R = np.eye(3) if R is None else R
+    t = np.zeros(3) if t is None else t
     v, u = np.mgrid[0:size, 0:size].astype(float)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     nm, dm = R @ n, d0 + (R @ n) @ t  # the moved plane: (R n) . Y = d0 + (R n) . t
