@@ -2,7 +2,7 @@
 ground truth, so MediaPipe's face mesh is the judge.
 
     python benchmarks/real_video_motion.py --data runs/real128t CKPT [CKPT ...] [--every 4]
-        [--labels A B ...] [--target] [--split train] [--threads 2]
+        [--labels A B ...] [--target] [--steady] [--split train] [--threads 2]
 
 Each clip of ``--data`` (prepared captures, ``vfa prepare``: a real video with its pseudo-depth,
 as ``vfa train`` reads them, without augmentation) is reconstructed from its first frame: source =
@@ -160,6 +160,30 @@ def gains(dm: np.ndarray, nm: np.ndarray) -> np.ndarray:
     return np.where(den > 1e-12, (dm * nm).sum(0) / np.maximum(den, 1e-12), np.nan)
 
 
+def steadied(x: torch.Tensor, K: np.ndarray, depth_norm, tracker=None) -> torch.Tensor:
+    """A clip's network frames ``x (T,4,S,S)`` steadied as ``vfa animate --head depth`` steadies its
+    crops (:class:`vfa.data.steady.DrivingSteadier`): the head's motion since the first frame,
+    measured by ``tracker`` (default :class:`vfa.retarget.headpose.DrivingHeadTracker`, landmarks
+    and ICP on the clip's metric depth, intrinsics ``K (3,3)`` of the ``S`` px frames), undone on
+    each frame; a frame the tracker cannot measure keeps the last motion, as in ``vfa animate``."""
+    from vfa.data.preprocess import to_tensor
+    from vfa.data.steady import DrivingSteadier
+    from vfa.retarget.headpose import DrivingHeadTracker
+
+    tracker = DrivingHeadTracker() if tracker is None else tracker
+    steady = DrivingSteadier()
+    motion, out = (np.eye(3), np.zeros(3)), []
+    for f in x:
+        color = ((f[:3].permute(1, 2, 0).cpu().numpy() + 1) * 127.5).round().clip(0, 255).astype(np.uint8)
+        depth = depth_norm.denormalize(f[3].cpu().numpy()).astype(np.float32)
+        m = tracker.observe(color, depth, K)
+        motion = motion if m is None else m
+        ref = tracker.reference
+        c, d = steady(color, depth, K, motion, None if ref is None else ref[0][ref[1]])
+        out.append(to_tensor(c, d, depth_norm))
+    return torch.stack(out).to(x.dtype)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoints", nargs="+")
@@ -172,6 +196,10 @@ def main(argv=None) -> int:
     ap.add_argument("--target", action="store_true",
                     help="also score the clips' flow target (PairDataset.target_flow): the exact flow of a "
                          "synthetic clip, MediaPipe's mesh flow of a prepared capture (landmark_flows)")
+    ap.add_argument("--steady", action="store_true",
+                    help="the network sees the frames steadied, as vfa animate --head depth shows them "
+                         "(the head's motion measured from the clip's depth undone; the judge reads the frames "
+                         "as they came)")
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -214,6 +242,16 @@ def main(argv=None) -> int:
         lm = frame_landmarks(x)
         names.append(clip.name)
         src, drv = x[:1], x[1:]
+        if a.steady:
+            from vfa.data import layout
+            from vfa.data.depthnorm import DepthNorm
+
+            meta = layout.read_meta(clip.ref)
+            K = np.asarray(meta["K"], float).copy()  # to the S px frames, pixel centres at integers
+            for r, n in ((0, meta["width"]), (1, meta["height"])):
+                K[r, r] *= size / n
+                K[r, 2] = (K[r, 2] + 0.5) * size / n - 0.5
+            drv = steadied(x, K, DepthNorm.from_dict(meta["depth_norm"]))[1:]
         if a.target:
             targets = [ds.target_flow(k, idx[0], j) for j in idx[1:]]
             if all(t[1].any() for t in targets):

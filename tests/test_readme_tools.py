@@ -388,6 +388,47 @@ def test_real_video_motion_carries_landmarks_through_a_translating_flow():
     assert np.isnan(out[0]).all() and np.allclose(out[1], q[1, :2] + [3.0, 0.0], atol=1e-6)
 
 
+def test_real_video_motion_steadies_frames_as_vfa_animate_does():
+    """``--steady``: each frame undone by the tracker's motion (held where it measures none), the
+    reference frame and a still head untouched; the same warp as the session's steadier."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from vfa.data.depthnorm import DepthNorm
+    from vfa.data.preprocess import to_tensor
+    from vfa.data.steady import DrivingSteadier
+
+    rv = _benchmark("real_video_motion")
+    S = 32
+    K = np.array([[60.0, 0, 15.5], [0, 60.0, 15.5], [0, 0, 1]])
+    v, u = np.mgrid[0:S, 0:S]
+    color = np.stack([127 + 100 * np.sin(0.3 * u + 0.2 * v + p) for p in (0, 1, 2)], -1).round().astype(np.uint8)
+    depth = np.full((S, S), 0.5, np.float32)
+    norm = DepthNorm(z0_m=0.5)
+    x = torch.stack([to_tensor(color, depth, norm)] * 4)
+    pts = np.array([[0.0, 0.0, 0.5], [0.03, 0.0, 0.5], [0.0, 0.03, 0.5]])
+    R = Rotation.from_euler("y", 5, degrees=True).as_matrix()
+    t = pts.mean(0) + np.array([0.004, 0, -0.01]) - R @ pts.mean(0)
+
+    class Tracker:  # the reference, a still frame, a moved one, then a miss (the last motion holds)
+        def __init__(self):
+            self.reference = None
+            self.motions = [(np.eye(3), np.zeros(3)), (np.eye(3), np.zeros(3)), (R, t), None]
+
+        def observe(self, c, d, K_):
+            self.reference = (pts, np.ones(3, bool))
+            return self.motions.pop(0)
+
+    got = rv.steadied(x, K, norm, tracker=Tracker())
+    assert torch.equal(got[0], x[0]) and torch.equal(got[1], x[1])
+    session = DrivingSteadier()  # what vfa animate's session does with the same frames and motions
+    for m in [(np.eye(3), np.zeros(3))] * 2 + [(R, t)]:
+        c_want, d_want = session(color, depth, K, m, pts)
+    want = to_tensor(c_want, d_want, norm)
+    assert torch.allclose(got[2], want) and torch.allclose(got[3], want)
+    assert not torch.allclose(got[2], x[2])
+
+
 def test_real_video_motion_refuses_a_folder_without_clips(tmp_path):
     r = _run("benchmarks/real_video_motion.py", "src/vfa/assets/checkpoints/default-small-128", "--data", tmp_path)
     assert r.returncode == 2

@@ -56,13 +56,22 @@ def test_steadier_undoes_the_measured_motion_and_leaves_a_still_head_untouched()
     ref_c, ref_d = _plane_render(K, NORMAL, D0)
     R, t = _motion()
     cur_c, cur_d = _plane_render(K, NORMAL, D0, R, t)
-    st = DrivingSteadier(dead_band=(0, 0))
+    st = DrivingSteadier(dead_band=(0, 0), max_turn_deg=None)
     c0, d0 = st(ref_c, ref_d, K, (np.eye(3), np.zeros(3)), SKULL)
     assert c0 is ref_c and d0 is ref_d  # the reference frame comes back as it came
     got_c, got_d = st(cur_c, cur_d, K, (R, t), SKULL)
     want_c, want_d = warp_rgbd_rigid(cur_c, cur_d, K, R, t, ref_d)
     assert np.array_equal(got_c, want_c) and np.array_equal(got_d, want_d)
-    assert st.stats == {"frames": 2, "frames_unsteadied": 0, "frames_steadied": 1}
+    assert st.stats == {"frames": 2, "frames_unsteadied": 0, "frames_steadied": 1, "frames_turn_capped": 0}
+    # a turn beyond max_turn_deg is undone only up to it, about the same axis (the move in full)
+    capped = DrivingSteadier(dead_band=(0, 0), max_turn_deg=4.0)
+    capped(ref_c, ref_d, K, (np.eye(3), np.zeros(3)), SKULL)
+    R30, t30 = _motion(deg=(30, 0, 0), move=(0.002, 0, -0.01))
+    got_c, got_d = capped(cur_c, cur_d, K, (R30, t30), SKULL)
+    R4, t4 = _motion(deg=(4, 0, 0), move=(0.002, 0, -0.01))
+    want_c, want_d = warp_rgbd_rigid(cur_c, cur_d, K, R4, t4, ref_d)
+    assert np.array_equal(got_c, want_c) and np.abs(got_d - want_d).max() < 1e-6
+    assert capped.stats["frames_turn_capped"] == 1
     # with the default dead band (0.1 degrees, 2 mm) a still head measured a little off is not resampled
     st2 = DrivingSteadier()
     st2(ref_c, ref_d, K, (np.eye(3), np.zeros(3)), SKULL)

@@ -65,6 +65,10 @@ class DrivingSteadier:
     the reference (its depth lifts the later ones); a frame without a motion, points or depth
     comes back unchanged (counted in ``stats``).
 
+    ``max_turn_deg``: a turn beyond this is undone only up to it (about the same axis; the move in
+    full): warping a frame by a large turn with the first frame's depth draws the face wrongly
+    (a real video turning 50 degrees came out with two noses); None: no cap.
+
     ``dead_band = (degrees, metres)``: a backlash on the rotation and on the skull centroid's move:
     the steadying follows the measured motion only by what exceeds the band, so the frames of a
     still head (whose measured position wobbles by a millimetre or so) come back unchanged, not
@@ -72,9 +76,10 @@ class DrivingSteadier:
     world rose by 0.05-0.15 mm).
     """
 
-    def __init__(self, dead_band: tuple = (0.1, 0.002)):
+    def __init__(self, dead_band: tuple = (0.1, 0.002), max_turn_deg: float | None = 10.0):
         self.band_rad, self.band_m = np.radians(float(dead_band[0])), float(dead_band[1])
-        self.stats = {"frames": 0, "frames_unsteadied": 0, "frames_steadied": 0}
+        self.max_turn = None if max_turn_deg is None else np.radians(float(max_turn_deg))
+        self.stats = {"frames": 0, "frames_unsteadied": 0, "frames_steadied": 0, "frames_turn_capped": 0}
         self._ref_depth = None
         self._held = (np.zeros(3), np.zeros(3))  # (rotation vector, centroid move) followed so far
 
@@ -101,5 +106,9 @@ class DrivingSteadier:
         if max(np.abs(hr).max(), np.abs(ht).max()) < 1e-12:  # nothing to undo: not resampled
             return color, depth
         self.stats["frames_steadied"] += 1
+        turn = float(np.linalg.norm(hr))
+        if self.max_turn is not None and turn > self.max_turn:  # undo only the first max_turn of a turn
+            self.stats["frames_turn_capped"] += 1
+            hr = hr * (self.max_turn / turn)
         Rh = Rotation.from_rotvec(hr).as_matrix()
         return warp_rgbd_rigid(color, depth, K, Rh, c + ht - Rh @ c, self._ref_depth)
