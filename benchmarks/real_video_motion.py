@@ -178,8 +178,7 @@ def steadied(x: torch.Tensor, K: np.ndarray, depth_norm, tracker=None) -> torch.
         depth = depth_norm.denormalize(f[3].cpu().numpy()).astype(np.float32)
         m = tracker.observe(color, depth, K)
         motion = motion if m is None else m
-        ref = tracker.reference
-        c, d = steady(color, depth, K, motion, None if ref is None else ref[0][ref[1]])
+        c, d = steady(color, depth, K, motion, tracker.reference_points)
         out.append(to_tensor(c, d, depth_norm))
     return torch.stack(out).to(x.dtype)
 
@@ -245,12 +244,10 @@ def main(argv=None) -> int:
         if a.steady:
             from vfa.data import layout
             from vfa.data.depthnorm import DepthNorm
+            from vfa.data.preprocess import crop_K
 
             meta = layout.read_meta(clip.ref)
-            K = np.asarray(meta["K"], float).copy()  # to the S px frames, pixel centres at integers
-            for r, n in ((0, meta["width"]), (1, meta["height"])):
-                K[r, r] *= size / n
-                K[r, 2] = (K[r, 2] + 0.5) * size / n - 0.5
+            K = crop_K(meta["K"], None, size, meta["width"], meta["height"])  # to the S px frames
             drv = steadied(x, K, DepthNorm.from_dict(meta["depth_norm"]))[1:]
         if a.target:
             targets = [ds.target_flow(k, idx[0], j) for j in idx[1:]]

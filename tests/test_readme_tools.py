@@ -412,11 +412,11 @@ def test_real_video_motion_steadies_frames_as_vfa_animate_does():
 
     class Tracker:  # the reference, a still frame, a moved one, then a miss (the last motion holds)
         def __init__(self):
-            self.reference = None
+            self.reference_points = None
             self.motions = [(np.eye(3), np.zeros(3)), (np.eye(3), np.zeros(3)), (R, t), None]
 
         def observe(self, c, d, K_):
-            self.reference = (pts, np.ones(3, bool))
+            self.reference_points = pts
             return self.motions.pop(0)
 
     got = rv.steadied(x, K, norm, tracker=Tracker())

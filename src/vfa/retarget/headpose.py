@@ -150,6 +150,12 @@ class DrivingHeadTracker:
             R_c, t_c = self._icp(R_c, t_c, depth_m, K)
         return R_c, t_c
 
+    @property
+    def reference_points(self) -> np.ndarray | None:
+        """``(N,3)`` the reference frame's skull points with depth (driving camera, metres); None
+        before the reference frame."""
+        return None if self.reference is None else self.reference[0][self.reference[1]]
+
     def _set_icp_reference(self, color, depth_m, K) -> None:
         """The reference frame's upper-face depth pixels (None: ICP off or too few of them)."""
         self._icp_ref = None
@@ -214,10 +220,8 @@ class DepthHeadPose:
 
     @property
     def reference_points(self) -> np.ndarray | None:
-        """``(N,3)`` the reference frame's skull points with depth (driving camera, metres), where
-        :attr:`driving_motion` is measured from; None before the reference frame."""
-        ref = self.tracker.reference
-        return None if ref is None else ref[0][ref[1]]
+        """:attr:`DrivingHeadTracker.reference_points`: where :attr:`driving_motion` is measured from."""
+        return self.tracker.reference_points
 
     @property
     def stats(self) -> dict:
