@@ -257,6 +257,9 @@ def test_trainer_flow_term(tmp_path, tiny_world):
     res = Trainer(cfg, out_dir=tmp_path / "runs").run()
     logged = [l for l in (Path(res["run_dir"]) / "log.jsonl").read_text().splitlines() if "loss/flow" in l]
     assert logged and float(json.loads(logged[-1])["loss/flow"]) > 0
+    tr = Trainer(cfg.replace(steady_pairs=0.5, steady_max_turn_deg=5.0, steps=1), out_dir=tmp_path / "runs")
+    tr.run()  # steadied pairs train too, with the options handed to the dataset
+    assert tr.dataset.steady_pairs == 0.5 and tr.dataset.steady_max_turn == pytest.approx(np.radians(5))
     with pytest.raises(InputError, match="lambda_flow"):
         TrainConfig.of(lambda_flow=-1.0).validate()
     with pytest.raises(InputError, match="rec_depth_weight"):

@@ -179,6 +179,10 @@ def test_rgb_only_video_has_no_depth(tmp_path):
     item = data[1]
     assert item["has_depth"].item() is False
     assert torch.all(item["source"][3] == -1)
+    # steadied pairs need the head's motion and depth: an RGB video's pairs never are
+    data = ds.PairDataset(tmp_path / "vox", size=32, crop_face=False, pairs_per_clip=2, augment=False,
+                          steady_pairs=1.0)
+    assert not any(data[i]["steadied"].item() for i in range(len(data)))
 
 
 def test_preprocess_background_removal_crop_and_K():

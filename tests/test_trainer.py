@@ -228,6 +228,10 @@ def test_config_errors_are_input_errors(tmp_path):
         tiny_cfg(batch_size=0).validate()
     with pytest.raises(InputError, match="needs init"):
         tiny_cfg(stage="flow").validate()
+    with pytest.raises(InputError, match=r"steady_pairs should be in \[0, 1\], got 1.5"):
+        tiny_cfg(steady_pairs=1.5).validate()
+    with pytest.raises(InputError, match="steady_max_turn_deg should be > 0 or null"):
+        tiny_cfg(steady_max_turn_deg=0).validate()
     with pytest.raises(InputError, match="unknown training options"):
         TrainConfig.from_dict({"stepz": 3})
     p = tmp_path / "c.yaml"

@@ -28,14 +28,16 @@ with ``landmark_flows``). :func:`flip_flow` mirrors a flow with its images.
 :func:`expression_motion` splits off the part of that motion the head pose does not explain: per
 driving pixel, how far (in pixels) the surface point has moved by the *expression* alone, for the
 flow term's ``flow_expression_weight`` (the motion of lips and lids next to the head's).
+:class:`ClipHeadMotion` is the head's rigid motion between two frames of such a clip, for
+steadied training pairs (``PairDataset(steady_pairs=...)``; not in the paper).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["correspondence_flow", "expression_motion", "frame_hits", "ClipFlows", "LandmarkFlows", "flip_flow",
-           "downsample_flow"]
+__all__ = ["correspondence_flow", "expression_motion", "frame_hits", "ClipFlows", "LandmarkFlows", "ClipHeadMotion",
+           "flip_flow", "downsample_flow"]
 
 
 def frame_hits(vertices: np.ndarray, faces: np.ndarray, camera):
@@ -225,6 +227,60 @@ class LandmarkFlows(_MeshFlows):
     def expression(self, source: int, driving: int) -> np.ndarray:
         """Zeros ``(S, S) float32``: without the head's pose the expression's share is unknown."""
         return np.zeros((self.camera.height, self.camera.width), np.float32)
+
+
+class ClipHeadMotion:
+    """The head's rigid motion between frames of one clip, from its skull points.
+
+    ``ClipHeadMotion(points)``: ``points (T,N,3)`` the skull points of every frame in the camera
+    frame (metres; :data:`vfa.retarget.rigid.STABLE_LANDMARKS`). ``motion(i, j) -> (rotvec (3,),
+    centre_move (3,), centre (3,))``: frame ``i``'s skull turned by ``rotvec`` (radians) about its
+    centroid ``centre`` and moved by ``centre_move`` lands on frame ``j``'s (least squares,
+    :func:`vfa.retarget.rigid.kabsch`), the same parts :class:`vfa.data.steady.DrivingSteadier`
+    works in. :meth:`from_gt`: a synthetic clip's mesh (its vertices on MediaPipe's skull landmarks,
+    taken into the camera frame); :meth:`from_landmarks`: a prepared capture's face mesh
+    (:func:`vfa.data.pseudo_depth.landmarks_to_camera`).
+    """
+
+    def __init__(self, points):
+        self.points = np.asarray(points, np.float64)
+
+    @classmethod
+    def from_gt(cls, gt_path) -> "ClipHeadMotion":
+        from vfa.retarget.rigid import STABLE_LANDMARKS
+
+        with np.load(gt_path) as g:
+            missing = [k for k in ("vertices", "landmark_vertex_ids", "camera_R", "camera_t") if k not in g]
+            if missing:
+                raise ValueError(f"{gt_path}: ground truth lacks {missing}")
+            ids = np.asarray(g["landmark_vertex_ids"], np.int64)[list(STABLE_LANDMARKS)]
+            world = np.asarray(g["vertices"][:, ids], np.float64)
+            R, t = np.asarray(g["camera_R"], np.float64), np.asarray(g["camera_t"], np.float64)
+        return cls(world @ R.T + t)
+
+    @classmethod
+    def from_landmarks(cls, landmarks_path, K) -> "ClipHeadMotion":
+        from vfa.data.pseudo_depth import landmarks_to_camera
+        from vfa.retarget.rigid import STABLE_LANDMARKS
+
+        with np.load(landmarks_path) as g:
+            if "landmarks" not in g:
+                raise ValueError(f"{landmarks_path}: no 'landmarks' array")
+            lm = np.asarray(g["landmarks"], np.float64)
+        if lm.ndim != 3 or lm.shape[1:] != (468, 3):
+            raise ValueError(f"{landmarks_path}: landmarks should be (T, 468, 3), got {lm.shape}")
+        lm[..., :2] -= 0.5  # MediaPipe puts pixel i's centre at i + 0.5, the camera at i
+        return cls(np.stack([landmarks_to_camera(f, K)[list(STABLE_LANDMARKS)] for f in lm]))
+
+    def __call__(self, i: int, j: int):
+        from scipy.spatial.transform import Rotation
+
+        from vfa.retarget.rigid import kabsch
+
+        P, Q = self.points[i], self.points[j]
+        R, t = kabsch(P, Q)
+        c = P.mean(0)
+        return Rotation.from_matrix(R).as_rotvec(), R @ c + t - c, c
 
 
 def flip_flow(flow, valid):

@@ -325,6 +325,17 @@ class PairDataset(torch.utils.data.Dataset):
     ``landmarks=True`` adds ``landmarks (2,478,3)`` float32, MediaPipe's landmarks of the source and
     driving frames as returned (after the flip; :func:`vfa.animation.landmark_motion.frame_landmarks`),
     NaN where no face is found; found once per clip frame and flip and kept (per worker).
+
+    ``steady_pairs`` (**not in the paper**; 0: never): the probability that a pair's driving frame is
+    steadied onto the source frame's head pose, as ``vfa animate --head depth`` steadies its driving
+    frames onto the first one (:mod:`vfa.data.steady`, the turn undone up to ``steady_max_turn_deg``
+    about its axis and the rest left): the head's rigid motion between the two frames
+    (:class:`vfa.data.correspondence.ClipHeadMotion`, synthetic clips with ground truth and prepared
+    captures with their face mesh; others are never steadied) is undone on the driving frame's color
+    and depth, and its flow targets go through the same lookup; the item's ``steadied`` bool tensor
+    says whether it was. The motion codes of a steadied pair give the driving frame the source's
+    pose (exact but for the part of a turn beyond the cap), the landmarks are found on the
+    steadied frame (not kept).
     """
 
     def __init__(self, root, size: int, data_format: str = "auto", split: str | None = "train",
@@ -332,8 +343,12 @@ class PairDataset(torch.utils.data.Dataset):
                  remove_background: bool | None = None, pairs_per_clip: int = 16,
                  max_frame_gap: int | None = None, augment: bool = True, flip_p: float = 0.5,
                  jitter=(0.1, 0.1, 0.1, 0.05), seed: int = 0, flow_targets: bool = False,
-                 motion_targets: bool = False, landmark_flows: bool = False, landmarks: bool = False):
+                 motion_targets: bool = False, landmark_flows: bool = False, landmarks: bool = False,
+                 steady_pairs: float = 0.0, steady_max_turn_deg: float | None = 10.0):
         self.size = int(size)
+        self.steady_pairs = float(steady_pairs)
+        self.steady_max_turn = None if steady_max_turn_deg is None else np.radians(float(steady_max_turn_deg))
+        self._head: dict[int, object] = {}
         self.landmarks = bool(landmarks)
         self._landmarks: dict[tuple[int, int, bool], np.ndarray] = {}
         self.flow_targets = bool(flow_targets)
@@ -425,11 +440,19 @@ class PairDataset(torch.utils.data.Dataset):
         prep = self._prep[k]
         i, j = self._pick(rng, clip.n_frames)
         frames = read_clip_frames(clip, [i, j])
-        src, drv = (prep.tensor(c, d) for c, d in frames)
         has_depth = clip.has_depth
         flip = rng.random() < self.flip_p
         jit = [1 + rng.uniform(-v, v) for v in self.jitter[:3]] + [rng.uniform(-1, 1)
                                                                   * self.jitter[3]]
+        steady = None  # drawn only when asked for: the other draws stay those of an unsteadied run
+        if self.steady_pairs > 0 and i != j and has_depth and rng.random() < self.steady_pairs:
+            steady = self._steadying(k, i, j, frames[0][1])
+            if steady is not None:
+                from vfa.data.steady import warp_rgbd_rigid
+
+                R, t, lookup = steady
+                frames[1] = warp_rgbd_rigid(*frames[1], self._native_K(k), R, t, frames[0][1], lookup=lookup)
+        src, drv = (prep.tensor(c, d) for c, d in frames)
         if self.augment:
             pair = torch.stack([src, drv])
             if flip:
@@ -440,8 +463,12 @@ class PairDataset(torch.utils.data.Dataset):
             src, drv = pair[0], pair[1]
         item = {"source": src, "driving": drv, "has_depth": torch.tensor(has_depth),
                 "clip": k, "frames": torch.tensor([i, j])}
+        if self.steady_pairs > 0:
+            item["steadied"] = torch.tensor(steady is not None)
         if self.flow_targets:
             flow, valid, expression = self._flow(k, i, j)
+            if steady is not None:
+                flow, valid, expression = self._steady_flow(flow, valid, expression, steady[2])
             if self.augment and flip:
                 from vfa.data.correspondence import flip_flow
 
@@ -450,8 +477,15 @@ class PairDataset(torch.utils.data.Dataset):
             item["flow"], item["flow_valid"] = torch.from_numpy(flow), torch.from_numpy(valid)
             item["flow_expression"] = torch.from_numpy(expression)
         if self.landmarks:
-            item["landmarks"] = torch.from_numpy(np.stack([self._frame_landmarks(k, f, self.augment and flip, x)
-                                                           for f, x in ((i, src), (j, drv))]))
+            flipped = self.augment and flip
+            marks = [self._frame_landmarks(k, i, flipped, src)]
+            if steady is None:
+                marks.append(self._frame_landmarks(k, j, flipped, drv))
+            else:  # a frame made for this pair: not kept
+                from vfa.animation.landmark_motion import frame_landmarks
+
+                marks.append(frame_landmarks(drv[None])[0].astype(np.float32))
+            item["landmarks"] = torch.from_numpy(np.stack(marks))
         if self.motion_targets:
             codes = self.motion_codes(k, self.augment and flip)
             if codes is None:
@@ -460,9 +494,60 @@ class PairDataset(torch.utils.data.Dataset):
                 item["motion"] = torch.zeros(2, len(MOTION_CODE_NAMES))
                 item["motion_valid"] = torch.tensor(False)
             else:
-                item["motion"] = torch.from_numpy(codes[[i, j]])
+                pair_codes = codes[[i, j]].copy()
+                if steady is not None:
+                    from vfa.synthetic.expressions import POSE_NAMES
+
+                    pair_codes[1, -len(POSE_NAMES):] = pair_codes[0, -len(POSE_NAMES):]
+                item["motion"] = torch.from_numpy(pair_codes)
                 item["motion_valid"] = torch.tensor(True)
         return item
+
+    def _native_K(self, k: int) -> np.ndarray:
+        from vfa.data import layout
+
+        return np.asarray(layout.read_meta(self.clips[k].ref)["K"], np.float64)
+
+    def head_motion(self, k: int):
+        """Clip ``k``'s :class:`vfa.data.correspondence.ClipHeadMotion`, or None where its head's motion
+        is not known (not a layout clip, or one without ground truth or a face mesh)."""
+        if k not in self._head:
+            motion, clip = None, self.clips[k]
+            if clip.kind == "layout":
+                from vfa.data.correspondence import ClipHeadMotion
+
+                if clip.ref.gt_path.is_file():
+                    motion = ClipHeadMotion.from_gt(clip.ref.gt_path)
+                elif clip.ref.landmarks_path.is_file():
+                    motion = ClipHeadMotion.from_landmarks(clip.ref.landmarks_path, self._native_K(k))
+            self._head[k] = motion
+        return self._head[k]
+
+    def _steadying(self, k: int, i: int, j: int, source_depth):
+        """``(R, t, lookup)``: the motion that steadies driving frame ``j`` onto source frame ``i``
+        (its turn capped) and :func:`vfa.data.steady.rigid_lookup`'s maps at ``size``; None when
+        the clip's head motion is unknown or the frames are not at ``size`` (a face-cropped clip)."""
+        motion = self.head_motion(k)
+        crop = self.crop_face if self.crop_face is not None else (self.clips[k].kind != "layout")
+        if motion is None or crop or source_depth is None or source_depth.shape != (self.size, self.size):
+            return None
+        from vfa.data.steady import capped_motion, rigid_lookup
+
+        R, t, _ = capped_motion(*motion(i, j), self.steady_max_turn)
+        return R, t, rigid_lookup(self._native_K(k), R, t, source_depth)
+
+    @staticmethod
+    def _steady_flow(flow, valid, expression, lookup):
+        """A driving frame's flow targets looked up where :func:`warp_rgbd_rigid` looked up its
+        pixels: flow and expression motion bilinear, valid only where all four neighbours were."""
+        import cv2
+
+        mu, mv = lookup
+        border = dict(borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        flow = cv2.remap(np.ascontiguousarray(flow, np.float32), mu, mv, cv2.INTER_LINEAR, **border)
+        ok = cv2.remap(valid.astype(np.float32), mu, mv, cv2.INTER_LINEAR, **border) > 1 - 1e-4
+        expression = cv2.remap(np.ascontiguousarray(expression, np.float32), mu, mv, cv2.INTER_LINEAR, **border)
+        return flow.astype(np.float32), ok, expression.astype(np.float32)
 
     def frames(self, k: int, indices) -> torch.Tensor:
         """Frames ``indices`` of clip ``k`` as the network sees them, without augmentation:

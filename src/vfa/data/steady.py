@@ -21,21 +21,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DrivingSteadier", "warp_rgbd_rigid"]
+__all__ = ["DrivingSteadier", "capped_motion", "rigid_lookup", "warp_rgbd_rigid"]
 
 
-def warp_rgbd_rigid(color: np.ndarray, depth: np.ndarray, K, R, t, ref_depth: np.ndarray):
-    """``color (H,W,3) uint8`` and ``depth (H,W)`` metres (0 = none) of a head moved by ``X -> R X + t``
-    (camera frame, intrinsics ``K (3,3)``, pixel centres at integers) since the reference frame,
-    shown as if it had not moved. Each output pixel is lifted with the reference frame's depth
-    ``ref_depth (H,W)`` (its median where that has none), moved by the motion and looked up in
-    this frame (color bilinear, depth nearest: never a blend of a face's depth and the
-    background's 0, which stays 0); the point found there is moved back and its depth kept.
-    Geometry that the expression changed since the reference frame is lifted with the reference's
-    depth: a small error, the motion times that change."""
-    import cv2
-
-    H, W = depth.shape
+def rigid_lookup(K, R, t, ref_depth: np.ndarray):
+    """Where each pixel of a steadied frame is looked up in the moved frame: ``(mu, mv)``, two
+    ``(H,W) float32`` pixel maps (``cv2.remap``'s). Each pixel of the reference frame is lifted with
+    ``ref_depth (H,W)`` metres (its median where that has none), moved by ``X -> R X + t`` (camera
+    frame, intrinsics ``K (3,3)``, pixel centres at integers) and projected. Anything known per pixel
+    of the moved frame (a flow, a mask) goes through the same maps as its image
+    (:func:`warp_rgbd_rigid`)."""
+    H, W = ref_depth.shape
     K = np.asarray(K, np.float64)
     R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
     fg = ref_depth > 0
@@ -45,6 +41,24 @@ def warp_rgbd_rigid(color: np.ndarray, depth: np.ndarray, K, R, t, ref_depth: np
     X = rays * z[..., None] @ R.T + t
     mu = (K[0, 0] * X[..., 0] / X[..., 2] + K[0, 2]).astype(np.float32)
     mv = (K[1, 1] * X[..., 1] / X[..., 2] + K[1, 2]).astype(np.float32)
+    return mu, mv
+
+
+def warp_rgbd_rigid(color: np.ndarray, depth: np.ndarray, K, R, t, ref_depth: np.ndarray, lookup=None):
+    """``color (H,W,3) uint8`` and ``depth (H,W)`` metres (0 = none) of a head moved by ``X -> R X + t``
+    (camera frame, intrinsics ``K (3,3)``, pixel centres at integers) since the reference frame,
+    shown as if it had not moved. Each output pixel is lifted with the reference frame's depth
+    ``ref_depth (H,W)`` (its median where that has none), moved by the motion and looked up in
+    this frame (color bilinear, depth nearest: never a blend of a face's depth and the
+    background's 0, which stays 0); the point found there is moved back and its depth kept.
+    Geometry that the expression changed since the reference frame is lifted with the reference's
+    depth: a small error, the motion times that change. ``lookup``: :func:`rigid_lookup`'s maps
+    for these arguments when the caller has them."""
+    import cv2
+
+    K = np.asarray(K, np.float64)
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    mu, mv = lookup if lookup is not None else rigid_lookup(K, R, t, ref_depth)
     c = cv2.remap(color, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     d = cv2.remap(np.asarray(depth, np.float32), mu, mv, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                   borderValue=0).astype(np.float64)
@@ -52,6 +66,22 @@ def warp_rgbd_rigid(color: np.ndarray, depth: np.ndarray, K, R, t, ref_depth: np
     Xc = np.stack([(mu - K[0, 2]) / K[0, 0], (mv - K[1, 2]) / K[1, 1], np.ones_like(mu)], -1) * d[..., None]
     zr = ((Xc - t) @ R)[..., 2]
     return c, np.where(d > 0, zr, 0).astype(np.float32)
+
+
+def capped_motion(rotvec, centre_move, centre, max_turn_rad: float | None):
+    """The rigid motion ``(R (3,3), t (3,), capped)`` that turns by ``rotvec (3,)`` (radians) about
+    ``centre (3,)`` and moves it by ``centre_move (3,)``, the turn shortened to ``max_turn_rad``
+    about the same axis where it is larger (None: not); ``capped`` says whether it was."""
+    from scipy.spatial.transform import Rotation
+
+    rotvec = np.asarray(rotvec, np.float64)
+    turn = float(np.linalg.norm(rotvec))
+    capped = max_turn_rad is not None and turn > max_turn_rad
+    if capped:
+        rotvec = rotvec * (max_turn_rad / turn)
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    c = np.asarray(centre, np.float64)
+    return R, c + np.asarray(centre_move, np.float64) - R @ c, capped
 
 
 class DrivingSteadier:
@@ -106,9 +136,6 @@ class DrivingSteadier:
         if max(np.abs(hr).max(), np.abs(ht).max()) < 1e-12:  # nothing to undo: not resampled
             return color, depth
         self.stats["frames_steadied"] += 1
-        turn = float(np.linalg.norm(hr))
-        if self.max_turn is not None and turn > self.max_turn:  # undo only the first max_turn of a turn
-            self.stats["frames_turn_capped"] += 1
-            hr = hr * (self.max_turn / turn)
-        Rh = Rotation.from_rotvec(hr).as_matrix()
-        return warp_rgbd_rigid(color, depth, K, Rh, c + ht - Rh @ c, self._ref_depth)
+        Rh, th, capped = capped_motion(hr, ht, c, self.max_turn)
+        self.stats["frames_turn_capped"] += int(capped)
+        return warp_rgbd_rigid(color, depth, K, Rh, th, self._ref_depth)

@@ -46,6 +46,10 @@ class DataOptions:
     max_frame_gap: int | None = None  # |source - driving| frame distance cap (None: any)
     landmark_flows: bool = False  # lambda_flow also on prepared captures, against the flow of
     #                               their MediaPipe face mesh (vfa.data.correspondence.LandmarkFlows)
+    steady_pairs: float = 0.0  # probability that a pair's driving frame is steadied onto the source's
+    #                            head pose, as `vfa animate --head depth` steadies (not in the paper;
+    #                            clips with known head motion; vfa.data.datasets.PairDataset)
+    steady_max_turn_deg: float | None = 10.0  # the most of a turn a steadied pair undoes (null: all)
     augment: bool = True
     flip_p: float = 0.5
     jitter: tuple = (0.1, 0.1, 0.1, 0.05)  # brightness, contrast, saturation, hue
@@ -218,6 +222,9 @@ class TrainConfig:
         need(d.depth_scale_m is None or d.depth_scale_m > 0,
              f"depth_scale_m (metres per depth unit) should be > 0 or null, got {d.depth_scale_m}")
         need(0 <= d.flip_p <= 1, f"flip_p should be in [0, 1], got {d.flip_p}")
+        need(0 <= d.steady_pairs <= 1, f"steady_pairs should be in [0, 1], got {d.steady_pairs}")
+        need(d.steady_max_turn_deg is None or d.steady_max_turn_deg > 0,
+             f"steady_max_turn_deg should be > 0 or null, got {d.steady_max_turn_deg}")
         need(len(d.jitter) == 4 and all(v >= 0 for v in d.jitter),
              f"jitter should be 4 values >= 0 (brightness, contrast, saturation, hue), got {d.jitter}")
         need(len(o.betas) == 2 and all(0 <= b < 1 for b in o.betas),

@@ -266,7 +266,8 @@ class Trainer:
                            seed=cfg.run.seed, flow_targets=cfg.loss.lambda_flow > 0,
                            motion_targets=max(cfg.loss.lambda_motion, cfg.loss.lambda_reader_code,
                                               cfg.loss.lambda_reader_pose) > 0,
-                           landmark_flows=cfg.data.landmark_flows,
+                           landmark_flows=cfg.data.landmark_flows, steady_pairs=cfg.data.steady_pairs,
+                           steady_max_turn_deg=cfg.data.steady_max_turn_deg,
                            landmarks=bool(getattr(self.model_config, "motion_landmarks", 0)))
 
     def _build_model(self):
