@@ -178,6 +178,23 @@ def test_rigid_translation_is_reproduced(scene, blend_mode):
     assert err.max() < 3e-4, err.max()  # 0.3 mm (depth interpolation between pixel centres)
 
 
+def test_dead_band_gates_each_controller_motion(scene):
+    """``dead_band_rel``: a controller's displacement ``d`` is scaled by ``|d|^4 / (|d|^4 + b^4)``:
+    half of it at the band, nearly all of it at three bands, nearly none at a third of one (the
+    paper's blend of raw translations, ``head=None``, so a translation is all displacement)."""
+    mesh, cam, ctrl, _ = scene
+    band = 0.003
+    rt = MeshRetargeter(mesh, cam, controllers=ctrl, head=None, dead_band_rel=band / mesh.scale, cache_dir=None)
+    assert rt.dead_band == pytest.approx(band)
+    direction = np.array([0.4, -0.3, 1.0]) / np.linalg.norm([0.4, -0.3, 1.0])
+    for length, kept in ((band, 0.5), (3 * band, 81 / 82), (band / 3, 1 / 82)):
+        gt = mesh.with_vertices(mesh.vertices + length * direction)
+        flow, depth = oracle_flow(mesh.vertices, gt, cam)
+        out = rt.deform_cleaned(flow, depth)
+        err = np.linalg.norm(out - mesh.vertices - kept * length * direction, axis=1)
+        assert np.median(err) < 1e-4 and err.max() < 4e-4, (length, np.median(err), err.max())
+
+
 def test_geodesic_keeps_upper_lip_still_when_mouth_opens():
     """The paper's ablation in miniature: lower lip moves down, upper lip stays."""
     mesh = dome(n=81, slit=True)

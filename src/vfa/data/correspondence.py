@@ -195,6 +195,23 @@ class ClipFlows(_MeshFlows):
                                  self.pose[driving], self.faces, self.camera, self.hits(driving))
 
 
+def capture_mesh(landmarks_path, K) -> np.ndarray:
+    """A prepared capture's MediaPipe face mesh (``landmarks/<clip>.npz``, ``(T, 468, 3)`` pixels) in
+    the camera frame of intrinsics ``K (3,3)``: ``(T, 468, 3)`` float64 metres
+    (:func:`vfa.data.pseudo_depth.landmarks_to_camera`). ``ValueError`` naming the file when it
+    holds no such array."""
+    from vfa.data.pseudo_depth import landmarks_to_camera
+
+    with np.load(landmarks_path) as g:
+        if "landmarks" not in g:
+            raise ValueError(f"{landmarks_path}: no 'landmarks' array")
+        lm = np.asarray(g["landmarks"], np.float64)
+    if lm.ndim != 3 or lm.shape[1:] != (468, 3):
+        raise ValueError(f"{landmarks_path}: landmarks should be (T, 468, 3), got {lm.shape}")
+    lm[..., :2] -= 0.5  # MediaPipe puts pixel i's centre at i + 0.5, the camera at i
+    return np.stack([landmarks_to_camera(f, K) for f in lm])
+
+
 class LandmarkFlows(_MeshFlows):
     """Flows between frames of a prepared capture from its face mesh (``landmarks/<clip>.npz``).
 
@@ -207,19 +224,11 @@ class LandmarkFlows(_MeshFlows):
 
     def __init__(self, landmarks_path, K, native_size: tuple[int, int], size: int,
                  depth_tol_m: float = 0.003, max_cached_frames: int = 512):
-        from vfa.data.pseudo_depth import landmarks_to_camera
         from vfa.geometry.camera import Camera
         from vfa.synthetic.template import face_template
 
-        with np.load(landmarks_path) as g:
-            if "landmarks" not in g:
-                raise ValueError(f"{landmarks_path}: no 'landmarks' array")
-            lm = np.asarray(g["landmarks"], np.float64)
-        if lm.ndim != 3 or lm.shape[1:] != (468, 3):
-            raise ValueError(f"{landmarks_path}: landmarks should be (T, 468, 3), got {lm.shape}")
         w, h = native_size
-        lm[..., :2] -= 0.5  # MediaPipe puts pixel i's centre at i + 0.5, the camera at i
-        vertices = np.stack([landmarks_to_camera(f, K) for f in lm])
+        vertices = capture_mesh(landmarks_path, K)
         cam = Camera(np.asarray(K, np.float64), int(w), int(h))
         cam = cam if (w, h) == (size, size) else cam.resized(size, size)
         self._setup(vertices, np.asarray(face_template().faces, np.int64), cam, depth_tol_m, max_cached_frames)
@@ -260,17 +269,9 @@ class ClipHeadMotion:
 
     @classmethod
     def from_landmarks(cls, landmarks_path, K) -> "ClipHeadMotion":
-        from vfa.data.pseudo_depth import landmarks_to_camera
         from vfa.retarget.rigid import STABLE_LANDMARKS
 
-        with np.load(landmarks_path) as g:
-            if "landmarks" not in g:
-                raise ValueError(f"{landmarks_path}: no 'landmarks' array")
-            lm = np.asarray(g["landmarks"], np.float64)
-        if lm.ndim != 3 or lm.shape[1:] != (468, 3):
-            raise ValueError(f"{landmarks_path}: landmarks should be (T, 468, 3), got {lm.shape}")
-        lm[..., :2] -= 0.5  # MediaPipe puts pixel i's centre at i + 0.5, the camera at i
-        return cls(np.stack([landmarks_to_camera(f, K)[list(STABLE_LANDMARKS)] for f in lm]))
+        return cls(capture_mesh(landmarks_path, K)[:, list(STABLE_LANDMARKS)])
 
     def __call__(self, i: int, j: int):
         from scipy.spatial.transform import Rotation

@@ -34,9 +34,14 @@ __all__ = ["MeshRetargeter", "to_numpy_frame", "NETWORK_FILTERS"]
 #: filtering is not here but after the rig, on the vertices (``AnimateOptions.smooth_frames``, a
 #: centred filter without lag): the causal One-Euro filters this rig also has (``one_euro``,
 #: ``head_one_euro``, ``offsets_one_euro``) lowered the jitter as much only by delaying fast motion,
-#: which cost a sixth of the deforming vertices' motion on held-out people. The exact flow needs
-#: no filter.
-NETWORK_FILTERS = {"smooth_vertices": (0.6, 20)}
+#: which cost a sixth of the deforming vertices' motion on held-out people. The soft gate on the
+#: controllers' displacements (``dead_band_rel``, about 0.75 mm on a head) takes out the network's
+#: wobble where the face is still: held-out people's mean error with a still head 1.32 -> 1.23 mm,
+#: with head motion 1.78 -> 1.71, the deforming vertices' share level (54 / 52 %; a band of 1.2 mm:
+#: 1.16 / 1.64 mm, but the pucker's, brows' and blink's shares 3-5 points down; a soft threshold
+#: that shortens every motion by 1 mm: 1.09 / 1.53 mm, the deforming vertices 48 / 47 %). The
+#: exact flow needs no filter.
+NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "dead_band_rel": 0.003}
 
 
 def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:
@@ -115,6 +120,11 @@ class MeshRetargeter:
             opening: upper teeth with the upper lip and nose, lower teeth with the lower lip and
             chin; not by per-vertex blending, which stretches them. An int n: the n controllers
             nearest to the centroid instead (they straddle the lips). False: blended like the rest.
+        dead_band_rel: a soft gate on each controller's (head-frame) displacement ``d`` after the
+            filters, ``d |d|^4 / (|d|^4 + b^4)`` with ``b = dead_band_rel * mesh size``: motion well
+            within ``b`` (a network's flow wobbling where the face is still) vanishes, motion of a
+            few ``b`` passes nearly whole (half at ``b``, 94 % at ``2b``); the eyelid offsets,
+            measured, are added after it. None = off (the paper).
     """
 
     def __init__(
@@ -141,6 +151,7 @@ class MeshRetargeter:
         head_one_euro: tuple | None = None,
         rigid_parts: bool | int | str = True,
         offsets_one_euro: tuple | None = None,
+        dead_band_rel: float | None = None,
     ):
         if weights not in ("geodesic", "euclidean"):
             raise ValueError(f"weights must be 'geodesic' or 'euclidean', got {weights!r}")
@@ -172,6 +183,7 @@ class MeshRetargeter:
         self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
         self.one_euro, self.head_one_euro = one_euro, head_one_euro
         self.offsets_one_euro = offsets_one_euro
+        self.dead_band = None if dead_band_rel is None else float(dead_band_rel) * mesh.scale
         self.fps = 30.0
         stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
         self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
@@ -429,6 +441,9 @@ class MeshRetargeter:
             from vfa.retarget.filters import smooth_on_graph
 
             t = np.where(valid[:, None], smooth_on_graph(t, self._neighbours, valid, *self.smooth_controllers), 0.0)
+        if self.dead_band is not None:  # a soft gate: displacements well within the band vanish
+            n4 = (t * t).sum(1, keepdims=True) ** 2
+            t = t * (n4 / (n4 + self.dead_band ** 4))
         if offsets is not None:  # measured motion (eyelids): after the filters, which would lag a blink
             t = t + added @ R_in
         head_T = (R_h, t_h) if (self.head is not None or head_pose is not None) else None
