@@ -51,7 +51,7 @@ run_job() {
     surface) job "$1" python benchmarks/surface_quality.py --frames 300 --checkpoint "$CKPT" --out "$OUT/$1" ;;
     surface_paper) job "$1" python benchmarks/surface_quality.py --frames 300 --methods network \
         --checkpoint "$CKPT" --out "$OUT/$1" --set head=network --set smooth_frames=0 --rt head=null \
-        --rt rigid_parts=false --rt smooth_vertices=null ;;
+        --rt rigid_parts=false --rt smooth_vertices=null --rt dead_band_rel=null ;;
     evaluate)
       [ -d runs/photos128/test ] || { echo "skip $1: no runs/photos128/test"; return; }
       job "$1" vfa evaluate --data runs/photos128 --split test --frame-step 2 --out "$OUT/$1" \
