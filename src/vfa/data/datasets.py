@@ -331,7 +331,8 @@ class PairDataset(torch.utils.data.Dataset):
     frames onto the first one (:mod:`vfa.data.steady`, the turn undone up to ``steady_max_turn_deg``
     about its axis and the rest left): the head's rigid motion between the two frames
     (:class:`vfa.data.correspondence.ClipHeadMotion`, synthetic clips with ground truth and prepared
-    captures with their face mesh; others are never steadied) is undone on the driving frame's color
+    captures with their face mesh, stored at ``size`` and not face-cropped; others are never
+    steadied) is undone on the driving frame's color
     and depth, and its flow targets go through the same lookup; the item's ``steadied`` bool tensor
     says whether it was. The motion codes of a steadied pair give the driving frame the source's
     pose (exact but for the part of a turn beyond the cap), the landmarks are found on the
