@@ -184,7 +184,8 @@ def test_dead_band_gates_each_controller_motion(scene):
     paper's blend of raw translations, ``head=None``, so a translation is all displacement)."""
     mesh, cam, ctrl, _ = scene
     band = 0.003
-    rt = MeshRetargeter(mesh, cam, controllers=ctrl, head=None, dead_band_rel=band / mesh.scale, cache_dir=None)
+    extent = np.linalg.norm(ctrl.points.max(0) - ctrl.points.min(0))  # the face's size, not the mesh's
+    rt = MeshRetargeter(mesh, cam, controllers=ctrl, head=None, dead_band_rel=band / extent, cache_dir=None)
     assert rt.dead_band == pytest.approx(band)
     direction = np.array([0.4, -0.3, 1.0]) / np.linalg.norm([0.4, -0.3, 1.0])
     for length, kept in ((band, 0.5), (3 * band, 81 / 82), (band / 3, 1 / 82)):
@@ -193,6 +194,23 @@ def test_dead_band_gates_each_controller_motion(scene):
         out = rt.deform_cleaned(flow, depth)
         err = np.linalg.norm(out - mesh.vertices - kept * length * direction, axis=1)
         assert np.median(err) < 1e-4 and err.max() < 4e-4, (length, np.median(err), err.max())
+
+
+def test_dead_band_follows_the_face_not_the_mesh(scene):
+    """A far part of the mesh without controllers (shoulders, hair) widens the mesh's size but not
+    the gate: the band is relative to the controllers' extent."""
+    from vfa.geometry.mesh import Mesh
+
+    mesh, cam, ctrl, _ = scene
+    n = len(mesh.vertices)
+    far = np.array([[0.5, -0.6, -0.2], [0.52, -0.6, -0.2], [0.5, -0.58, -0.2]])
+    big = Mesh(vertices=np.concatenate([mesh.vertices, far]),
+               faces=np.concatenate([mesh.faces, [[n, n + 1, n + 2]]]))
+    assert big.scale > 3 * mesh.scale
+    a = MeshRetargeter(mesh, cam, controllers=ctrl, dead_band_rel=0.01, cache_dir=None)
+    b = MeshRetargeter(big, cam, controllers=ctrl, dead_band_rel=0.01, cache_dir=None)
+    assert a.dead_band == pytest.approx(b.dead_band) == pytest.approx(
+        0.01 * np.linalg.norm(ctrl.points.max(0) - ctrl.points.min(0)))
 
 
 def test_geodesic_keeps_upper_lip_still_when_mouth_opens():

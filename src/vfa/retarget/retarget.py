@@ -35,13 +35,13 @@ __all__ = ["MeshRetargeter", "to_numpy_frame", "NETWORK_FILTERS"]
 #: centred filter without lag): the causal One-Euro filters this rig also has (``one_euro``,
 #: ``head_one_euro``, ``offsets_one_euro``) lowered the jitter as much only by delaying fast motion,
 #: which cost a sixth of the deforming vertices' motion on held-out people. The soft gate on the
-#: controllers' displacements (``dead_band_rel``, about 0.75 mm on a head) takes out the network's
-#: wobble where the face is still: held-out people's mean error with a still head 1.32 -> 1.23 mm,
-#: with head motion 1.78 -> 1.71, the deforming vertices' share level (54 / 52 %; a band of 1.2 mm:
+#: controllers' displacements (``dead_band_rel``, of the face's size: about 0.75 mm) takes out the network's
+#: wobble where the face is still: held-out people's mean error with a still head 1.31 -> 1.23 mm,
+#: with head motion 1.76 -> 1.71, the deforming vertices' share level (54 / 52 %; a band of 1.2 mm:
 #: 1.16 / 1.64 mm, but the pucker's, brows' and blink's shares 3-5 points down; a soft threshold
 #: that shortens every motion by 1 mm: 1.09 / 1.53 mm, the deforming vertices 48 / 47 %). The
 #: exact flow needs no filter.
-NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "dead_band_rel": 0.003}
+NETWORK_FILTERS = {"smooth_vertices": (0.6, 20), "dead_band_rel": 0.0033}
 
 
 def to_numpy_frame(x, name: str, trailing: tuple[int, ...], keep_dtype: bool = False) -> np.ndarray:
@@ -121,7 +121,9 @@ class MeshRetargeter:
             chin; not by per-vertex blending, which stretches them. An int n: the n controllers
             nearest to the centroid instead (they straddle the lips). False: blended like the rest.
         dead_band_rel: a soft gate on each controller's (head-frame) displacement ``d`` after the
-            filters, ``d |d|^4 / (|d|^4 + b^4)`` with ``b = dead_band_rel * mesh size``: motion well
+            filters, ``d |d|^4 / (|d|^4 + b^4)`` with ``b = dead_band_rel`` times the controllers'
+            extent (the diagonal of their bounding box: the face's size, whatever else the mesh
+            holds; 0.9 of the mesh size on a face mask): motion well
             within ``b`` (a network's flow wobbling where the face is still) vanishes, motion of a
             few ``b`` passes nearly whole (half at ``b``, 94 % at ``2b``); the eyelid offsets,
             measured, are added after it. None = off (the paper).
@@ -183,7 +185,10 @@ class MeshRetargeter:
         self.smooth_controllers, self.smooth_vertices = smooth_controllers, smooth_vertices
         self.one_euro, self.head_one_euro = one_euro, head_one_euro
         self.offsets_one_euro = offsets_one_euro
-        self.dead_band = None if dead_band_rel is None else float(dead_band_rel) * mesh.scale
+        # relative to the face (the controllers' extent), not the mesh: shoulders or hair would widen it
+        pts = np.asarray(self.controllers.points, np.float64)
+        self.dead_band = (None if dead_band_rel is None
+                          else float(dead_band_rel) * float(np.linalg.norm(pts.max(0) - pts.min(0))))
         self.fps = 30.0
         stable = np.isin(self.controllers.landmark, STABLE_LANDMARKS)
         self._stable = stable if stable.sum() >= 6 else np.ones(K, dtype=bool)
