@@ -274,14 +274,12 @@ class ClipHeadMotion:
         return cls(capture_mesh(landmarks_path, K)[:, list(STABLE_LANDMARKS)])
 
     def __call__(self, i: int, j: int):
-        from scipy.spatial.transform import Rotation
-
+        from vfa.data.steady import motion_about
         from vfa.retarget.rigid import kabsch
 
-        P, Q = self.points[i], self.points[j]
-        R, t = kabsch(P, Q)
+        P = self.points[i]
         c = P.mean(0)
-        return Rotation.from_matrix(R).as_rotvec(), R @ c + t - c, c
+        return (*motion_about(*kabsch(P, self.points[j]), c), c)
 
 
 def flip_flow(flow, valid):

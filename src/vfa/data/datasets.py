@@ -349,7 +349,7 @@ class PairDataset(torch.utils.data.Dataset):
         self.size = int(size)
         self.steady_pairs = float(steady_pairs)
         self.steady_max_turn = None if steady_max_turn_deg is None else np.radians(float(steady_max_turn_deg))
-        self._head: dict[int, object] = {}
+        self._steady_clips: dict[int, tuple | None] = {}
         self.landmarks = bool(landmarks)
         self._landmarks: dict[tuple[int, int, bool], np.ndarray] = {}
         self.flow_targets = bool(flow_targets)
@@ -452,7 +452,8 @@ class PairDataset(torch.utils.data.Dataset):
                 from vfa.data.steady import warp_rgbd_rigid
 
                 R, t, lookup = steady
-                frames[1] = warp_rgbd_rigid(*frames[1], self._native_K(k), R, t, frames[0][1], lookup=lookup)
+                K = self._steady_clip(k)[1]
+                frames[1] = warp_rgbd_rigid(*frames[1], K, R, t, frames[0][1], lookup=lookup)
         src, drv = (prep.tensor(c, d) for c, d in frames)
         if self.augment:
             pair = torch.stack([src, drv])
@@ -504,38 +505,39 @@ class PairDataset(torch.utils.data.Dataset):
                 item["motion_valid"] = torch.tensor(True)
         return item
 
-    def _native_K(self, k: int) -> np.ndarray:
-        from vfa.data import layout
-
-        return np.asarray(layout.read_meta(self.clips[k].ref)["K"], np.float64)
-
-    def head_motion(self, k: int):
-        """Clip ``k``'s :class:`vfa.data.correspondence.ClipHeadMotion`, or None where its head's motion
-        is not known (not a layout clip, or one without ground truth or a face mesh)."""
-        if k not in self._head:
-            motion, clip = None, self.clips[k]
-            if clip.kind == "layout":
+    def _steady_clip(self, k: int):
+        """``(ClipHeadMotion, K (3,3))`` of clip ``k`` when its pairs can be steadied (a layout clip
+        stored at ``size``, not face-cropped, with ground truth or a face mesh), else None; found
+        once per clip."""
+        if k not in self._steady_clips:
+            entry, clip = None, self.clips[k]
+            crop = self.crop_face if self.crop_face is not None else (clip.kind != "layout")
+            if clip.kind == "layout" and not crop:
+                from vfa.data import layout
                 from vfa.data.correspondence import ClipHeadMotion
 
-                if clip.ref.gt_path.is_file():
-                    motion = ClipHeadMotion.from_gt(clip.ref.gt_path)
-                elif clip.ref.landmarks_path.is_file():
-                    motion = ClipHeadMotion.from_landmarks(clip.ref.landmarks_path, self._native_K(k))
-            self._head[k] = motion
-        return self._head[k]
+                meta = layout.read_meta(clip.ref)
+                K = np.asarray(meta["K"], np.float64)
+                at_size = (meta["width"], meta["height"]) == (self.size, self.size)
+                if at_size and clip.ref.gt_path.is_file():
+                    entry = (ClipHeadMotion.from_gt(clip.ref.gt_path), K)
+                elif at_size and clip.ref.landmarks_path.is_file():
+                    entry = (ClipHeadMotion.from_landmarks(clip.ref.landmarks_path, K), K)
+            self._steady_clips[k] = entry
+        return self._steady_clips[k]
 
     def _steadying(self, k: int, i: int, j: int, source_depth):
         """``(R, t, lookup)``: the motion that steadies driving frame ``j`` onto source frame ``i``
-        (its turn capped) and :func:`vfa.data.steady.rigid_lookup`'s maps at ``size``; None when
-        the clip's head motion is unknown or the frames are not at ``size`` (a face-cropped clip)."""
-        motion = self.head_motion(k)
-        crop = self.crop_face if self.crop_face is not None else (self.clips[k].kind != "layout")
-        if motion is None or crop or source_depth is None or source_depth.shape != (self.size, self.size):
+        (its turn capped) and :func:`vfa.data.steady.rigid_lookup`'s maps; None where clip ``k``'s
+        pairs cannot be steadied (:meth:`_steady_clip`)."""
+        entry = self._steady_clip(k)
+        if entry is None or source_depth is None:
             return None
         from vfa.data.steady import capped_motion, rigid_lookup
 
+        motion, K = entry
         R, t, _ = capped_motion(*motion(i, j), self.steady_max_turn)
-        return R, t, rigid_lookup(self._native_K(k), R, t, source_depth)
+        return R, t, rigid_lookup(K, R, t, source_depth)
 
     @staticmethod
     def _steady_flow(flow, valid, expression, lookup):

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["DrivingSteadier", "capped_motion", "rigid_lookup", "warp_rgbd_rigid"]
+__all__ = ["DrivingSteadier", "capped_motion", "motion_about", "rigid_lookup", "warp_rgbd_rigid"]
 
 
 def rigid_lookup(K, R, t, ref_depth: np.ndarray):
@@ -66,6 +66,15 @@ def warp_rgbd_rigid(color: np.ndarray, depth: np.ndarray, K, R, t, ref_depth: np
     Xc = np.stack([(mu - K[0, 2]) / K[0, 0], (mv - K[1, 2]) / K[1, 1], np.ones_like(mu)], -1) * d[..., None]
     zr = ((Xc - t) @ R)[..., 2]
     return c, np.where(d > 0, zr, 0).astype(np.float32)
+
+
+def motion_about(R, t, centre):
+    """``X -> R X + t`` as a turn about ``centre (3,)`` and a move of it: ``(rotvec (3,) radians,
+    centre_move (3,))``, the parts :func:`capped_motion` puts back together."""
+    from scipy.spatial.transform import Rotation
+
+    R, c = np.asarray(R, np.float64), np.asarray(centre, np.float64)
+    return Rotation.from_matrix(R).as_rotvec(), R @ c + np.asarray(t, np.float64) - c
 
 
 def capped_motion(rotvec, centre_move, centre, max_turn_rad: float | None):
@@ -114,17 +123,14 @@ class DrivingSteadier:
         self._held = (np.zeros(3), np.zeros(3))  # (rotation vector, centroid move) followed so far
 
     def __call__(self, color: np.ndarray, depth: np.ndarray | None, K, motion, points):
-        from scipy.spatial.transform import Rotation
-
         self.stats["frames"] += 1
         if motion is None or points is None or len(points) == 0 or depth is None:
             self.stats["frames_unsteadied"] += 1
             return color, depth
         if self._ref_depth is None:
             self._ref_depth = np.asarray(depth, np.float32).copy()
-        R, t = (np.asarray(a, np.float64) for a in motion)
         c = np.asarray(points, np.float64).mean(0)
-        rv, delta = Rotation.from_matrix(R).as_rotvec(), R @ c + t - c
+        rv, delta = motion_about(*motion, c)
         hr, ht = self._held
         dr, dt = rv - hr, delta - ht
         nr, nt = float(np.linalg.norm(dr)), float(np.linalg.norm(dt))
